@@ -1,0 +1,162 @@
+"""The two socket encodings: JSON (text frames, readable) and msgpack (binary frames, compact).
+
+Binary layout: a message is a msgpack array `[type, field_1, field_2, …]` in the model's field
+order; nested models are arrays in the same way; fields marked `Packed` are raw little-endian
+bytes of their dtype (row-major). Both decoders validate through the same pydantic models, so a
+bad value is refused the same way whatever the encoding.
+"""
+
+from __future__ import annotations
+
+import typing
+from functools import cache
+from typing import Any, get_args, get_origin
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, TypeAdapter
+
+from api.messages import MESSAGE_BY_TYPE, Encoding, Message, Packed, _Msg
+
+_MESSAGE_ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
+
+
+class DecodeError(ValueError):
+    """Bytes that are not a message in the expected encoding (before any field validation)."""
+
+
+def _packed_of(annotation: Any, metadata: list[Any]) -> Packed | None:
+    for m in metadata:
+        if isinstance(m, Packed):
+            return m
+    if get_origin(annotation) is typing.Annotated:
+        for m in get_args(annotation)[1:]:
+            if isinstance(m, Packed):
+                return m
+    return None
+
+
+def _nested_model(annotation: Any) -> tuple[type[BaseModel] | None, bool]:
+    """(model class, is_list) when the field holds a model or a list of models."""
+    for arg in (annotation, *get_args(annotation)):
+        if isinstance(arg, type) and issubclass(arg, BaseModel):
+            return arg, False
+        if get_origin(arg) is list:
+            (inner,) = get_args(arg)
+            if isinstance(inner, type) and issubclass(inner, BaseModel):
+                return inner, True
+    return None, False
+
+
+@cache
+def _spec(cls: type[BaseModel]) -> tuple[tuple[str, Packed | None, type[BaseModel] | None, bool], ...]:
+    out = []
+    for name, info in cls.model_fields.items():
+        if name == "type":
+            continue
+        packed = _packed_of(info.annotation, list(info.metadata))
+        nested, is_list = _nested_model(info.annotation)
+        out.append((name, packed, nested, is_list))
+    return tuple(out)
+
+
+def _to_plain(model: BaseModel) -> list[Any]:
+    row: list[Any] = []
+    for name, packed, nested, is_list in _spec(type(model)):
+        value = getattr(model, name)
+        if value is None:
+            row.append(None)
+        elif packed is not None:
+            arr = np.asarray(value, dtype=np.float64 if packed.dtype[1] == "f" else packed.dtype)
+            if packed.dtype == "<f2":  # saturate instead of overflowing to inf
+                arr = np.clip(arr, -65504.0, 65504.0)
+            row.append(arr.astype(packed.dtype).tobytes())
+        elif nested is not None:
+            row.append([_to_plain(v) for v in value] if is_list else _to_plain(value))
+        elif isinstance(value, BaseModel):
+            row.append(value.model_dump(mode="json"))
+        elif isinstance(value, list) and value and isinstance(value[0], BaseModel):
+            row.append([v.model_dump(mode="json") for v in value])
+        else:
+            row.append(value.value if hasattr(value, "value") else value)
+    return row
+
+
+def _from_plain(cls: type[BaseModel], row: Any) -> dict[str, Any]:
+    spec = _spec(cls)
+    if not isinstance(row, list) or len(row) != len(spec):
+        raise DecodeError(f"{cls.__name__}: expected {len(spec)} fields, got "
+                          f"{len(row) if isinstance(row, list) else type(row).__name__}")
+    out: dict[str, Any] = {}
+    for (name, packed, nested, is_list), value in zip(spec, row, strict=True):
+        if value is None:
+            out[name] = None
+        elif packed is not None:
+            if not isinstance(value, bytes):
+                raise DecodeError(f"{cls.__name__}.{name}: expected packed bytes")
+            dt = np.dtype(packed.dtype)
+            if len(value) % dt.itemsize:
+                raise DecodeError(f"{cls.__name__}.{name}: {len(value)} bytes is not a whole number "
+                                  f"of {dt.str}")
+            arr = np.frombuffer(value, dtype=dt)
+            if packed.cols:
+                if arr.size % packed.cols:
+                    raise DecodeError(f"{cls.__name__}.{name}: not a multiple of {packed.cols} columns")
+                arr = arr.reshape(-1, packed.cols)
+            out[name] = arr.tolist()
+        elif nested is not None:
+            if is_list:
+                if not isinstance(value, list):
+                    raise DecodeError(f"{cls.__name__}.{name}: expected a list")
+                out[name] = [_from_plain(nested, v) for v in value]
+            else:
+                out[name] = _from_plain(nested, value)
+        else:
+            out[name] = value
+    return out
+
+
+def encode(message: _Msg, encoding: Encoding) -> str | bytes:
+    """A message as a WebSocket payload: `str` (text frame) for JSON, `bytes` for msgpack."""
+    if encoding is Encoding.json:
+        return message.model_dump_json(exclude_none=True)
+    row = [message.model_fields["type"].default, *_to_plain(message)]
+    return msgpack.packb(row, use_bin_type=True)
+
+
+def decode(payload: str | bytes, encoding: Encoding | None = None) -> Any:
+    """Decode and validate one message. Text frames are JSON, binary frames msgpack.
+
+    Raises DecodeError for undecodable bytes and pydantic.ValidationError for invalid fields.
+    """
+    if isinstance(payload, str) or encoding is Encoding.json:
+        try:
+            return _MESSAGE_ADAPTER.validate_json(payload)
+        except ValueError as e:
+            if "Invalid JSON" in str(e) or "json_invalid" in str(e):
+                raise DecodeError(f"not valid JSON: {str(e).splitlines()[-1].strip()}") from None
+            raise
+    try:
+        row = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types on garbage
+        raise DecodeError(f"not valid msgpack: {e}") from None
+    if not isinstance(row, list) or not row or not isinstance(row[0], str):
+        raise DecodeError("binary message must be an array starting with its type")
+    cls = MESSAGE_BY_TYPE.get(row[0])
+    if cls is None:
+        raise DecodeError(f"unknown message type {row[0]!r}")
+    return cls.model_validate(_from_plain(cls, row[1:]))
+
+
+def message_type_of(payload: str | bytes) -> str | None:
+    """Best-effort type tag of a payload that failed to decode (for error replies)."""
+    try:
+        if isinstance(payload, str):
+            import json
+
+            obj = json.loads(payload)
+            return obj.get("type") if isinstance(obj, dict) else None
+        row = msgpack.unpackb(payload, raw=False)
+        return row[0] if isinstance(row, list) and row and isinstance(row[0], str) else None
+    except Exception:
+        return None

@@ -1,0 +1,254 @@
+"""Every message that crosses a sensor socket, discriminated by its `type` literal.
+
+Arrays are plain lists so the JSON encoding is readable; each array field carries a `Packed`
+marker that tells the binary codec (api/codec.py) its dtype, so the binary encoding stays small
+(≈300 B per person). 2×2 covariances travel as their three unique entries (xx, xy, yy), px².
+Times are seconds on the sensor's clock (`capture_time_s`) or the server's (`server_time_s`); the
+deployment keeps clocks in sync (NTP/PTP), as the published system did.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from api.camera import Extrinsics, Intrinsics
+from api.joints import N_COCO
+from api.version import PROTOCOL_VERSION, SOFTWARE_VERSION
+
+MAX_PERSONS_PER_MESSAGE = 64
+SENSOR_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+
+
+@dataclass(frozen=True)
+class Packed:
+    """Binary-codec marker: the field is a numeric array stored as raw little-endian `dtype`."""
+
+    dtype: str  # numpy dtype string, e.g. "<f4"
+    cols: int = 0  # row length for 2-D arrays (0 = 1-D)
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+SensorId = Annotated[str, Field(pattern=SENSOR_ID_PATTERN)]
+
+
+class SensorKind(StrEnum):
+    static = "static"
+    mobile = "mobile"
+    robot = "robot"
+
+
+class Capability(StrEnum):
+    keypoints = "keypoints"
+    depth = "depth"
+    semantic_cloud = "semantic_cloud"
+    objects = "objects"
+
+
+class Encoding(StrEnum):
+    json = "json"
+    msgpack = "msgpack"
+
+
+class ErrorCode(StrEnum):
+    malformed = "malformed"  # not decodable in the negotiated encoding
+    invalid = "invalid"  # decodable but a field is out of range / wrong shape
+    too_large = "too_large"  # frame exceeds the server's message size bound
+    unsupported_version = "unsupported_version"
+    unexpected = "unexpected"  # message type not allowed in this state of the socket
+    forbidden = "forbidden"  # publishing as another sensor, bad token
+    unknown_sensor = "unknown_sensor"
+    overloaded = "overloaded"  # queue full: oldest percepts dropped
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    protocol_version: int = PROTOCOL_VERSION
+
+
+def _check_rows(v: list[list[float]], rows: int, cols: int, name: str) -> list[list[float]]:
+    if len(v) != rows or any(len(r) != cols for r in v):
+        raise ValueError(f"{name} must be {rows}×{cols}")
+    return v
+
+
+class PersonPercept(BaseModel):
+    """One person detected by a sensor: box, score and the 17 COCO keypoints with uncertainty."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    box_px: Annotated[list[Finite], Packed("<f4"), Field(min_length=4, max_length=4,
+                      description="x0, y0, x1, y1 in distorted image pixels")]
+    score: Annotated[float, Field(ge=0.0, le=1.0)]
+    uv_px: Annotated[list[list[Finite]], Packed("<f4", 2),
+                     Field(description="shape (17, 2): keypoint pixels (distorted image), COCO-17")]
+    confidence: Annotated[list[Annotated[float, Field(ge=0.0, le=1.0)]], Packed("<f2"),
+                          Field(description="shape (17,): peak confidence; 0 = not detected")]
+    cov_px2: Annotated[list[list[Finite]], Packed("<f2", 3),
+                       Field(description="shape (17, 3): 2×2 covariance as (xx, xy, yy), px²")]
+    depth_m: Annotated[list[Annotated[float, Field(ge=0.0, le=100.0)]] | None, Packed("<f2"),
+                       Field(description="shape (17,): per-joint depth along +Z, m; 0 = none")] = None
+    depth_sigma_m: Annotated[list[Annotated[float, Field(ge=0.0, le=100.0)]] | None, Packed("<f2"),
+                             Field(description="shape (17,): depth standard deviation, m")] = None
+    local_track_id: Annotated[int, Field(ge=-1, lt=2**31)] = -1
+
+    @field_validator("uv_px")
+    @classmethod
+    def _uv(cls, v: list[list[float]]) -> list[list[float]]:
+        return _check_rows(v, N_COCO, 2, "uv_px")
+
+    @field_validator("cov_px2")
+    @classmethod
+    def _cov(cls, v: list[list[float]]) -> list[list[float]]:
+        _check_rows(v, N_COCO, 3, "cov_px2")
+        for j, (xx, xy, yy) in enumerate(v):
+            # A PSD 2×2 has xx, yy ≥ 0 and xy² ≤ xx·yy; the tolerance absorbs float16 rounding.
+            if xx < 0 or yy < 0 or xy * xy > xx * yy * (1 + 5e-3) + 1e-6:
+                raise ValueError(f"cov_px2[{j}] is not positive semi-definite")
+        return v
+
+    @field_validator("confidence", "depth_m", "depth_sigma_m")
+    @classmethod
+    def _len17(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and len(v) != N_COCO:
+            raise ValueError(f"must have {N_COCO} entries")
+        return v
+
+    @field_validator("box_px")
+    @classmethod
+    def _box(cls, v: list[float]) -> list[float]:
+        if v[2] < v[0] or v[3] < v[1]:
+            raise ValueError("box_px must be x0 ≤ x1 and y0 ≤ y1")
+        return v
+
+
+class Hello(_Msg):
+    """First message of a sensor socket: who it is, its lens, what it can send, its encoding."""
+
+    type: Literal["hello"] = "hello"
+    sensor_id: SensorId
+    kind: SensorKind = SensorKind.static
+    intrinsics: Intrinsics
+    extrinsics_guess: Extrinsics | None = Field(
+        default=None, description="rough T_world_camera (tape measure); used until a calibration exists")
+    capabilities: list[Capability] = Field(default_factory=lambda: [Capability.keypoints])
+    software_version: str = SOFTWARE_VERSION
+    encoding: Encoding = Encoding.json
+    nominal_rate_hz: Annotated[float, Field(gt=0, le=1000)] = 30.0
+
+
+class HelloAck(_Msg):
+    """The server's answer to a hello: the accepted encoding (used from the next message on)."""
+
+    type: Literal["hello_ack"] = "hello_ack"
+    sensor_id: SensorId
+    encoding: Encoding
+    server_time_s: Finite
+    max_message_bytes: int
+    calibration_version: int | None = None
+
+
+class Percepts(_Msg):
+    """The persons one sensor saw in one frame."""
+
+    type: Literal["percepts"] = "percepts"
+    frame_index: Annotated[int, Field(ge=0, lt=2**53)]
+    capture_time_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    sent_time_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    persons: Annotated[list[PersonPercept], Field(max_length=MAX_PERSONS_PER_MESSAGE)]
+    feedback_delay_s: Annotated[float, Field(ge=0, le=60, allow_inf_nan=False)] = 0.0
+    source_frame: Annotated[int, Field(ge=-1)] = Field(
+        default=-1, description="frame number of the recording being replayed (Shelf frame), -1 live")
+
+
+class FeedbackPerson(BaseModel):
+    """One fused person as the receiving sensor should see it at `Feedback.capture_time_s`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    track_id: Annotated[int, Field(ge=0, lt=2**31)]
+    box_px: Annotated[list[Finite], Packed("<f4"), Field(min_length=4, max_length=4)]
+    uv_px: Annotated[list[list[Finite]], Packed("<f4", 2), Field(description="shape (17, 2), distorted px")]
+    cov_px2: Annotated[list[list[Finite]], Packed("<f2", 3), Field(description="shape (17, 3): xx, xy, yy")]
+    confidence: Annotated[list[Annotated[float, Field(ge=0.0, le=1.0)]], Packed("<f2"),
+                          Field(description="shape (17,): fused confidence; 0 = no estimate")]
+    occluded: Annotated[list[bool], Packed("|b1"), Field(description="shape (17,): ray blocked by the map")]
+
+    @field_validator("uv_px")
+    @classmethod
+    def _uv(cls, v: list[list[float]]) -> list[list[float]]:
+        return _check_rows(v, N_COCO, 2, "uv_px")
+
+    @field_validator("cov_px2")
+    @classmethod
+    def _cov(cls, v: list[list[float]]) -> list[list[float]]:
+        return _check_rows(v, N_COCO, 3, "cov_px2")
+
+    @field_validator("confidence", "occluded")
+    @classmethod
+    def _len17(cls, v: list) -> list:  # type: ignore[type-arg]
+        if len(v) != N_COCO:
+            raise ValueError(f"must have {N_COCO} entries")
+        return v
+
+
+class Feedback(_Msg):
+    """Semantic feedback for one sensor, predicted for `capture_time_s` (its next capture)."""
+
+    type: Literal["feedback"] = "feedback"
+    frameset_id: Annotated[int, Field(ge=0)]
+    capture_time_s: Finite
+    source_capture_time_s: Finite = Field(
+        description="capture time of this sensor's percepts that produced it (for round-trip latency)")
+    server_time_s: Finite
+    persons: Annotated[list[FeedbackPerson], Field(max_length=MAX_PERSONS_PER_MESSAGE)]
+
+
+class SensorStatus(_Msg):
+    """Periodic health of a sensor (about 1 Hz)."""
+
+    type: Literal["status"] = "status"
+    fps: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    latency_ms: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    dropped_frames: Annotated[int, Field(ge=0)] = 0
+    buffered: Annotated[int, Field(ge=0)] = 0
+    feedback_delay_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+
+
+class Error(_Msg):
+    """The server refused a message; the socket stays open (except for hello/auth errors)."""
+
+    type: Literal["error"] = "error"
+    code: ErrorCode
+    detail: str
+    field: str | None = None
+    message_type: str | None = None
+
+
+class Notice(_Msg):
+    """Server notices: calibration changed, shutting down, feedback switched off …"""
+
+    type: Literal["notice"] = "notice"
+    level: Literal["info", "warning"] = "info"
+    text: str
+    calibration_version: int | None = None
+
+
+class Bye(_Msg):
+    """Either side closes the session cleanly."""
+
+    type: Literal["bye"] = "bye"
+    reason: str = ""
+
+
+SensorToServer = Annotated[Hello | Percepts | SensorStatus | Bye, Field(discriminator="type")]
+ServerToSensor = Annotated[HelloAck | Feedback | Error | Notice | Bye, Field(discriminator="type")]
+Message = Annotated[
+    Hello | HelloAck | Percepts | Feedback | SensorStatus | Error | Notice | Bye, Field(discriminator="type")
+]
+
+ALL_MESSAGES: tuple[type[_Msg], ...] = (Hello, HelloAck, Percepts, Feedback, SensorStatus, Error, Notice, Bye)
+MESSAGE_BY_TYPE: dict[str, type[_Msg]] = {m.model_fields["type"].default: m for m in ALL_MESSAGES}

@@ -1,0 +1,116 @@
+"""REST bodies of the backend (`/api/v1/...`). Socket messages live in api/messages.py."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from api.camera import Extrinsics, Intrinsics
+from api.messages import Capability, Encoding, Finite, SensorId, SensorKind
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SensorCreate(_Body):
+    """Register a sensor (admin). The plain token is returned once and stored only hashed."""
+
+    sensor_id: SensorId
+    kind: SensorKind = SensorKind.static
+    token: str | None = Field(default=None, min_length=16, max_length=256,
+                              description="choose the token yourself; generated when omitted")
+
+
+class SensorCreated(_Body):
+    sensor_id: SensorId
+    token: str
+
+
+class SensorInfo(_Body):
+    """Live state of one sensor as the backend sees it."""
+
+    sensor_id: SensorId
+    kind: SensorKind
+    connected: bool
+    encoding: Encoding | None = None
+    capabilities: list[Capability] = Field(default_factory=list)
+    percepts_per_s: float = 0.0
+    persons_per_s: float = 0.0
+    fps_reported: float = 0.0
+    last_capture_time_s: float | None = None
+    bytes_up_per_s: float = 0.0
+    bytes_down_per_s: float = 0.0
+    feedback_delay_s: float | None = Field(default=None, description="as measured by the sensor")
+    latency_ms: float | None = Field(default=None, description="capture → feedback arrival, server view")
+    percepts_total: int = 0
+    errors_total: int = 0
+    dropped_total: int = 0
+    last_error: str | None = None
+
+
+class CameraInfo(_Body):
+    """A camera's intrinsics and its active extrinsics."""
+
+    sensor_id: SensorId
+    intrinsics: Intrinsics | None = None
+    extrinsics: Extrinsics | None = None
+    calibration_version: int | None = Field(default=None, description="version the extrinsics come from")
+
+
+class CameraUpdate(_Body):
+    """PUT body: set intrinsics and/or extrinsics. New extrinsics create a calibration version."""
+
+    intrinsics: Intrinsics | None = None
+    extrinsics: Extrinsics | None = None
+
+
+class Person3D(_Body):
+    """A fused, tracked person in the world frame."""
+
+    track_id: int
+    joints_xyz_m: Annotated[list[list[Finite] | None], Field(
+        description="shape (19, 3): COCO-17 + neck + pelvis, world frame, metres; null = unknown")]
+    joint_sigma_m: list[float | None] = Field(
+        default_factory=list, description="shape (19,): sqrt of the largest covariance eigenvalue, m")
+    velocity_mps: list[Finite] = Field(default_factory=list, description="pelvis velocity, m/s")
+    age_frames: int = 0
+
+
+class SceneState(_Body):
+    """The current fused scene."""
+
+    frameset_id: int
+    capture_time_s: float | None
+    fusion_ms: float | None = None
+    persons: list[Person3D]
+    sensors_in_frameset: list[SensorId] = Field(default_factory=list)
+
+
+class Health(_Body):
+    status: str
+    version: str
+    protocol_version: int
+    uptime_s: float
+    database: str
+    sensors_connected: int
+
+
+class PerceptsAccepted(_Body):
+    accepted: bool
+    frameset_id: int | None = None
+
+
+class CalibrationVersionInfo(_Body):
+    version: int
+    source: str
+    created_at: str
+    active: bool
+    residual_px: float | None = None
+    note: str | None = None
+    extrinsics: dict[str, Extrinsics]
+
+
+class ApiError(_Body):
+    detail: str

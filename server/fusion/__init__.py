@@ -1,0 +1,1 @@
+"""Multi-view fusion: framesets in, fused scene and per-sensor feedback out. No FastAPI here."""
