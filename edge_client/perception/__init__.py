@@ -1,0 +1,1 @@
+"""On-sensor perception: candidates/heatmaps → person keypoints with covariances, feedback fusion."""
