@@ -137,9 +137,11 @@ class CameraModel:
         if flat.shape[0] == 0:
             return uv.copy()
         if self.has_distortion:
-            out = cv2.undistortPointsIter(
+            # OpenCV's default 5 iterations leave ~0.1 px error at the image corners of wide
+            # lenses; the criteria overload iterates to convergence.
+            out = cv2.undistortPoints(
                 flat, self.K, self.dist, None, None,
-                (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9),
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10),
             )
         else:
             Kinv = np.linalg.inv(self.K)

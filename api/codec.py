@@ -120,7 +120,7 @@ def encode(message: _Msg, encoding: Encoding) -> str | bytes:
     """A message as a WebSocket payload: `str` (text frame) for JSON, `bytes` for msgpack."""
     if encoding is Encoding.json:
         return message.model_dump_json(exclude_none=True)
-    row = [message.model_fields["type"].default, *_to_plain(message)]
+    row = [type(message).model_fields["type"].default, *_to_plain(message)]
     return msgpack.packb(row, use_bin_type=True)
 
 

@@ -1,0 +1,15 @@
+# smartedge backend and sensors: one image, the command picks the role.
+FROM python:3.11-slim
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY api api
+COPY server server
+COPY edge_client edge_client
+COPY smartedge smartedge
+COPY migrations migrations
+COPY web web
+RUN pip install --no-cache-dir .
+ENV SMARTEDGE_DATA_DIR=/data
+VOLUME /data
+EXPOSE 8000 8080
+CMD ["smartedge", "server", "--host", "0.0.0.0", "--port", "8000", "--dashboard-port", "8080"]

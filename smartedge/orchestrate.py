@@ -1,0 +1,137 @@
+"""Start and stop the real processes (backend, sensors) that the demo and the benchmarks run.
+
+Everything runs over loopback; every child is stopped (SIGINT, then SIGKILL) when the group
+closes, also on Ctrl-C or an exception.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+API = "/api/v1"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def smartedge_command(*args: str) -> list[str]:
+    """The `smartedge` CLI run by this interpreter (works without the console script on PATH)."""
+    return [sys.executable, "-m", "smartedge.cli", *args]
+
+
+@dataclass
+class ProcessGroup:
+    """Children started by the demo or a benchmark; closing it stops them all."""
+
+    log_dir: Path
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    def start(self, name: str, cmd: Sequence[str], env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        proc = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, env=full_env,
+                                start_new_session=True)
+        log.close()
+        self.procs[name] = proc
+        return proc
+
+    def stop(self, name: str, timeout_s: float = 10.0) -> int | None:
+        proc = self.procs.pop(name, None)
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        return proc.returncode
+
+    def close(self) -> None:
+        for p in self.procs.values():  # signal all first so they shut down in parallel
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 10.0
+        for name in list(self.procs):
+            proc = self.procs[name]
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self.procs.clear()
+
+    def failed(self) -> list[str]:
+        """Names of children that exited with an error."""
+        return [n for n, p in self.procs.items() if p.poll() not in (None, 0)]
+
+    def tail(self, name: str, lines: int = 20) -> str:
+        path = self.log_dir / f"{name}.log"
+        if not path.exists():
+            return ""
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def wait_healthy(base_url: str, timeout_s: float = 30.0, proc: subprocess.Popen[bytes] | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    last = ""
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"server exited with code {proc.returncode} before it was healthy")
+        try:
+            r = httpx.get(f"{base_url}{API}/health", timeout=1.0)
+            if r.status_code == 200:
+                return
+            last = f"HTTP {r.status_code}"
+        except httpx.HTTPError as e:
+            last = str(e)
+        time.sleep(0.1)
+    raise TimeoutError(f"server at {base_url} not healthy after {timeout_s:.0f} s ({last})")
+
+
+def start_server(group: ProcessGroup, *, port: int, data_dir: Path, admin_token: str,
+                 pipeline: str = "fusion", dashboard_port: int = 0,
+                 extra_env: dict[str, str] | None = None) -> str:
+    """Start `smartedge server` as a child; returns its base URL once healthy."""
+    cmd = smartedge_command("server", "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir),
+                            "--pipeline", pipeline, "--dashboard-port", str(dashboard_port))
+    proc = group.start("server", cmd, env={"SMARTEDGE_ADMIN_TOKEN": admin_token, **(extra_env or {})})
+    base_url = f"http://127.0.0.1:{port}"
+    try:
+        wait_healthy(base_url, proc=proc)
+    except (RuntimeError, TimeoutError) as e:
+        raise RuntimeError(f"{e}\n--- server log ---\n{group.tail('server')}") from None
+    return base_url
+
+
+def register_sensor(base_url: str, admin_token: str, sensor_id: str, token: str, kind: str = "static") -> None:
+    """Register a sensor with a known token; an existing registration with that id is kept."""
+    r = httpx.post(f"{base_url}{API}/sensors", json={"sensor_id": sensor_id, "kind": kind, "token": token},
+                   headers={"Authorization": f"Bearer {admin_token}"}, timeout=10.0)
+    if r.status_code not in (200, 201, 409):
+        raise RuntimeError(f"registering {sensor_id} failed: HTTP {r.status_code} {r.text}")
+
+
+def ws_url(base_url: str) -> str:
+    return base_url.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
