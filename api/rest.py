@@ -86,6 +86,8 @@ class SceneState(_Body):
     fusion_ms: float | None = None
     persons: list[Person3D]
     sensors_in_frameset: list[SensorId] = Field(default_factory=list)
+    source_frame: int | None = Field(
+        default=None, description="recording frame of the views (e.g. Shelf frame) when replaying")
 
 
 class Health(_Body):
