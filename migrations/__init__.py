@@ -1,0 +1,1 @@
+"""Alembic migrations of the smartedge store; `server.store.migrate.upgrade_to_head` runs them."""

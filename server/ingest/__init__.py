@@ -1,0 +1,1 @@
+"""Ingest: the per-sensor socket state machine and the time synchronisation into framesets."""

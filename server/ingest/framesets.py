@@ -1,0 +1,155 @@
+"""FrameSync: groups views of several sensors into framesets by capture time.
+
+Pure and clock-free: every call gets `now_s` (server clock, the same clock as `View.arrival_time_s`).
+
+One frameset is open at a time and holds at most one view per sensor, all within
+`window_s` of each other. It is emitted when every *active* sensor (one that delivered a view within
+`active_timeout_s`) has a view in it, when `max_wait_s` has passed since its first view arrived, or
+when a sensor already in it delivers its next view. A view joins the open frameset only if it is
+nearer to it than to its own sensor's or the others' next frame (half a capture period). Views
+captured at or before the last emitted frameset are late and dropped (counted), as are views of a
+sensor that the last frameset waited for in vain and that are closer to that frameset's time than
+to the sensor's next frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from server.fusion.types import Frameset, View
+
+# Smoothing of the per-sensor capture period estimate (exponential moving average weight).
+_PERIOD_EMA = 0.2
+
+
+@dataclass
+class _Open:
+    frameset_id: int
+    first_arrival_s: float
+    views: dict[str, View] = field(default_factory=dict)
+
+    def capture_times(self) -> list[float]:
+        return [v.percepts.capture_time_s for v in self.views.values()]
+
+
+@dataclass
+class _SensorTrack:
+    last_arrival_s: float
+    last_capture_s: float
+    period_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Added:
+    """Result of `FrameSync.add`: the framesets now complete, and where the view went."""
+
+    emitted: list[Frameset]
+    frameset_id: int | None  # the frameset the view joined; None when it was dropped as late
+
+
+class FrameSync:
+    def __init__(self, window_s: float, max_wait_s: float, active_timeout_s: float = 1.0) -> None:
+        self.window_s = window_s
+        self.max_wait_s = max_wait_s
+        self.active_timeout_s = active_timeout_s
+        self.late_total = 0
+        self.late_by_sensor: dict[str, int] = {}
+        self._next_id = 0
+        self._open: _Open | None = None
+        self._tracks: dict[str, _SensorTrack] = {}
+        self._last_emitted_s: float | None = None
+        self._last_missing: frozenset[str] = frozenset()
+
+    def add(self, view: View, now_s: float) -> Added:
+        sid, t = view.sensor_id, view.percepts.capture_time_s
+        self._track(sid, t, now_s)
+        emitted: list[Frameset] = []
+        if self._is_late(sid, t):
+            self._count_late(sid)
+            return Added(emitted, None)
+        if self._open is not None and not self._fits(self._open, sid, t):
+            if t < min(self._open.capture_times()) - self.window_s:
+                self._count_late(sid)  # older than the frameset being built and out of its window
+                return Added(emitted, None)
+            emitted.append(self._emit(now_s))
+        if self._open is None:
+            self._open = _Open(self._new_id(), now_s)
+        self._open.views[sid] = view
+        frameset_id = self._open.frameset_id
+        if self._expected(now_s) <= self._open.views.keys():
+            emitted.append(self._emit(now_s))
+        return Added(emitted, frameset_id)
+
+    def poll(self, now_s: float) -> list[Frameset]:
+        """Emit the open frameset when it waited long enough or nobody else is expected."""
+        if self._open is None:
+            return []
+        timed_out = now_s - self._open.first_arrival_s >= self.max_wait_s
+        if timed_out or self._expected(now_s) <= self._open.views.keys():
+            return [self._emit(now_s)]
+        return []
+
+    def remove_sensor(self, sensor_id: str, now_s: float) -> list[Frameset]:
+        """A sensor disconnected: stop waiting for it (its view already in the open frameset stays)."""
+        self._tracks.pop(sensor_id, None)
+        return self.poll(now_s)
+
+    def active_sensors(self, now_s: float) -> set[str]:
+        return self._expected(now_s)
+
+    def _expected(self, now_s: float) -> set[str]:
+        return {sid for sid, tr in self._tracks.items() if now_s - tr.last_arrival_s <= self.active_timeout_s}
+
+    def _track(self, sid: str, t: float, now_s: float) -> None:
+        tr = self._tracks.get(sid)
+        if tr is None:
+            self._tracks[sid] = _SensorTrack(now_s, t)
+            return
+        dt = t - tr.last_capture_s
+        if dt > 0:
+            tr.period_s = dt if tr.period_s is None else (1 - _PERIOD_EMA) * tr.period_s + _PERIOD_EMA * dt
+        tr.last_arrival_s = now_s
+        tr.last_capture_s = max(tr.last_capture_s, t)
+
+    def _is_late(self, sid: str, t: float) -> bool:
+        if self._last_emitted_s is None:
+            return False
+        if t <= self._last_emitted_s:
+            return True
+        # The last frameset was emitted without this sensor: its view for that instant is late too.
+        period = self._tracks[sid].period_s or self.window_s
+        return sid in self._last_missing and t - self._last_emitted_s < 0.5 * period
+
+    def _fits(self, open_: _Open, sid: str, t: float) -> bool:
+        if sid in open_.views:
+            return False
+        times = open_.capture_times()
+        return max(*times, t) - min(*times, t) <= self._tolerance_s([sid, *open_.views])
+
+    def _tolerance_s(self, sensor_ids: list[str]) -> float:
+        """Largest capture-time span of one frameset: the window, or less when a sensor's next frame
+        would be nearer (half its period), so views pair with the frame of the same instant."""
+        periods = [p for sid in sensor_ids if (p := self._tracks[sid].period_s) is not None] \
+            if all(sid in self._tracks for sid in sensor_ids) else []
+        return min([self.window_s, *(0.5 * p for p in periods)])
+
+    def _emit(self, now_s: float) -> Frameset:
+        assert self._open is not None
+        views = self._open.views
+        reference_s = max(v.percepts.capture_time_s for v in views.values())
+        missing = tuple(sorted(self._expected(now_s) - views.keys()))
+        frameset = Frameset(frameset_id=self._open.frameset_id, capture_time_s=reference_s,
+                            views=dict(views), late_sensor_ids=missing)
+        self._open = None
+        self._last_emitted_s = reference_s
+        self._last_missing = frozenset(missing)
+        return frameset
+
+    def _new_id(self) -> int:
+        fid = self._next_id
+        self._next_id += 1
+        return fid
+
+    def _count_late(self, sid: str) -> None:
+        self.late_total += 1
+        self.late_by_sensor[sid] = self.late_by_sensor.get(sid, 0) + 1

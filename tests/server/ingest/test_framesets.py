@@ -1,0 +1,180 @@
+"""FrameSync: grouping by capture time with different rates, missing, late and leaving sensors."""
+
+from __future__ import annotations
+
+import pytest
+from server_factories import view as make_view
+
+from server.ingest.framesets import Added, FrameSync
+
+WINDOW_S = 0.067
+WAIT_S = 0.03
+
+
+T0_S = 100.0  # tests speak in times relative to T0_S so warm-up frames can be "negative"
+
+
+def view(sensor_id: str, capture_s: float, arrival_s: float, frame_index: int = 0):
+    return make_view(sensor_id, T0_S + capture_s, T0_S + arrival_s, frame_index)
+
+
+class Shifted:
+    """FrameSync with its clock shifted by T0_S."""
+
+    def __init__(self) -> None:
+        self.sync = FrameSync(WINDOW_S, WAIT_S, active_timeout_s=1.0)
+
+    def add(self, v, now_s: float) -> Added:
+        return self.sync.add(v, T0_S + now_s)
+
+    def poll(self, now_s: float) -> list:
+        return self.sync.poll(T0_S + now_s)
+
+    def remove_sensor(self, sid: str, now_s: float) -> list:
+        return self.sync.remove_sensor(sid, T0_S + now_s)
+
+    def active_sensors(self, now_s: float) -> set[str]:
+        return self.sync.active_sensors(T0_S + now_s)
+
+    @property
+    def late_total(self) -> int:
+        return self.sync.late_total
+
+    @property
+    def late_by_sensor(self) -> dict[str, int]:
+        return self.sync.late_by_sensor
+
+
+def make_sync() -> Shifted:
+    return Shifted()
+
+
+def sensors_of(fs) -> list[str]:
+    return sorted(fs.views)
+
+
+def streaming(sync: Shifted, sensor_ids: list[str], times_s: list[float]) -> list:
+    """All sensors deliver each capture time, 1 ms apart; returns what was emitted."""
+    emitted = []
+    for t in times_s:
+        for i, sid in enumerate(sensor_ids):
+            now = t + 0.001 * (i + 1)
+            emitted += sync.poll(now)
+            emitted += sync.add(view(sid, t, now), now).emitted
+    return emitted
+
+
+def test_first_view_of_a_lone_sensor_is_emitted_at_once() -> None:
+    sync = make_sync()
+    added = sync.add(view("a", 10.0, 10.001), 10.001)
+    assert [sensors_of(f) for f in added.emitted] == [["a"]]
+    assert added.frameset_id == added.emitted[0].frameset_id == 0
+    assert added.emitted[0].capture_time_s == T0_S + 10.0
+
+
+def test_emits_when_every_active_sensor_has_a_view() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [-0.033, 0.0])
+    first = sync.add(view("a", 0.033, 0.034), 0.034)
+    assert first.emitted == []
+    second = sync.add(view("b", 0.034, 0.036), 0.036)
+    fs = second.emitted[-1]
+    assert sensors_of(fs) == ["a", "b"]
+    assert fs.capture_time_s == pytest.approx(T0_S + 0.034)
+    assert fs.late_sensor_ids == ()
+    assert second.frameset_id == first.frameset_id == fs.frameset_id
+
+
+def test_missing_sensor_times_out_after_max_wait() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [0.0, 0.033])
+    added = sync.add(view("a", 0.067, 0.068), 0.068)  # b's view never comes
+    assert added.emitted == []
+    assert sync.poll(0.068 + WAIT_S - 0.005) == []
+    (fs,) = sync.poll(0.068 + WAIT_S + 0.001)
+    assert sensors_of(fs) == ["a"]
+    assert fs.late_sensor_ids == ("b",)
+
+
+def test_late_view_is_dropped_and_counted() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [0.0, 0.033])
+    late_before = sync.late_total
+    sync.add(view("a", 0.067, 0.068), 0.068)
+    (fs,) = sync.poll(0.1)
+    late = sync.add(view("b", 0.068, 0.101), 0.101)  # b's view for that instant, after the timeout
+    assert late.frameset_id is None and late.emitted == []
+    assert sync.late_total == late_before + 1 and sync.late_by_sensor["b"] >= 1
+    # b's next frame is on time again and pairs with a's next frame
+    sync.add(view("a", 0.100, 0.101), 0.101)
+    added = sync.add(view("b", 0.100, 0.102), 0.102)
+    assert sensors_of(added.emitted[-1]) == ["a", "b"]
+    assert added.emitted[-1].frameset_id == fs.frameset_id + 1
+
+
+def test_view_older_than_last_frameset_is_late() -> None:
+    sync = make_sync()
+    sync.add(view("a", 1.0, 1.0), 1.0)
+    added = sync.add(view("a", 0.9, 1.01), 1.01)
+    assert added.frameset_id is None and sync.late_total == 1
+
+
+def test_different_rates_keep_every_fast_view_and_pair_the_slow_one() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [-0.2, -0.133, -0.067])  # both known, b at 15 Hz
+    late_before = sync.late_total
+    emitted = []
+    now = 0.0
+    for k in range(12):  # a at 30 Hz, b at 15 Hz, views arrive 2 ms after capture
+        t = k / 30
+        now = t + 0.002
+        emitted += sync.poll(now)
+        emitted += sync.add(view("a", t, now, k), now).emitted
+        if k % 2 == 0:
+            emitted += sync.add(view("b", t + 0.001, now + 0.001, k), now + 0.001).emitted
+    emitted += sync.poll(now + 1.0)
+    a_frames = [fs.views["a"].percepts.frame_index for fs in emitted if "a" in fs.views]
+    assert a_frames == list(range(12))  # nothing of the fast sensor lost or reordered
+    paired = [fs for fs in emitted if "b" in fs.views]
+    assert len(paired) == 6
+    for fs in paired:  # b always joins a's view of the same instant
+        assert fs.views["a"].percepts.frame_index == fs.views["b"].percepts.frame_index
+    assert sync.late_total == late_before
+
+
+def test_views_outside_the_window_do_not_share_a_frameset() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [-0.033, 0.0])
+    sync.add(view("a", 0.04, 0.041), 0.041)
+    added = sync.add(view("b", 0.04 + WINDOW_S + 0.01, 0.2), 0.2)
+    assert [sensors_of(f) for f in added.emitted][0] == ["a"]
+    assert all(max(v.percepts.capture_time_s for v in f.views.values())
+               - min(v.percepts.capture_time_s for v in f.views.values()) <= WINDOW_S
+               for f in added.emitted)
+
+
+def test_sensor_that_disconnects_is_no_longer_waited_for() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [-0.033, 0.0])
+    assert sync.add(view("a", 0.033, 0.034), 0.034).emitted == []
+    (fs,) = sync.remove_sensor("b", 0.035)
+    assert sensors_of(fs) == ["a"] and fs.late_sensor_ids == ()
+    assert sync.active_sensors(0.035) == {"a"}
+    assert [sensors_of(f) for f in sync.add(view("a", 0.066, 0.067), 0.067).emitted] == [["a"]]
+
+
+def test_silent_sensor_stops_being_expected() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [-0.033, 0.0])
+    added = sync.add(view("a", 1.5, 1.5), 1.5)  # b silent for more than 1 s
+    assert [sensors_of(f) for f in added.emitted] == [["a"]]
+
+
+def test_second_view_of_a_sensor_closes_the_open_frameset() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [-0.033, 0.0])
+    sync.add(view("a", 0.033, 0.0331), 0.0331)
+    added = sync.add(view("a", 0.040, 0.0405), 0.0405)  # before max wait: a runs faster than nominal
+    assert [sensors_of(f) for f in added.emitted] == [["a"]]
+    assert added.emitted[0].late_sensor_ids == ("b",)
+    assert added.frameset_id == added.emitted[0].frameset_id + 1
