@@ -1,0 +1,314 @@
+"""Semantic feedback fusion, shared by every perception path (candidates now, real heatmaps later).
+
+The backend sends each sensor its fused skeletons projected into that sensor's view
+(`api.messages.Feedback`): per person a box, 17 COCO joints with 2×2 covariances, confidences and
+occlusion flags. A sensor fuses them with its own detection heatmaps (mission §1):
+
+    H = s·((1−α−β)·H_det + α·H_fb + β·H_fb⊙H_det),   s = 1/(1−α−β),   α, β ≥ 0, α+β < 1.
+
+Without feedback (H_fb = 0) the detection is returned unchanged; any positive feedback raises
+the value (∂H/∂H_fb = s·(α + β·H_det) > 0). Note the fused value is not bounded by 1: at the feedback
+peak (H_fb = 1) it is s·(α + (1−α)·H_det) ≥ s·α (1.5 with the paper's gains), so a confidence sent
+over the wire is clipped to [0, 1] while the unclipped value is kept for ranking candidates.
+
+The feedback heatmap of a joint is a Gaussian of peak 1 with the projected covariance plus a floor
+on the diagonal, its standard deviation capped, drawn to 3σ (Mahalanobis distance ≤ 3) — the
+reference parameters' "feedback Gaussian" row (1.5 px² floor, σ ≤ 10 heatmap px). Floor and cap are
+in *heatmap* pixels; a caller working in image pixels scales them by its heatmap pixel size.
+
+Feedback persons are matched to local detections by box IoU with the Hungarian method (min IoU
+0.40); feedback whose capture time is more than 1.0 s away from the frame's is ignored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import linear_sum_assignment
+
+from api.joints import N_COCO
+from api.messages import Feedback, FeedbackPerson, PersonPercept
+
+# Reference parameters, "Edge sensor" table.
+ALPHA_PAPER, BETA_PAPER = 0.15, 0.75  # found by hyper-parameter search (paper)
+ALPHA_REFCODE, BETA_REFCODE = 0.056, 0.876  # public reference code
+FEEDBACK_MAX_AGE_S = 1.0
+FEEDBACK_MIN_IOU = 0.40
+FEEDBACK_FLOOR_HM_PX2 = 1.5  # added to the projected covariance's diagonal, heatmap px²
+FEEDBACK_SIGMA_CAP_HM_PX = 10.0  # σ capped at 10 heatmap px
+FEEDBACK_TRUNCATE_SIGMA = 3.0  # drawn to 3σ
+JOINT_CONF_THRESHOLD = 0.30  # part confidence threshold
+
+
+@dataclass(frozen=True)
+class FeedbackSettings:
+    """How a sensor uses feedback.
+
+    alpha, beta: fusion gains. Default: the paper's 0.15 / 0.75 (the reference code used
+        0.056 / 0.876); which is better on Shelf is still to be measured.
+    max_age_s: feedback whose capture time differs from the frame's by more is ignored.
+    min_iou: box IoU below which a feedback person does not match a detection.
+    floor_hm_px2, sigma_cap_hm_px: feedback Gaussian floor (heatmap px²) and σ cap (heatmap px).
+    occlusion: joints flagged occluded drop the local detection and take the feedback.
+    add_unmatched: feedback persons with no local detection are added as percepts.
+    added_conf_scale: confidence multiplier for those added persons' joints (0.5: a joint the
+        backend is fully sure of arrives at 0.5, and only feedback joints ≥ 0.6 survive the 0.30
+        threshold — the server must not mistake its own prediction for a strong new measurement).
+    enabled: master switch (False = perception ignores feedback completely).
+    """
+
+    alpha: float = ALPHA_PAPER
+    beta: float = BETA_PAPER
+    max_age_s: float = FEEDBACK_MAX_AGE_S
+    min_iou: float = FEEDBACK_MIN_IOU
+    floor_hm_px2: float = FEEDBACK_FLOOR_HM_PX2
+    sigma_cap_hm_px: float = FEEDBACK_SIGMA_CAP_HM_PX
+    occlusion: bool = True
+    add_unmatched: bool = True
+    added_conf_scale: float = 0.5
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        check_gains(self.alpha, self.beta)
+        if self.max_age_s < 0 or not 0 <= self.min_iou <= 1:
+            raise ValueError("max_age_s must be ≥ 0 and min_iou in [0, 1]")
+        if self.floor_hm_px2 < 0 or self.sigma_cap_hm_px <= 0 or not 0 <= self.added_conf_scale <= 1:
+            raise ValueError("floor ≥ 0, sigma cap > 0 and added_conf_scale in [0, 1] required")
+
+
+def check_gains(alpha: float, beta: float) -> float:
+    """Validate α, β (≥ 0, α+β < 1) and return the normalisation s = 1/(1−α−β)."""
+    if alpha < 0 or beta < 0 or alpha + beta >= 1:
+        raise ValueError(f"fusion gains need alpha, beta ≥ 0 and alpha + beta < 1 (got {alpha}, {beta})")
+    return 1.0 / (1.0 - alpha - beta)
+
+
+def fuse_heatmaps(H_det: ArrayLike, H_fb: ArrayLike, alpha: float, beta: float) -> NDArray[np.float64]:
+    """H = s·((1−α−β)·H_det + α·H_fb + β·H_fb⊙H_det), s = 1/(1−α−β).
+
+    H_det, H_fb: broadcastable arrays, e.g. (..., J, h, w) heatmaps or (..., K) candidate scores.
+    Returns the broadcast shape; identity when H_fb = 0 or α = β = 0.
+    """
+    s = check_gains(alpha, beta)
+    d = np.asarray(H_det, dtype=np.float64)
+    f = np.asarray(H_fb, dtype=np.float64)
+    return s * ((1.0 - alpha - beta) * d + alpha * f + beta * f * d)
+
+
+def fuse_person_heatmaps(
+    H_det: NDArray[np.float64],
+    H_fb: NDArray[np.float64],
+    fb_conf: NDArray[np.float64],
+    occluded: NDArray[np.bool_],
+    settings: FeedbackSettings,
+) -> NDArray[np.float64]:
+    """Fuse one person's heatmaps; occluded joints take the feedback alone.
+
+    H_det, H_fb: shape (J, h, w); fb_conf: (J,) feedback confidence; occluded: (J,) bool.
+    An occluded joint's heatmap becomes H_fb·fb_conf (its peak is the backend's confidence).
+    """
+    H = fuse_heatmaps(H_det, H_fb, settings.alpha, settings.beta)
+    if settings.occlusion:
+        occ = np.asarray(occluded, dtype=bool) & (np.asarray(fb_conf) > 0)
+        H = np.where(occ[:, None, None], H_fb * np.asarray(fb_conf)[:, None, None], H)
+    return H
+
+
+def regularised_cov(
+    cov_px2: ArrayLike, floor_px2: float, sigma_cap_px: float
+) -> NDArray[np.float64]:
+    """(xx, xy, yy) covariances (..., 3) → 2×2 matrices (..., 2, 2) with floor added and σ capped.
+
+    The floor is added to the diagonal; the eigenvalues are then clipped to [1e-6, σ_cap²] so the
+    Gaussian is never wider than the cap along any axis (and never singular).
+    """
+    c = np.asarray(cov_px2, dtype=np.float64)
+    S = np.empty((*c.shape[:-1], 2, 2))
+    S[..., 0, 0] = c[..., 0] + floor_px2
+    S[..., 0, 1] = S[..., 1, 0] = c[..., 1]
+    S[..., 1, 1] = c[..., 2] + floor_px2
+    w, V = np.linalg.eigh(S)
+    w = np.clip(w, 1e-6, sigma_cap_px**2)
+    return (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def _gauss(d: NDArray[np.float64], Sinv: NDArray[np.float64]) -> NDArray[np.float64]:
+    """exp(−½ dᵀΣ⁻¹d), zero beyond 3σ. d: (..., 2); Sinv: (..., 2, 2) broadcastable."""
+    m2 = (
+        Sinv[..., 0, 0] * d[..., 0] ** 2
+        + 2 * Sinv[..., 0, 1] * d[..., 0] * d[..., 1]
+        + Sinv[..., 1, 1] * d[..., 1] ** 2
+    )
+    return np.where(m2 <= FEEDBACK_TRUNCATE_SIGMA**2, np.exp(-0.5 * m2), 0.0)
+
+
+def render_feedback_heatmaps(
+    uv: ArrayLike,
+    cov: ArrayLike,
+    shape: tuple[int, int],
+    floor_px2: float = FEEDBACK_FLOOR_HM_PX2,
+    sigma_cap_px: float = FEEDBACK_SIGMA_CAP_HM_PX,
+    valid: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """Feedback heatmaps, one Gaussian (peak 1) per joint, in heatmap pixel coordinates.
+
+    uv: (J, 2) joint centres (x, y) in heatmap px; cov: (J, 3) as (xx, xy, yy) in heatmap px²;
+    shape: (h, w); valid: (J,) bool, invalid joints give an all-zero map. Returns (J, h, w).
+    """
+    uv_a = np.asarray(uv, dtype=np.float64)
+    Sinv = np.linalg.inv(regularised_cov(cov, floor_px2, sigma_cap_px))  # (J, 2, 2)
+    h, w = shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = np.stack([xs[None] - uv_a[:, 0, None, None], ys[None] - uv_a[:, 1, None, None]], axis=-1)
+    H = _gauss(d, Sinv[:, None, None])
+    if valid is not None:
+        H = H * np.asarray(valid, dtype=bool)[:, None, None]
+    return np.where(np.isfinite(H), H, 0.0)
+
+
+def feedback_density_at(
+    uv_query: ArrayLike,
+    uv_fb: ArrayLike,
+    cov_fb: ArrayLike,
+    floor_px2: float = FEEDBACK_FLOOR_HM_PX2,
+    sigma_cap_px: float = FEEDBACK_SIGMA_CAP_HM_PX,
+) -> NDArray[np.float64]:
+    """The feedback Gaussian of `render_feedback_heatmaps` evaluated at arbitrary points.
+
+    uv_query: (..., 2); uv_fb: (..., 2); cov_fb: (..., 3) as (xx, xy, yy) — all broadcastable, same
+    pixel units as floor/cap. Returns the broadcast shape (...) in [0, 1]; NaN points give 0.
+    """
+    Sinv = np.linalg.inv(regularised_cov(cov_fb, floor_px2, sigma_cap_px))
+    d = np.asarray(uv_query, dtype=np.float64) - np.asarray(uv_fb, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        g = _gauss(d, Sinv)
+    return np.where(np.isfinite(g), g, 0.0)
+
+
+def box_iou(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """IoU of boxes a (N, 4) and b (M, 4), as x0, y0, x1, y1 px → (N, M)."""
+    A = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    B = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    ix = np.clip(np.minimum(A[:, None, 2], B[None, :, 2]) - np.maximum(A[:, None, 0], B[None, :, 0]), 0, None)
+    iy = np.clip(np.minimum(A[:, None, 3], B[None, :, 3]) - np.maximum(A[:, None, 1], B[None, :, 1]), 0, None)
+    inter = ix * iy
+    area_a = (A[:, 2] - A[:, 0]) * (A[:, 3] - A[:, 1])
+    area_b = (B[:, 2] - B[:, 0]) * (B[:, 3] - B[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def match_feedback(
+    det_boxes: ArrayLike, fb_boxes: ArrayLike, min_iou: float = FEEDBACK_MIN_IOU
+) -> NDArray[np.int64]:
+    """Hungarian assignment of feedback boxes to detection boxes maximising total IoU.
+
+    det_boxes: (N, 4); fb_boxes: (M, 4). Returns (K, 2) pairs (detection index, feedback index),
+    only pairs with IoU ≥ min_iou, sorted by detection index.
+    """
+    iou = box_iou(det_boxes, fb_boxes)
+    if iou.size == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    rows, cols = linear_sum_assignment(-iou)
+    keep = iou[rows, cols] >= min_iou
+    return np.stack([rows[keep], cols[keep]], axis=1).astype(np.int64)
+
+
+def fresh_feedback(
+    feedback: Feedback | None, capture_time_s: float, settings: FeedbackSettings
+) -> list[FeedbackPerson]:
+    """The feedback persons usable for a frame captured at `capture_time_s` (else an empty list).
+
+    Feedback is predicted for `Feedback.capture_time_s`; it is ignored when that time is more than
+    `max_age_s` before (stale) or after (predicted for a frame far ahead) this frame's capture time.
+    """
+    if feedback is None or not settings.enabled:
+        return []
+    if abs(capture_time_s - feedback.capture_time_s) > settings.max_age_s:
+        return []
+    return list(feedback.persons)
+
+
+@dataclass(frozen=True)
+class FeedbackArrays:
+    """Feedback persons as arrays. P persons, 17 COCO joints.
+
+    box_px: (P, 4); uv_px: (P, 17, 2); cov_px2: (P, 17, 3) (xx, xy, yy); conf: (P, 17);
+    occluded: (P, 17) bool; valid: (P, 17) bool (confidence > 0 and finite); track_id: (P,).
+    """
+
+    box_px: NDArray[np.float64]
+    uv_px: NDArray[np.float64]
+    cov_px2: NDArray[np.float64]
+    conf: NDArray[np.float64]
+    occluded: NDArray[np.bool_]
+    valid: NDArray[np.bool_]
+    track_id: NDArray[np.int64]
+
+    @property
+    def n(self) -> int:
+        return int(self.box_px.shape[0])
+
+
+def feedback_arrays(persons: Sequence[FeedbackPerson]) -> FeedbackArrays:
+    """Stack feedback persons into arrays (see FeedbackArrays)."""
+    P = len(persons)
+    box = np.array([p.box_px for p in persons], dtype=np.float64).reshape(P, 4)
+    uv = np.array([p.uv_px for p in persons], dtype=np.float64).reshape(P, N_COCO, 2)
+    cov = np.array([p.cov_px2 for p in persons], dtype=np.float64).reshape(P, N_COCO, 3)
+    conf = np.array([p.confidence for p in persons], dtype=np.float64).reshape(P, N_COCO)
+    occ = np.array([p.occluded for p in persons], dtype=bool).reshape(P, N_COCO)
+    valid = (conf > 0) & np.all(np.isfinite(uv), axis=-1) & np.all(np.isfinite(cov), axis=-1)
+    tid = np.array([p.track_id for p in persons], dtype=np.int64).reshape(P)
+    return FeedbackArrays(box, uv, cov, conf, occ, valid, tid)
+
+
+def feedback_person_percept(
+    fb: FeedbackArrays, p: int, settings: FeedbackSettings, conf_threshold: float = JOINT_CONF_THRESHOLD
+) -> PersonPercept | None:
+    """A percept for feedback person p that no local detection matched (the sensor knows who is hidden).
+
+    Joint confidences are the feedback's × `added_conf_scale`, then thresholded; covariance is the
+    feedback's (no floor: it is already in image pixels). None when no joint survives.
+    """
+    conf = np.where(fb.valid[p], fb.conf[p] * settings.added_conf_scale, 0.0)
+    conf = np.where(conf >= conf_threshold, conf, 0.0)
+    if not np.any(conf > 0):
+        return None
+    uv = np.where(fb.valid[p][:, None], fb.uv_px[p], 0.0)
+    cov = np.where(fb.valid[p][:, None], fb.cov_px2[p], 0.0)
+    return make_percept(fb.box_px[p], float(conf[conf > 0].mean()), uv, conf, cov)
+
+
+def cov_iso(sigma_px: ArrayLike) -> NDArray[np.float64]:
+    """Isotropic covariances (..., 3) as (σ², 0, σ²) from σ (...), px²."""
+    s2 = np.asarray(sigma_px, dtype=np.float64) ** 2
+    return np.stack([s2, np.zeros_like(s2), s2], axis=-1)
+
+
+def make_percept(
+    box_px: ArrayLike,
+    score: float,
+    uv_px: NDArray[np.float64],
+    conf: NDArray[np.float64],
+    cov_px2: NDArray[np.float64],
+) -> PersonPercept:
+    """Build an api PersonPercept, clipping confidences and scores into [0, 1].
+
+    uv_px: (17, 2); conf: (17,); cov_px2: (17, 3). Non-finite values become 0 (invalid joint).
+    """
+    conf = np.clip(np.nan_to_num(conf, nan=0.0), 0.0, 1.0)
+    uv = np.nan_to_num(np.asarray(uv_px, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    cov = np.nan_to_num(np.asarray(cov_px2, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    box = np.asarray(box_px, dtype=np.float64)
+    box = np.array([min(box[0], box[2]), min(box[1], box[3]), max(box[0], box[2]), max(box[1], box[3])])
+    return PersonPercept(
+        box_px=box.tolist(),
+        score=float(np.clip(score, 0.0, 1.0)),
+        uv_px=uv.tolist(),
+        confidence=conf.tolist(),
+        cov_px2=cov.tolist(),
+    )

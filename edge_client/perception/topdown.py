@@ -1,0 +1,144 @@
+"""Top-down perception: person boxes with K candidates per COCO joint → PersonPercepts.
+
+Per detected person: match feedback persons by box IoU (Hungarian, min IoU), re-score the
+candidates with the fusion formula, add the feedback peak as a candidate, take the best per joint,
+threshold at 0.30, and give each joint an isotropic covariance from its (fused) confidence
+(`candidate_fusion` documents both models). Occluded joints take the feedback; unmatched feedback
+persons are added. Without usable feedback the result is exactly the plain top-1 candidate.
+
+Pixel scales: candidates are in image pixels, the feedback constants in heatmap pixels. A top-down
+keypoint net sees the box enlarged 1.25× in a 192×256 crop and outputs 48×64 heatmaps, so one
+heatmap pixel is max(1.25·box_w/48, 1.25·box_h/64) image pixels (reference parameters, "crop /
+model input").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from api.joints import N_COCO
+from api.messages import Feedback, PersonPercept
+from edge_client.perception.candidate_fusion import CandidateSigmaModel, fuse_candidates
+from edge_client.perception.candidates import TopDownCandidates
+from edge_client.perception.feedback_fusion import (
+    JOINT_CONF_THRESHOLD,
+    FeedbackArrays,
+    FeedbackSettings,
+    cov_iso,
+    feedback_arrays,
+    feedback_person_percept,
+    fresh_feedback,
+    make_percept,
+    match_feedback,
+    regularised_cov,
+)
+from edge_client.sources.base import SourceFrame
+
+HEATMAP_W, HEATMAP_H = 48, 64  # 192×256 crop at stride 4
+CROP_SCALE = 1.25
+SIGMA1_HM_PX = 2.0  # training-target σ of top-down heatmap regressors (SimpleBaseline/HRNet)
+
+
+@dataclass(frozen=True)
+class TopDownSettings:
+    """feedback: fusion settings; conf_threshold: part threshold (0.30); sigma1_hm_px: σ of a c = 1
+    peak in heatmap px; crop_scale: box enlargement of the keypoint crop."""
+
+    feedback: FeedbackSettings = field(default_factory=FeedbackSettings)
+    conf_threshold: float = JOINT_CONF_THRESHOLD
+    sigma1_hm_px: float = SIGMA1_HM_PX
+    crop_scale: float = CROP_SCALE
+
+
+def heatmap_px(box_px: NDArray[np.float64], crop_scale: float = CROP_SCALE) -> float:
+    """Image pixels per heatmap pixel for a person box (4,) x0, y0, x1, y1."""
+    w = max(float(box_px[2] - box_px[0]), 1.0)
+    h = max(float(box_px[3] - box_px[1]), 1.0)
+    return crop_scale * max(w / HEATMAP_W, h / HEATMAP_H)
+
+
+def _cov_matrix_to_xxxyyy(S: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(..., 2, 2) → (..., 3) as (xx, xy, yy)."""
+    return np.stack([S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]], axis=-1)
+
+
+def topdown_joints(
+    det: TopDownCandidates,
+    fb: FeedbackArrays | None,
+    p: int | None,
+    settings: TopDownSettings,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One person's keypoints from its candidates and (optionally) its matched feedback person p.
+
+    Returns uv_px (17, 2), confidence (17,) in [0, 1] (0 = below threshold), cov_px2 (17, 3).
+    """
+    fs = settings.feedback
+    hm = heatmap_px(det.box_px, settings.crop_scale)
+    model = CandidateSigmaModel(sigma1_px=settings.sigma1_hm_px * hm, sigma_max_px=fs.sigma_cap_hm_px * hm)
+    uv = np.asarray(det.uv_px, dtype=np.float64).reshape(N_COCO, -1, 2)
+    conf = np.asarray(det.conf, dtype=np.float64).reshape(N_COCO, -1)
+    K = conf.shape[1]
+    j = np.arange(N_COCO)
+    if fb is None or p is None:
+        best = np.argmax(conf, axis=1) if K else np.zeros(N_COCO, dtype=np.int64)
+        score = conf[j, best] if K else np.zeros(N_COCO)
+        uv_best = uv[j, best] if K else np.zeros((N_COCO, 2))
+        cov = cov_iso(model.sigma(score))
+    else:
+        floor_px2, cap_px = fs.floor_hm_px2 * hm**2, fs.sigma_cap_hm_px * hm
+        fused = fuse_candidates(
+            uv, conf, model.sigma(conf), fb.uv_px[p][:, None, :], fb.cov_px2[p][:, None, :],
+            fb.valid[p][:, None], fs.alpha, fs.beta, floor_px2, cap_px,
+        )
+        scores = np.concatenate([fused.score, fused.fb_score], axis=1)  # (17, K+1)
+        uvs = np.concatenate([uv, fb.uv_px[p][:, None, :]], axis=1)
+        best = np.argmax(scores, axis=1)
+        score = scores[j, best]
+        uv_best = uvs[j, best]
+        cov = cov_iso(model.sigma(np.minimum(score, 1.0)))
+        if fs.occlusion:
+            occ = fb.occluded[p] & fb.valid[p]
+            fb_cov = _cov_matrix_to_xxxyyy(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
+            uv_best = np.where(occ[:, None], fb.uv_px[p], uv_best)
+            score = np.where(occ, fb.conf[p], score)
+            cov = np.where(occ[:, None], fb_cov, cov)
+    ok = score >= settings.conf_threshold
+    confidence = np.where(ok, np.minimum(score, 1.0), 0.0)
+    cov = np.where(ok[:, None], cov, cov_iso(np.full(N_COCO, model.sigma_max_px)))
+    return uv_best, confidence, cov
+
+
+class TopDownPerception:
+    """Perception for SourceFrame.payload = list[TopDownCandidates] (the simulated sensor)."""
+
+    def __init__(self, settings: TopDownSettings | FeedbackSettings | None = None) -> None:
+        # A bare FeedbackSettings (what the daemon's settings decide) keeps the other defaults.
+        if isinstance(settings, FeedbackSettings):
+            settings = TopDownSettings(feedback=settings)
+        self.settings = settings or TopDownSettings()
+
+    def perceive(self, frame: SourceFrame, feedback: Feedback | None) -> list[PersonPercept]:
+        dets: Sequence[TopDownCandidates] = frame.payload or []
+        fs = self.settings.feedback
+        persons = fresh_feedback(feedback, frame.capture_time_s, fs)
+        fb = feedback_arrays(persons) if persons else None
+        match: dict[int, int] = {}
+        if fb is not None and dets:
+            boxes = np.array([d.box_px for d in dets], dtype=np.float64)
+            match = {int(i): int(p) for i, p in match_feedback(boxes, fb.box_px, fs.min_iou)}
+        out: list[PersonPercept] = []
+        for i, det in enumerate(dets):
+            uv, conf, cov = topdown_joints(det, fb, match.get(i), self.settings)
+            out.append(make_percept(det.box_px, det.score, uv, conf, cov))
+        if fb is not None and fs.add_unmatched:
+            matched = set(match.values())
+            for p in range(fb.n):
+                if p not in matched:
+                    pp = feedback_person_percept(fb, p, fs, self.settings.conf_threshold)
+                    if pp is not None:
+                        out.append(pp)
+        return out

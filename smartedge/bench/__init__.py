@@ -1,0 +1,1 @@
+"""Benchmarks: scorers (PCP on Shelf) and the `smartedge bench …` commands built on them."""

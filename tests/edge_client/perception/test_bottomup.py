@@ -1,0 +1,109 @@
+import time
+
+import numpy as np
+
+from api.joints import BODY25_TO_COCO17, N_COCO
+from api.messages import Feedback, FeedbackPerson
+from edge_client.perception.bottomup import BODY25_LIMBS, BottomUpPerception, assemble_persons
+from edge_client.perception.candidates import BottomUpCandidates
+from edge_client.sources.base import SourceFrame
+
+TEMPLATE = np.array([
+    (100, 50), (100, 90), (80, 90), (70, 130), (65, 170), (120, 90), (130, 130), (135, 170), (100, 180),
+    (90, 180), (88, 240), (88, 300), (110, 180), (112, 240), (112, 300), (95, 45), (105, 45), (90, 50),
+    (110, 50), (118, 310), (122, 308), (108, 305), (82, 310), (78, 308), (92, 305),
+], dtype=float)
+SHIFT = np.array([300.0, 20.0])
+L_WRIST_B25, L_WRIST_COCO = 7, 9
+
+
+def two_people(drop_wrist_of_first=False):
+    """Two persons; odd joint types list person 2 first, to exercise candidate indexing."""
+    pos = [TEMPLATE, TEMPLATE + SHIFT]
+    order = []
+    uv, conf = [], []
+    for t in range(25):
+        who = [1, 0] if t % 2 else [0, 1]
+        if drop_wrist_of_first and t == L_WRIST_B25:
+            who = [w for w in who if w != 0]
+        order.append(who)
+        uv.append(np.array([pos[w][t] for w in who]))
+        conf.append(np.full(len(who), 0.8))
+    paf = [np.array([[0.8 if wa == wb else 0.1 for wb in order[b]] for wa in order[a]]).reshape(
+        len(order[a]), len(order[b])) for a, b in BODY25_LIMBS]
+    return BottomUpCandidates(uv_px=uv, conf=conf, paf=paf, limbs=BODY25_LIMBS)
+
+
+def coco_of(b25):
+    return b25[list(BODY25_TO_COCO17)]
+
+
+def frame(c, t=1.0):
+    return SourceFrame(frame_index=0, capture_time_s=t, payload=c)
+
+
+def feedback_for(uv_coco, t=1.0, occluded=None):
+    box = [*uv_coco.min(axis=0), *uv_coco.max(axis=0)]
+    p = FeedbackPerson(track_id=7, box_px=box, uv_px=uv_coco.tolist(),
+                       cov_px2=[[16.0, 0.0, 16.0]] * N_COCO, confidence=[0.9] * N_COCO,
+                       occluded=occluded or [False] * N_COCO)
+    return Feedback(frameset_id=0, capture_time_s=t, source_capture_time_s=t, server_time_s=t, persons=[p])
+
+
+def by_x(persons):
+    return sorted(persons, key=lambda p: p.box_px[0])
+
+
+def test_assembles_two_people_without_feedback():
+    out = by_x(BottomUpPerception().perceive(frame(two_people()), None))
+    assert len(out) == 2
+    for p, shift in zip(out, [np.zeros(2), SHIFT], strict=True):
+        np.testing.assert_allclose(p.uv_px, coco_of(TEMPLATE + shift), atol=1e-3)
+        np.testing.assert_allclose(p.confidence, 0.8, atol=1e-3)
+        lo, hi = coco_of(TEMPLATE + shift).min(0), coco_of(TEMPLATE + shift).max(0)
+        np.testing.assert_allclose(p.box_px, [*lo, *hi], atol=1e-3)
+
+
+def test_assembly_drops_small_subsets():
+    score = [np.array([0.9]), np.array([0.9])]
+    aff = [np.array([[0.9]])]
+    assert assemble_persons(score, aff, ((0, 1),), n_types=2, min_parts=3).shape == (0, 2)
+    assert assemble_persons(score, aff, ((0, 1),), n_types=2, min_parts=2).tolist() == [[0, 0]]
+
+
+def test_feedback_recovers_a_missed_joint_without_duplicating_the_person():
+    c = two_people(drop_wrist_of_first=True)
+    plain = by_x(BottomUpPerception().perceive(frame(c), None))
+    assert len(plain) == 2 and plain[0].confidence[L_WRIST_COCO] == 0.0
+    fb = feedback_for(coco_of(TEMPLATE) + 2.0)
+    fused = by_x(BottomUpPerception().perceive(frame(c), fb))
+    assert len(fused) == 2
+    p = fused[0]
+    np.testing.assert_allclose(p.uv_px[L_WRIST_COCO], TEMPLATE[L_WRIST_B25] + 2.0, atol=1e-3)
+    assert p.confidence[L_WRIST_COCO] > 0.3
+    # Every other joint of the person the feedback explains is raised; the other person untouched.
+    others = [j for j in range(N_COCO) if j != L_WRIST_COCO]
+    assert np.all(np.array(p.confidence)[others] >= np.array(plain[0].confidence)[others])
+    np.testing.assert_allclose(fused[1].confidence, plain[1].confidence)
+    # Stale feedback changes nothing.
+    stale = by_x(BottomUpPerception().perceive(frame(c, t=3.0), fb))
+    np.testing.assert_allclose([q.confidence for q in stale], [q.confidence for q in plain])
+
+
+def test_hidden_feedback_person_is_added():
+    c = two_people()
+    fb = feedback_for(coco_of(TEMPLATE + np.array([600.0, 0.0])))
+    out = by_x(BottomUpPerception().perceive(frame(c), fb))
+    assert len(out) == 3
+    np.testing.assert_allclose(out[2].confidence, 0.45, atol=1e-3)
+    np.testing.assert_allclose(out[2].uv_px, coco_of(TEMPLATE + np.array([600.0, 0.0])), atol=1e-3)
+
+
+def test_per_frame_cost_is_small():
+    c = two_people(drop_wrist_of_first=True)
+    fb = feedback_for(coco_of(TEMPLATE))
+    perc = BottomUpPerception()
+    t = time.perf_counter()
+    for _ in range(20):
+        perc.perceive(frame(c), fb)
+    assert (time.perf_counter() - t) / 20 < 0.05
