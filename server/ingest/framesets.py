@@ -80,6 +80,14 @@ class FrameSync:
             emitted.append(self._emit(now_s))
         return Added(emitted, frameset_id)
 
+    def expect(self, sensor_id: str, now_s: float) -> None:
+        """A sensor announced itself (hello): wait for it like for one that just sent a view."""
+        tr = self._tracks.get(sensor_id)
+        if tr is None:
+            self._tracks[sensor_id] = _SensorTrack(now_s, float("-inf"))
+        else:
+            tr.last_arrival_s = now_s
+
     def poll(self, now_s: float) -> list[Frameset]:
         """Emit the open frameset when it waited long enough or nobody else is expected."""
         if self._open is None:
@@ -106,7 +114,7 @@ class FrameSync:
             self._tracks[sid] = _SensorTrack(now_s, t)
             return
         dt = t - tr.last_capture_s
-        if dt > 0:
+        if 0 < dt < float("inf"):
             tr.period_s = dt if tr.period_s is None else (1 - _PERIOD_EMA) * tr.period_s + _PERIOD_EMA * dt
         tr.last_arrival_s = now_s
         tr.last_capture_s = max(tr.last_capture_s, t)

@@ -30,6 +30,9 @@ class Shifted:
     def poll(self, now_s: float) -> list:
         return self.sync.poll(T0_S + now_s)
 
+    def expect(self, sid: str, now_s: float) -> None:
+        self.sync.expect(sid, T0_S + now_s)
+
     def remove_sensor(self, sid: str, now_s: float) -> list:
         return self.sync.remove_sensor(sid, T0_S + now_s)
 
@@ -178,3 +181,13 @@ def test_second_view_of_a_sensor_closes_the_open_frameset() -> None:
     assert [sensors_of(f) for f in added.emitted] == [["a"]]
     assert added.emitted[0].late_sensor_ids == ("b",)
     assert added.frameset_id == added.emitted[0].frameset_id + 1
+
+
+def test_announced_sensor_is_waited_for_before_its_first_view() -> None:
+    sync = make_sync()
+    sync.expect("a", 0.0)
+    sync.expect("b", 0.0)
+    assert sync.add(view("a", 0.5, 0.501), 0.501).emitted == []
+    (fs,) = sync.add(view("b", 0.5, 0.502), 0.502).emitted
+    assert sensors_of(fs) == ["a", "b"]
+    assert sync.late_total == 0

@@ -1,0 +1,42 @@
+"""The app factory: settings, store (migrated at start), hub + pipeline worker, routers."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from api.version import SOFTWARE_VERSION
+from server.fusion.passthrough import PassThroughPipeline
+from server.fusion.types import Pipeline
+from server.hub import Hub
+from server.routes import calibrations, cameras, health, scene, sensors, stream
+from server.settings import Settings
+from server.store.db import make_engine, make_session_factory
+from server.store.migrate import upgrade_to_head
+
+API_PREFIX = "/api/v1"
+
+
+def create_app(settings: Settings | None = None, pipeline: Pipeline | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        upgrade_to_head(settings.database_url)
+        engine = make_engine(settings.database_url)
+        app.state.session_factory = make_session_factory(engine)
+        app.state.hub = Hub(settings, app.state.session_factory, pipeline or PassThroughPipeline())
+        await app.state.hub.start()
+        try:
+            yield
+        finally:
+            await app.state.hub.stop()
+            engine.dispose()
+
+    app = FastAPI(title="smartedge backend", version=SOFTWARE_VERSION, lifespan=lifespan)
+    app.state.settings = settings
+    for module in (health, sensors, stream, cameras, scene, calibrations):
+        app.include_router(module.router, prefix=API_PREFIX)
+    return app

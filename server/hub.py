@@ -1,0 +1,206 @@
+"""The hub: live sessions, per-sensor stats, time sync, camera models and the pipeline loop.
+
+Everything here runs on the event loop except the pipeline (server/worker.py), whose results come
+back through `call_soon_threadsafe`. Store reads happen in `reload_cameras` (at start and whenever
+cameras or calibrations change).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from typing import Protocol
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from api.camera import CameraModel
+from api.messages import Capability, Encoding, Feedback, Notice, Percepts, SensorKind, SensorStatus, _Msg
+from api.rest import SceneState, SensorInfo
+from server.auth import SensorTokenCache
+from server.fusion.types import Frameset, FusionOutput, Pipeline, View
+from server.ingest.framesets import FrameSync
+from server.ingest.stats import SensorStats
+from server.logs import kv
+from server.settings import Settings
+from server.store.calibrations import active_extrinsics
+from server.store.cameras import camera_infos
+from server.store.db import session_scope
+from server.store.sensors import list_sensors
+from server.worker import Job, PipelineWorker
+
+log = logging.getLogger(__name__)
+
+
+class SensorLink(Protocol):
+    """What the hub needs of a connected sensor session."""
+
+    def send(self, message: _Msg) -> None: ...
+    def close(self, reason: str) -> None: ...
+    @property
+    def dropped_total(self) -> int: ...
+
+
+class Hub:
+    def __init__(self, settings: Settings, session_factory: sessionmaker[Session],
+                 pipeline: Pipeline) -> None:
+        self.settings = settings
+        self.session_factory = session_factory
+        self.token_cache = SensorTokenCache()
+        self.sync = FrameSync(settings.frameset_window_s, settings.frameset_max_wait_s,
+                              settings.sensor_active_timeout_s)
+        self.started_at_s = time.time()
+        self.scene = SceneState(frameset_id=-1, capture_time_s=None, persons=[])
+        self.fusion_ms: float | None = None
+        self.cameras: dict[str, CameraModel] = {}
+        self.calibration_version: int | None = None
+        self._links: dict[str, SensorLink] = {}
+        self._stats: dict[str, SensorStats] = {}
+        self._delay_s: dict[str, float] = {}
+        self._worker = PipelineWorker(pipeline, self._from_worker, settings.pipeline_queue_len)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._ticker: asyncio.Task[None] | None = None
+
+    # lifecycle -------------------------------------------------------------------------------
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self.reload_cameras()
+        self._worker.start()
+        self._ticker = asyncio.create_task(self._tick(), name="frameset-ticker")
+        log.info(kv("hub_started", cameras=len(self.cameras), calibration=self.calibration_version))
+
+    async def stop(self) -> None:
+        for sid, link in list(self._links.items()):
+            link.close("server shutting down")
+            self._links.pop(sid, None)
+        if self._ticker is not None:
+            self._ticker.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._ticker
+        await asyncio.to_thread(self._worker.stop)
+        log.info(kv("hub_stopped", processed=self._worker.processed_total,
+                    dropped=self._worker.dropped_total))
+
+    # sessions ----------------------------------------------------------------------------------
+    def attach(self, sensor_id: str, link: SensorLink, encoding: Encoding,
+               capabilities: list[Capability]) -> None:
+        """Register a live session; an older session of the same sensor is closed (it reconnected)."""
+        old = self._links.get(sensor_id)
+        if old is not None and old is not link:
+            old.close("replaced by a new connection")
+        self._links[sensor_id] = link
+        stats = self.stats(sensor_id)
+        stats.connected = True
+        stats.encoding, stats.capabilities = encoding, list(capabilities)
+        self.sync.expect(sensor_id, time.time())
+        log.info(kv("sensor_connected", sensor=sensor_id))
+
+    def detach(self, sensor_id: str, link: SensorLink) -> None:
+        if self._links.get(sensor_id) is not link:
+            return
+        del self._links[sensor_id]
+        stats = self.stats(sensor_id)
+        stats.connected = False
+        stats.dropped_total += link.dropped_total
+        self._submit(self.sync.remove_sensor(sensor_id, time.time()))
+        log.info(kv("sensor_disconnected", sensor=sensor_id))
+
+    def stats(self, sensor_id: str) -> SensorStats:
+        return self._stats.setdefault(sensor_id, SensorStats())
+
+    @property
+    def connected_count(self) -> int:
+        return len(self._links)
+
+    # ingest ------------------------------------------------------------------------------------
+    def on_percepts(self, sensor_id: str, percepts: Percepts, n_bytes: int, now_s: float) -> int | None:
+        """Take one sensor's percepts; returns the frameset id they joined (None: late, dropped)."""
+        self.stats(sensor_id).on_percepts(len(percepts.persons), n_bytes, percepts.capture_time_s, now_s)
+        if percepts.feedback_delay_s > 0:
+            self._delay_s[sensor_id] = percepts.feedback_delay_s
+        added = self.sync.add(View(sensor_id, percepts, now_s), now_s)
+        if added.frameset_id is None:
+            self.stats(sensor_id).dropped_total += 1
+        self._submit(added.emitted)
+        return added.frameset_id
+
+    def on_status(self, sensor_id: str, status: SensorStatus) -> None:
+        stats = self.stats(sensor_id)
+        stats.fps_reported = status.fps
+        stats.feedback_delay_s = status.feedback_delay_s
+        if status.feedback_delay_s > 0:
+            self._delay_s[sensor_id] = status.feedback_delay_s
+
+    def on_error(self, sensor_id: str, text: str) -> None:
+        self.stats(sensor_id).on_error(text)
+
+    def on_sent(self, sensor_id: str, n_bytes: int, message: _Msg) -> None:
+        now_s = time.time()
+        latency_s = now_s - message.source_capture_time_s if isinstance(message, Feedback) else None
+        self.stats(sensor_id).on_sent(n_bytes, latency_s, now_s)
+
+    # cameras -----------------------------------------------------------------------------------
+    def reload_cameras(self) -> None:
+        """Rebuild camera models from the store (intrinsics + active calibration, else the guess).
+        Cameras without intrinsics or any pose are left out until they have both."""
+        with session_scope(self.session_factory) as session:
+            version, _ = active_extrinsics(session)
+            infos = camera_infos(session)
+        self.calibration_version = version
+        self.cameras = {
+            info.sensor_id: CameraModel(info.intrinsics, info.extrinsics.matrix())
+            for info in infos if info.intrinsics is not None and info.extrinsics is not None
+        }
+
+    def broadcast(self, message: _Msg) -> None:
+        for link in self._links.values():
+            link.send(message)
+
+    def calibration_changed(self) -> None:
+        self.reload_cameras()
+        self.broadcast(Notice(text="calibration changed", calibration_version=self.calibration_version))
+        log.info(kv("calibration_changed", version=self.calibration_version))
+
+    # views ---------------------------------------------------------------------------------------
+    def sensor_infos(self, session: Session) -> list[SensorInfo]:
+        now_s = time.time()
+        out = []
+        for row in list_sensors(session):
+            stats = self.stats(row.id)
+            info = stats.info(row.id, SensorKind(row.kind), now_s)
+            link = self._links.get(row.id)
+            live_dropped = link.dropped_total if link is not None else 0
+            out.append(info.model_copy(update={"dropped_total": info.dropped_total + live_dropped}))
+        return out
+
+    def pipeline_delay_s(self, sensor_id: str) -> float:
+        return self._delay_s.get(sensor_id, self.settings.default_pipeline_delay_s)
+
+    # pipeline loop -------------------------------------------------------------------------------
+    def _submit(self, framesets: list[Frameset]) -> None:
+        for fs in framesets:
+            delays = {sid: self.pipeline_delay_s(sid) for sid in fs.views}
+            self._worker.submit(Job(fs, dict(self.cameras), delays))
+
+    def _from_worker(self, output: FusionOutput) -> None:
+        if self._loop is not None and not self._loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # loop closing during shutdown
+                self._loop.call_soon_threadsafe(self._deliver, output)
+
+    def _deliver(self, output: FusionOutput) -> None:
+        self.scene = output.scene.model_copy(update={"fusion_ms": output.fusion_ms})
+        self.fusion_ms = output.fusion_ms
+        if not self.settings.feedback_enabled:
+            return
+        for sid, feedback in output.feedback.items():
+            link = self._links.get(sid)
+            if link is not None:
+                link.send(feedback)
+
+    async def _tick(self) -> None:
+        # Polls the sync often enough that a frameset waits at most ~max_wait + period/4.
+        period_s = max(0.002, self.settings.frameset_max_wait_s / 4)
+        while True:
+            await asyncio.sleep(period_s)
+            self._submit(self.sync.poll(time.time()))

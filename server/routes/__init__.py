@@ -1,0 +1,1 @@
+"""One thin router per resource, all under /api/v1."""
