@@ -71,10 +71,6 @@ class LiveServer:
     def ws_url(self) -> str:
         return f"ws://127.0.0.1:{self.port}"
 
-    @property
-    def app(self):  # noqa: ANN201 - the FastAPI app, for access to app.state.hub in tests
-        return self._server.config.loaded_app if self._server.config.loaded else self._server.config.app
-
     def start(self) -> LiveServer:
         self._thread.start()
         deadline = time.monotonic() + self._start_timeout_s

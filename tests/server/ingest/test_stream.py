@@ -96,16 +96,24 @@ def test_hello_ack_in_both_encodings_and_feedback_per_frameset(live: LiveServer)
             frameset_ids.append(fa.frameset_id)
         assert frameset_ids == sorted(set(frameset_ids))
         await b.send(encode(SensorStatus(fps=29.5, feedback_delay_s=0.04), Encoding.msgpack))
-        await asyncio.sleep(0.1)
+        t = t0 + 5 / 30
+        await b.send(encode(percepts(5, t), Encoding.msgpack))
+        fb = decode(await asyncio.wait_for(b.recv(), TIMEOUT_S))
+        assert fb.capture_time_s == pytest.approx(t + 0.04)  # predicted by the reported delay
+        frameset_ids.append(fb.frameset_id)
+        await asyncio.sleep(1.2)  # a falls silent; b's next view is not held back waiting for it
+        await b.send(encode(percepts(6, t + 1.2), Encoding.msgpack))
+        fb = decode(await asyncio.wait_for(b.recv(), TIMEOUT_S))
+        assert isinstance(fb, Feedback) and fb.frameset_id > frameset_ids[-1]
         info = sensors(live)
         assert info["a"]["connected"] and info["a"]["encoding"] == "json"
         assert info["b"]["encoding"] == "msgpack" and info["b"]["fps_reported"] == 29.5
         assert info["b"]["feedback_delay_s"] == 0.04
-        assert info["a"]["percepts_total"] == 5 and info["a"]["persons_per_s"] > 0
+        assert info["a"]["percepts_total"] == 5 and info["b"]["percepts_total"] == 7
         assert info["a"]["bytes_down_per_s"] > 0 and info["b"]["bytes_up_per_s"] > 0
         assert info["a"]["latency_ms"] is not None
         scene = httpx.get(f"{live.base_url}/api/v1/scene").json()
-        assert scene["frameset_id"] == frameset_ids[-1] and scene["sensors_in_frameset"] == ["a", "b"]
+        assert scene["frameset_id"] == fb.frameset_id and scene["sensors_in_frameset"] == ["b"]
         cams = httpx.get(f"{live.base_url}/api/v1/cameras").json()
         assert [c["sensor_id"] for c in cams] == ["a", "b"] and cams[0]["intrinsics"]["width_px"] == 640
         await a.close()
@@ -201,6 +209,7 @@ def test_reconnect_replaces_the_old_session(live: LiveServer) -> None:
         with pytest.raises(ConnectionClosed):
             while True:  # the old socket gets a bye and is closed
                 await asyncio.wait_for(old.recv(), TIMEOUT_S)
+        await old.close()
         await new.send(encode(percepts(0, time.time()), Encoding.json))
         assert isinstance(await next_of(new, Feedback), Feedback)
         assert sensors(live)["a"]["connected"]
