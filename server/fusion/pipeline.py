@@ -1,0 +1,185 @@
+"""The fusion pipeline: one frameset of 2D percepts in, the tracked 3D scene and per-sensor
+feedback out. The stages live in their own modules; this file only composes them.
+
+    detections → associate → triangulate → sanity → assign to tracks → skeleton graph → track
+               → feedback (per sensor, predicted by its pipeline delay)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from api.camera import CameraModel
+from api.joints import N_BODY, N_COCO, PELVIS
+from api.rest import Person3D, SceneState
+from server.fusion import sanity
+from server.fusion.associate import associate
+from server.fusion.detections import stack_detections
+from server.fusion.feedback import OcclusionTest, build_feedback
+from server.fusion.skeleton import SkeletonInput, body_from_coco, default_bones, refine
+from server.fusion.track import Track, Tracker, VelocityModel
+from server.fusion.triangulate import triangulate
+from server.fusion.types import Frameset, FusionOutput
+
+
+@dataclass
+class FusionSettings:
+    """Every tunable of the fusion maths. Defaults from ../shared/docs/reference-parameters.md
+    ("Backend: human pose") unless the comment says a measurement chose otherwise."""
+
+    min_joint_conf: float = 0.3
+    # Reference: a view needs > 8 valid joints, a person > 9.
+    min_view_joints: int = 9
+    min_person_joints: int = 10
+    epipolar_gate: float = 0.05
+    seed_from_tracks: bool = True
+    seed_gate: float = 0.05
+    reproj_gate: float = 0.05
+    loo_improvement: float = 0.9
+    max_joint_root_dist_m: float = sanity.MAX_JOINT_ROOT_DIST_M
+    floor_z_m: float | None = None  # world z-up floor height; None = unknown (no feet check)
+    max_feet_above_floor_m: float = sanity.MAX_FEET_ABOVE_FLOOR_M
+    merge_dist_m: float = sanity.MERGE_MEAN_DIST_M
+    personal_bones: bool = False
+    velocity_model: VelocityModel = "kf"
+    accel_psd: float = 4.0
+    death_s: float = 1.0
+    tentative_death_s: float = 0.2
+    # Reference: published after > 10 observations. Benchmarks scored per frame (Shelf PCP) use 1:
+    # a birth delay only loses frames there, false positives cost nothing.
+    min_hits_to_publish: int = 11
+    gate_m: float = 0.35
+    gate_sigma_v_mps: float = 1.5
+    publish_unseen_s: float = 0.3  # a confirmed track missed this long is not reported (still alive)
+    default_pipeline_delay_s: float = 0.10  # reference: 0.10 s initial pipeline delay
+    feedback: bool = True
+
+
+class FusionPipeline:
+    """Implements server.fusion.types.Pipeline."""
+
+    def __init__(
+        self, settings: FusionSettings | None = None, occlusion: OcclusionTest | None = None
+    ) -> None:
+        self.settings = settings or FusionSettings()
+        self.occlusion = occlusion
+        s = self.settings
+        self.tracker = Tracker(
+            velocity_model=s.velocity_model, accel_psd=s.accel_psd, death_s=s.death_s,
+            tentative_death_s=s.tentative_death_s, min_hits_to_publish=s.min_hits_to_publish,
+            gate_m=s.gate_m, gate_sigma_v_mps=s.gate_sigma_v_mps, merge_dist_m=s.merge_dist_m)
+
+    def process(
+        self,
+        frameset: Frameset,
+        cameras: Mapping[str, CameraModel],
+        pipeline_delay_s: Mapping[str, float],
+        now_s: float,
+    ) -> FusionOutput:
+        t_start = time.perf_counter()
+        s = self.settings
+        t = frameset.capture_time_s
+        det = stack_detections(frameset, cameras)
+
+        # 1. association, seeded by the tracks' predictions
+        pred, _ = self.tracker.predict(t)
+        usable = (det.conf >= s.min_joint_conf).sum(axis=1) >= s.min_view_joints
+        assoc = associate(det, usable, pred[:, :N_COCO] if s.seed_from_tracks else None,
+                          epipolar_gate=s.epipolar_gate, seed_gate=s.seed_gate,
+                          min_joint_conf=s.min_joint_conf)
+
+        # 2. triangulation and plausibility
+        tri = triangulate(det, assoc.members, min_conf=s.min_joint_conf, reproj_gate=s.reproj_gate,
+                          loo_improvement=s.loo_improvement)
+        xyz_body, cov_body = body_from_coco(tri.xyz_m, tri.cov_m2)
+        far = sanity.far_joints(xyz_body, s.max_joint_root_dist_m)
+        xyz_body[far] = np.nan
+        conf_body = np.concatenate([tri.conf, np.minimum(tri.conf[:, [5]], tri.conf[:, [6]]),
+                                    np.minimum(tri.conf[:, [11]], tri.conf[:, [12]])], axis=1)
+        n_joints = np.isfinite(xyz_body[:, :N_COCO, 0]).sum(axis=1)
+        keep = (n_joints >= s.min_person_joints) & ~sanity.feet_off_floor(
+            xyz_body[:, :N_COCO], s.floor_z_m, s.max_feet_above_floor_m)
+        keep &= ~sanity.duplicates(np.where(keep[:, None, None], xyz_body, np.nan),
+                                   np.where(keep, n_joints, -1).astype(np.float64), s.merge_dist_m)
+        xyz_body, cov_body, conf_body = xyz_body[keep], cov_body[keep], conf_body[keep]
+
+        # 3. skeleton graph, initialised from the assigned tracks' predictions
+        assignment = self.tracker.assign(xyz_body, t)
+        skel_in = self._skeleton_input(xyz_body, cov_body, assignment, t)
+        skel = refine(skel_in)
+
+        # 4. tracking
+        self.tracker.update(t, assignment, skel, xyz_body, conf_body)
+        published = self.tracker.published(t, s.publish_unseen_s)
+
+        # 5. scene and feedback
+        scene = SceneState(frameset_id=frameset.frameset_id, capture_time_s=t,
+                           persons=[self._person3d(tr, t) for tr in published],
+                           sensors_in_frameset=list(det.sensor_ids))
+        feedback = {}
+        if s.feedback:
+            for sid in det.sensor_ids:
+                view_t = frameset.views[sid].percepts.capture_time_s
+                t_fb = view_t + pipeline_delay_s.get(sid, s.default_pipeline_delay_s)
+                xyz, cov, conf = self._predict_coco(published, t_fb)
+                feedback[sid] = build_feedback(
+                    sid, cameras[sid], [tr.track_id for tr in published], xyz, cov, conf,
+                    frameset_id=frameset.frameset_id, capture_time_s=t_fb, source_capture_time_s=view_t,
+                    now_s=now_s, occlusion=self.occlusion)
+        fusion_ms = (time.perf_counter() - t_start) * 1e3
+        scene.fusion_ms = fusion_ms
+        return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms)
+
+    # ---- helpers --------------------------------------------------------------------------------
+    def _skeleton_input(
+        self, xyz_body: NDArray[np.float64], cov_body: NDArray[np.float64], assignment: NDArray[np.int64],
+        t: float,
+    ) -> SkeletonInput:
+        K = xyz_body.shape[0]
+        pred_x = np.full((K, N_BODY, 3), np.nan)
+        pred_c = np.full((K, N_BODY, 3, 3), np.nan)
+        bone_mean, bone_sigma = default_bones(K)
+        for k, ti in enumerate(assignment):
+            if ti < 0:
+                continue
+            tr = self.tracker.tracks[int(ti)]
+            pred_x[k], pred_c[k] = self.tracker.predict_track(tr, t)
+            bone_mean[k], bone_sigma[k] = tr.bones(self.settings.personal_bones)
+        return SkeletonInput(xyz_body, cov_body, pred_x, pred_c, bone_mean, bone_sigma)
+
+    def _predict_coco(
+        self, tracks: Sequence[Track], t: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        if not tracks:
+            return np.zeros((0, N_COCO, 3)), np.zeros((0, N_COCO, 3, 3)), np.zeros((0, N_COCO))
+        x, c = self.tracker.predict_tracks(list(tracks), t)
+        xyz, cov = x[:, :N_COCO], c[:, :N_COCO]
+        conf = np.stack([tr.conf[:N_COCO] for tr in tracks])
+        return xyz, cov, conf
+
+    def _person3d(self, tr: Track, t: float) -> Person3D:
+        x, c = self.tracker.predict_track(tr, t)
+        ok = np.isfinite(x[:, 0]) & np.all(np.isfinite(c), axis=(1, 2))
+        sigma = np.sqrt(np.maximum(np.linalg.eigvalsh(np.where(ok[:, None, None], c, np.eye(3)))[:, -1], 0))
+        v = tr.v[PELVIS]
+        return Person3D(
+            track_id=tr.track_id,
+            joints_xyz_m=[x[j].tolist() if ok[j] else None for j in range(N_BODY)],
+            joint_sigma_m=[float(sigma[j]) if ok[j] else None for j in range(N_BODY)],
+            velocity_mps=v.tolist() if np.all(np.isfinite(v)) else [0.0, 0.0, 0.0],
+            age_frames=tr.hits)
+
+
+def fuse_offline(
+    framesets: Sequence[Frameset], cameras: Mapping[str, CameraModel], settings: FusionSettings | None = None,
+    pipeline_delay_s: Mapping[str, float] | None = None,
+) -> list[FusionOutput]:
+    """Run a fresh pipeline over framesets in order (benchmarks, tests); now_s = capture time."""
+    pipe = FusionPipeline(settings)
+    delays = pipeline_delay_s or {}
+    return [pipe.process(fs, cameras, delays, fs.capture_time_s) for fs in framesets]

@@ -1,0 +1,277 @@
+"""Stage 4: multi-person tracking with stable global ids.
+
+Each track holds the 19 body joints with a per-joint constant-velocity Kalman filter (state
+position + velocity, 6×6 covariance per joint) or, for comparison, the reference method's 3-frame
+moving-average velocity. Persons are assigned to tracks by an optimal assignment on the mean joint
+distance to the tracks' predictions, gated by a distance that grows with the time since the track
+was last seen. Tracks are born tentative, published after `min_hits_to_publish` observations,
+die after `death_s` unseen; duplicates (tracks closer than the merge distance) are merged.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Final, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from api.joints import BONE_MEAN_M, BONE_PAIRS, BONE_SIGMA_M, N_BODY
+from server.fusion.sanity import MERGE_MEAN_DIST_M, mean_joint_distance
+from server.fusion.skeleton import SkeletonEstimate
+
+# White-noise acceleration spectral density of a joint, m²/s³. Human joints accelerate at a few
+# m/s² (wrists more, hips less); chosen by one-step prediction error on the synthetic walkers
+# (tests/server/fusion/synth.py), see the report in pipeline.py.
+KF_ACCEL_PSD: Final = 4.0
+# Velocity σ of a freshly seen joint (m/s): anything a walking person's joint does.
+KF_INIT_VEL_SIGMA_MPS: Final = 1.0
+# Reference parameters, "tracking": predicted covariance + 0.12² m² (moving-average model).
+MA_PRED_VAR_M2: Final = 0.12**2
+# Reference parameters, "tracking": a track dies after 1.0 s unseen.
+DEATH_S: Final = 1.0
+# Assignment gate on the mean joint distance: GATE_M + GATE_SIGMA_V_MPS · Δt (Δt since last seen).
+GATE_M: Final = 0.35
+GATE_SIGMA_V_MPS: Final = 1.5
+# Confidence of an unmeasured joint decays by this factor per frameset.
+UNMEASURED_CONF_DECAY: Final = 0.7
+# Personal bone lengths: used once a bone was measured this often; σ = clip(sample std, floor, table σ).
+PERSONAL_BONE_MIN_SAMPLES: Final = 10
+PERSONAL_BONE_SIGMA_FLOOR_M: Final = 0.02
+
+VelocityModel = Literal["kf", "ma3"]
+
+
+@dataclass
+class Track:
+    """One tracked person. Arrays over the 19 body joints, world frame, metres, seconds."""
+
+    track_id: int
+    time_s: float
+    x: NDArray[np.float64]  # (19, 3) position at time_s (NaN = never seen)
+    v: NDArray[np.float64]  # (19, 3) velocity, m/s
+    P: NDArray[np.float64]  # (19, 6, 6) covariance of [x, v] (KF) — for ma3 only P[:, :3, :3] is used
+    conf: NDArray[np.float64]  # (19,) confidence in [0, 1]
+    measured: NDArray[np.bool_]  # (19,) measured in the last update
+    hits: int = 1
+    first_seen_s: float = 0.0
+    last_seen_s: float = 0.0
+    history: deque[tuple[float, NDArray[np.float64]]] = field(default_factory=lambda: deque(maxlen=3))
+    bone_n: NDArray[np.float64] = field(default_factory=lambda: np.zeros(len(BONE_PAIRS)))
+    bone_mean: NDArray[np.float64] = field(default_factory=lambda: np.zeros(len(BONE_PAIRS)))
+    bone_m2: NDArray[np.float64] = field(default_factory=lambda: np.zeros(len(BONE_PAIRS)))
+
+    def bones(self, personal: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(18,) bone means and σ for the skeleton graph: personal estimates where mature."""
+        if not personal:
+            return BONE_MEAN_M.copy(), BONE_SIGMA_M.copy()
+        mature = self.bone_n >= PERSONAL_BONE_MIN_SAMPLES
+        std = np.sqrt(self.bone_m2 / np.maximum(self.bone_n - 1, 1))
+        sigma = np.clip(std, PERSONAL_BONE_SIGMA_FLOOR_M, BONE_SIGMA_M)
+        return np.where(mature, self.bone_mean, BONE_MEAN_M), np.where(mature, sigma, BONE_SIGMA_M)
+
+    def add_bone_samples(self, xyz_body: NDArray[np.float64]) -> None:
+        """Welford update of the bone-length statistics from measured joints (19, 3)."""
+        lengths = np.linalg.norm(xyz_body[BONE_PAIRS[:, 0]] - xyz_body[BONE_PAIRS[:, 1]], axis=-1)
+        ok = np.isfinite(lengths)
+        self.bone_n = self.bone_n + ok
+        delta = np.where(ok, lengths - self.bone_mean, 0.0)
+        self.bone_mean = self.bone_mean + delta / np.maximum(self.bone_n, 1)
+        self.bone_m2 = self.bone_m2 + np.where(ok, delta * (lengths - self.bone_mean), 0.0)
+
+
+def cv_transition(dt: float, accel_psd: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Constant-velocity F (6, 6) and process noise Q (6, 6) for state [x, v] over dt seconds."""
+    F = np.eye(6)
+    F[[0, 1, 2], [3, 4, 5]] = dt
+    Q = np.zeros((6, 6))
+    i = np.arange(3)
+    Q[i, i] = accel_psd * dt**3 / 3
+    Q[i, i + 3] = Q[i + 3, i] = accel_psd * dt**2 / 2
+    Q[i + 3, i + 3] = accel_psd * dt
+    return F, Q
+
+
+class Tracker:
+    """Tracks persons across framesets (sequential by nature; vectorised over joints)."""
+
+    def __init__(
+        self,
+        velocity_model: VelocityModel = "kf",
+        accel_psd: float = KF_ACCEL_PSD,
+        death_s: float = DEATH_S,
+        tentative_death_s: float = 0.2,
+        min_hits_to_publish: int = 1,
+        gate_m: float = GATE_M,
+        gate_sigma_v_mps: float = GATE_SIGMA_V_MPS,
+        merge_dist_m: float = MERGE_MEAN_DIST_M,
+    ) -> None:
+        self.velocity_model = velocity_model
+        self.accel_psd = accel_psd
+        self.death_s = death_s
+        self.tentative_death_s = tentative_death_s
+        self.min_hits_to_publish = min_hits_to_publish
+        self.gate_m = gate_m
+        self.gate_sigma_v_mps = gate_sigma_v_mps
+        self.merge_dist_m = merge_dist_m
+        self.tracks: list[Track] = []
+        self._next_id = 0
+
+    # ---- prediction ---------------------------------------------------------------------------
+    def predict_tracks(
+        self, tracks: list[Track], t: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Tracks predicted to time t: joints (T, 19, 3) and position covariance (T, 19, 3, 3).
+
+        KF: with F = [[I, Δt I], [0, I]] the position block of F P Fᵀ + Q is
+        Pxx + Δt (Pxv + Pvx) + Δt² Pvv + q Δt³/3 I. Moving average: last covariance + 0.12² I.
+        """
+        if not tracks:
+            return np.zeros((0, N_BODY, 3)), np.zeros((0, N_BODY, 3, 3))
+        dt = np.array([t - tr.time_s for tr in tracks])[:, None, None]
+        x = np.stack([tr.x for tr in tracks]) + dt * np.stack([tr.v for tr in tracks])
+        P = np.stack([tr.P for tr in tracks])
+        dt4 = dt[..., None]
+        if self.velocity_model == "kf":
+            cov = (P[..., :3, :3] + dt4 * (P[..., :3, 3:] + P[..., 3:, :3]) + dt4**2 * P[..., 3:, 3:]
+                   + self.accel_psd * np.abs(dt4) ** 3 / 3 * np.eye(3))
+        else:
+            cov = P[..., :3, :3] + MA_PRED_VAR_M2 * np.eye(3)
+        return x, cov
+
+    def predict_track(self, tr: Track, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """One track at time t: joints (19, 3) and covariance (19, 3, 3)."""
+        x, cov = self.predict_tracks([tr], t)
+        return x[0], cov[0]
+
+    def predict(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """All tracks at time t: (T, 19, 3), (T, 19, 3, 3)."""
+        return self.predict_tracks(self.tracks, t)
+
+    # ---- assignment -------------------------------------------------------------------------
+    def assign(self, xyz_body: NDArray[np.float64], t: float) -> NDArray[np.int64]:
+        """Track index (into self.tracks) for each person (K, 19, 3) at time t, -1 = new person."""
+        K, T = xyz_body.shape[0], len(self.tracks)
+        out = np.full(K, -1, dtype=np.int64)
+        if K == 0 or T == 0:
+            return out
+        pred, _ = self.predict(t)
+        D = mean_joint_distance(xyz_body, pred)
+        gate = self.gate_m + self.gate_sigma_v_mps * np.array([t - tr.last_seen_s for tr in self.tracks])
+        cost = D / gate[None, :]
+        rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e6))
+        for r, c in zip(rows, cols, strict=True):
+            if cost[r, c] < 1.0:
+                out[r] = c
+        return out
+
+    # ---- update ------------------------------------------------------------------------------
+    def update(
+        self, t: float, assignment: NDArray[np.int64], skel: SkeletonEstimate,
+        raw_xyz_body: NDArray[np.float64], conf_body: NDArray[np.float64],
+    ) -> None:
+        """Fold the refined skeletons (K persons) into their tracks, create new ones, expire and merge.
+
+        assignment: (K,) from `assign`; raw_xyz_body: (K, 19, 3) triangulated joints (bone statistics);
+        conf_body: (K, 19) 2D confidence of the triangulated joints.
+        """
+        for k, ti in enumerate(assignment):
+            if ti >= 0:
+                self._update_track(self.tracks[int(ti)], t, skel, k, conf_body[k])
+                self.tracks[int(ti)].add_bone_samples(raw_xyz_body[k])
+        for k in np.flatnonzero(assignment < 0):
+            if not np.any(skel.valid[k]):
+                continue
+            tr = self._new_track(t, skel, int(k), conf_body[k])
+            tr.add_bone_samples(raw_xyz_body[k])
+            self.tracks.append(tr)
+        self._expire(t)
+        self._merge(t)
+
+    def _new_track(self, t: float, skel: SkeletonEstimate, k: int, conf: NDArray[np.float64]) -> Track:
+        P = np.zeros((N_BODY, 6, 6))
+        P[:, :3, :3] = np.nan_to_num(skel.cov_m2[k])
+        P[:, 3:, 3:] = KF_INIT_VEL_SIGMA_MPS**2 * np.eye(3)
+        tr = Track(track_id=self._next_id, time_s=t, x=skel.xyz_m[k].copy(), v=np.zeros((N_BODY, 3)), P=P,
+                   conf=np.where(skel.valid[k], conf, 0.0), measured=skel.measured[k].copy(),
+                   first_seen_s=t, last_seen_s=t)
+        tr.history.append((t, tr.x.copy()))
+        self._next_id += 1
+        return tr
+
+    def _update_track(
+        self, tr: Track, t: float, skel: SkeletonEstimate, k: int, conf: NDArray[np.float64]
+    ) -> None:
+        z, R = skel.xyz_m[k], skel.cov_m2[k]
+        meas = skel.measured[k] & skel.valid[k]
+        est = skel.valid[k]
+        fresh = est & ~np.isfinite(tr.x[:, 0])  # first estimate of a joint: initialise it
+        dt = t - tr.time_s
+        if self.velocity_model == "kf":
+            F, Q = cv_transition(dt, self.accel_psd)
+            x = np.concatenate([tr.x, tr.v], axis=1)  # (19, 6)
+            x = x @ F.T
+            P = F @ tr.P @ F.T + Q
+            upd = meas & ~fresh
+            if np.any(upd):
+                S = P[upd, :3, :3] + R[upd]
+                Kg = P[upd, :, :3] @ np.linalg.inv(S)  # (n, 6, 3)
+                innov = z[upd] - x[upd, :3]
+                x[upd] += np.einsum("nij,nj->ni", Kg, innov)
+                P[upd] = P[upd] - Kg @ P[upd, :3, :]
+            # Unmeasured joints follow the skeleton (prediction pulled by the bones).
+            pos_only = est & ~meas & ~fresh
+            x[pos_only, :3] = z[pos_only]
+            P[pos_only, :3, :3] = R[pos_only]
+            if np.any(fresh):
+                known_v = np.isfinite(tr.x[:, 0])
+                v0 = np.mean(x[known_v, 3:], axis=0) if np.any(known_v) else np.zeros(3)
+                x[fresh, :3] = z[fresh]
+                x[fresh, 3:] = v0
+                P[fresh] = 0.0
+                P[fresh, :3, :3] = R[fresh]
+                P[fresh, 3:, 3:] = KF_INIT_VEL_SIGMA_MPS**2 * np.eye(3)
+            tr.x, tr.v, tr.P = x[:, :3].copy(), x[:, 3:].copy(), P
+        else:
+            x_new = np.where(est[:, None], z, tr.x + dt * tr.v)
+            tr.history.append((t, x_new.copy()))
+            t0, x0 = tr.history[0]
+            if t - t0 > 1e-6:
+                tr.v = np.nan_to_num((x_new - x0) / (t - t0))
+            tr.x = x_new
+            tr.P[:, :3, :3] = np.where(est[:, None, None], R, tr.P[:, :3, :3] + MA_PRED_VAR_M2 * np.eye(3))
+        tr.time_s = t
+        tr.conf = np.where(meas, conf, tr.conf * UNMEASURED_CONF_DECAY)
+        tr.measured = meas
+        tr.hits += 1
+        tr.last_seen_s = t
+
+    def _expire(self, t: float) -> None:
+        self.tracks = [
+            tr for tr in self.tracks
+            if t - tr.last_seen_s <= (self.death_s if tr.hits >= self.min_hits_to_publish
+                                      else self.tentative_death_s)
+        ]
+
+    def _merge(self, t: float) -> None:
+        """Duplicates (mean joint distance below the merge gate) keep the track seen most often."""
+        if len(self.tracks) < 2:
+            return
+        pred, _ = self.predict(t)
+        D = mean_joint_distance(pred, pred)
+        order = sorted(range(len(self.tracks)), key=lambda i: (-self.tracks[i].hits, self.tracks[i].track_id))
+        dead: set[int] = set()
+        for i in order:
+            if i in dead:
+                continue
+            for j in range(len(self.tracks)):
+                if j != i and j not in dead and D[i, j] < self.merge_dist_m:
+                    dead.add(j)
+        self.tracks = [tr for i, tr in enumerate(self.tracks) if i not in dead]
+
+    def published(self, t: float, max_unseen_s: float) -> list[Track]:
+        """Tracks to report at time t: confirmed, and seen within `max_unseen_s`."""
+        return [tr for tr in self.tracks
+                if tr.hits >= self.min_hits_to_publish and t - tr.last_seen_s <= max_unseen_s]

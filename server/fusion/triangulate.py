@@ -1,0 +1,191 @@
+"""Stage 2: weighted DLT triangulation of associated detections, with leave-one-out view rejection
+and a per-joint 3D covariance from the unscented transform of the 2D keypoint covariances.
+
+Vectorised over clusters (C), views (V) and joints (J). The DLT is solved in its inhomogeneous
+form (X̃ = [X, 1]) through the 3×3 normal equations, which lets a view be removed or perturbed
+by subtracting its own rows — leave-one-out and every sigma point are cheap rank updates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.fusion.associate import MIN_JOINT_CONF
+from server.fusion.detections import Detections
+from server.fusion.unscented import UT_KAPPA
+
+# Reference parameters, "Backend: human pose": reprojection outlier gate 0.05 (normalised), drop
+# one view (leave-one-out) if that brings the error under 0.9×.
+REPROJ_GATE: Final = 0.05
+LOO_IMPROVEMENT: Final = 0.9
+MIN_VIEWS: Final = 2
+
+
+@dataclass(frozen=True)
+class Triangulation:
+    """Triangulated COCO joints of C clusters in the world frame.
+
+    xyz_m: (C, 17, 3), NaN where fewer than MIN_VIEWS views remain.
+    cov_m2: (C, 17, 3, 3) UT covariance (NaN where xyz is NaN).
+    used: (C, V, 17) views used per joint after leave-one-out.
+    reproj_err: (C, 17) mean reprojection error of the used views, normalised units.
+    conf: (C, 17) mean 2D confidence of the used views (0 where not triangulated).
+    """
+
+    xyz_m: NDArray[np.float64]
+    cov_m2: NDArray[np.float64]
+    used: NDArray[np.bool_]
+    reproj_err: NDArray[np.float64]
+    conf: NDArray[np.float64]
+
+    @property
+    def valid(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.xyz_m[..., 0])
+
+
+def gather(
+    det: Detections, members: NDArray[np.int64], min_conf: float = MIN_JOINT_CONF
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per cluster and view: xn (C, V, J, 2), weight (C, V, J) (0 = unused), cov (C, V, J, 2, 2)."""
+    has = members >= 0
+    idx = np.where(has, members, 0)
+    xn = det.xn[idx]
+    conf = np.where(has[..., None], det.conf[idx], 0.0)
+    conf = np.where(conf >= min_conf, conf, 0.0)
+    return xn, conf, det.cov_n[idx]
+
+
+def dlt_rows(xn: NDArray[np.float64], P: NDArray[np.float64]) -> NDArray[np.float64]:
+    """DLT rows (C, V, J, ..., 2, 4) for normalised points xn (C, V, J, ..., 2) and P (V, 3, 4)."""
+    extra = xn.ndim - 4
+    Pv = P.reshape(1, P.shape[0], 1, *([1] * extra), 3, 4)
+    x = xn[..., 0, None]
+    y = xn[..., 1, None]
+    return np.stack([x * Pv[..., 2, :] - Pv[..., 0, :], y * Pv[..., 2, :] - Pv[..., 1, :]], axis=-2)
+
+
+def normal_terms(
+    rows: NDArray[np.float64], conf: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-view normal-equation terms: M (..., 3, 3), r (..., 3) for rows (..., 2, 4), weights (...).
+
+    Row weights w = c / ‖row‖ (reference parameters, "DLT weights").
+    """
+    w = conf[..., None] / np.linalg.norm(rows, axis=-1)
+    wr = rows * w[..., None]
+    a = wr[..., :3]
+    M = np.einsum("...ki,...kj->...ij", a, a)
+    r = -np.einsum("...ki,...k->...i", a, wr[..., 3])
+    return M, r
+
+
+def _solve(M: NDArray[np.float64], r: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]:
+    M = np.where(ok[..., None, None], M, np.eye(3))
+    X = np.linalg.solve(M, r[..., None])[..., 0]
+    return np.where(ok[..., None], X, np.nan)
+
+
+def project_norm(X: NDArray[np.float64], P: NDArray[np.float64]) -> NDArray[np.float64]:
+    """World points X (C, J, 3) into every view -> (C, V, J, 2) normalised (NaN behind a camera)."""
+    pc = np.einsum("vab,cjb->cvja", P[:, :, :3], X) + P[None, :, None, :, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(pc[..., 2:3] > 0.01, pc[..., :2] / pc[..., 2:3], np.nan)
+
+
+def triangulate(
+    det: Detections,
+    members: NDArray[np.int64],
+    min_conf: float = MIN_JOINT_CONF,
+    reproj_gate: float = REPROJ_GATE,
+    loo_improvement: float = LOO_IMPROVEMENT,
+    kappa: float = UT_KAPPA,
+) -> Triangulation:
+    """Triangulate every joint of every cluster (members (C, V) detection rows, -1 = none)."""
+    C, V = members.shape
+    J = det.xn.shape[1]
+    if C == 0:
+        return Triangulation(np.zeros((0, J, 3)), np.zeros((0, J, 3, 3)), np.zeros((0, V, J), bool),
+                             np.zeros((0, J)), np.zeros((0, J)))
+    xn, conf, cov2 = gather(det, members, min_conf)
+    P = det.P
+    Mv, rv = normal_terms(dlt_rows(xn, P), conf)  # (C, V, J, 3, 3), (C, V, J, 3)
+    used = conf > 0
+    M, r = Mv.sum(axis=1), rv.sum(axis=1)
+    n_views = used.sum(axis=1)
+    X = _solve(M, r, n_views >= MIN_VIEWS)
+    err = np.linalg.norm(project_norm(X, P) - xn, axis=-1)  # (C, V, J)
+
+    def mean_err(e: NDArray[np.float64], u: NDArray[np.bool_]) -> NDArray[np.float64]:
+        return np.where(u, e, 0.0).sum(axis=-2) / np.maximum(u.sum(axis=-2), 1)
+
+    for _ in range(max(V - MIN_VIEWS, 0)):
+        e = mean_err(err, used)
+        bad = (e > reproj_gate) & (n_views > MIN_VIEWS)
+        if not np.any(bad):
+            break
+        # Solve without each view v: (C, V_removed, J, 3).
+        left = n_views[:, None, :] - used.astype(np.int64)  # views left after removing each one
+        X_loo = _solve(M[:, None] - Mv, r[:, None] - rv, left >= MIN_VIEWS)
+        pc = np.einsum("vab,cwjb->cwvja", P[:, :, :3], X_loo) + P[None, None, :, None, :, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            proj = np.where(pc[..., 2:3] > 0.01, pc[..., :2] / pc[..., 2:3], np.nan)
+        e_loo_all = np.linalg.norm(proj - xn[:, None], axis=-1)  # (C, W, V, J)
+        u_loo = used[:, None] & ~np.eye(V, dtype=bool)[None, :, :, None]
+        e_loo = np.where(u_loo, e_loo_all, 0.0).sum(axis=2) / np.maximum(u_loo.sum(axis=2), 1)
+        e_loo = np.where(used & np.isfinite(e_loo), e_loo, np.inf)  # (C, W, J)
+        best = np.argmin(e_loo, axis=1)  # (C, J)
+        best_e = np.take_along_axis(e_loo, best[:, None], axis=1)[:, 0]
+        drop = bad & (best_e < loo_improvement * e)
+        if not np.any(drop):
+            break
+        drop_mask = drop[:, None, :] & (np.arange(V)[None, :, None] == best[:, None, :])
+        used &= ~drop_mask
+        conf = np.where(used, conf, 0.0)
+        Mv = np.where(used[..., None, None], Mv, 0.0)
+        rv = np.where(used[..., None], rv, 0.0)
+        M, r = Mv.sum(axis=1), rv.sum(axis=1)
+        n_views = used.sum(axis=1)
+        X = _solve(M, r, n_views >= MIN_VIEWS)
+        err = np.linalg.norm(project_norm(X, P) - xn, axis=-1)
+
+    cov3 = _unscented_covariance(xn, conf, cov2, P, Mv, rv, X, kappa)
+    ok = n_views >= MIN_VIEWS
+    mean_conf = np.where(ok, conf.sum(axis=1) / np.maximum(n_views, 1), 0.0)
+    return Triangulation(xyz_m=X, cov_m2=np.where(ok[..., None, None], cov3, np.nan), used=used,
+                         reproj_err=np.where(ok, mean_err(err, used), np.nan), conf=mean_conf)
+
+
+def _unscented_covariance(
+    xn: NDArray[np.float64], conf: NDArray[np.float64], cov2: NDArray[np.float64], P: NDArray[np.float64],
+    Mv: NDArray[np.float64], rv: NDArray[np.float64], X0: NDArray[np.float64], kappa: float,
+) -> NDArray[np.float64]:
+    """UT of the stacked 2D measurements of the used views through the weighted DLT -> (C, J, 3, 3).
+
+    The 2D covariances are independent across views, so the sigma points perturb one view at a
+    time: 4 per used view (± each column of its scaled Cholesky factor) plus the mean. Each is a
+    rank update of the normal equations.
+    """
+    used = conf > 0
+    n_eff = 2.0 * used.sum(axis=1)  # (C, J)
+    scale = np.sqrt(n_eff + kappa)  # (C, J)
+    L = np.linalg.cholesky(cov2 + 1e-18 * np.eye(2))  # (C, V, J, 2, 2)
+    cols = np.swapaxes(L, -1, -2) * scale[:, None, :, None, None]  # (C, V, J, k, 2)
+    pert = np.concatenate([cols, -cols], axis=-2)  # (C, V, J, 4, 2)
+    x_s = xn[..., None, :] + pert
+    Ms, rs = normal_terms(dlt_rows(x_s, P), conf[..., None])  # (C, V, J, 4, 3, 3)
+    M = Mv.sum(axis=1)[:, None, :, None] - Mv[..., None, :, :] + Ms
+    r = rv.sum(axis=1)[:, None, :, None] - rv[..., None, :] + rs
+    ok = (n_eff >= 2 * MIN_VIEWS)[:, None, :, None] & used[..., None]
+    Xs = _solve(M, r, np.broadcast_to(ok, M.shape[:-2]))  # (C, V, J, 4, 3)
+    w0 = kappa / (n_eff + kappa)  # (C, J)
+    wi = np.where(ok, (0.5 / (n_eff + kappa))[:, None, :, None], 0.0)
+    Xs = np.where(ok[..., None], Xs, 0.0)
+    mean = w0[..., None] * X0 + np.einsum("cvjs,cvjsa->cja", wi, Xs)
+    d0 = X0 - mean
+    ds = np.where(ok[..., None], Xs - mean[:, None, :, None], 0.0)
+    return (w0[..., None, None] * np.einsum("cja,cjb->cjab", d0, d0)
+            + np.einsum("cvjs,cvjsa,cvjsb->cjab", wi, ds, ds))

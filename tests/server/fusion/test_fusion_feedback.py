@@ -1,0 +1,52 @@
+"""Feedback projection: mean equals CameraModel.project, covariance matches Monte Carlo."""
+
+from __future__ import annotations
+
+import numpy as np
+from fusion_synth import ring_cameras, scene_bodies, walkers
+
+from api.messages import Feedback
+from server.fusion.feedback import build_feedback, project_unscented
+
+
+def test_projection_mean_matches_camera_model_for_tiny_covariance() -> None:
+    cam = ring_cameras(3, distortion=True)["cam01"]
+    X = scene_bodies(walkers(3), 0.4)[:, :17]
+    cov = np.tile(np.eye(3) * 1e-12, (*X.shape[:2], 1, 1))
+    proj = project_unscented(cam, X, cov)
+    np.testing.assert_allclose(proj.uv_px, cam.project(X), atol=1e-6)
+    assert proj.visible.all()
+
+
+def test_projection_covariance_matches_monte_carlo_with_distortion() -> None:
+    cam = ring_cameras(3, distortion=True)["cam00"]
+    X = scene_bodies(walkers(1), 0.0)[:, :17]
+    A = np.array([[0.03, 0.01, 0.0], [0.0, 0.02, 0.005], [0.0, 0.0, 0.04]])
+    cov = np.tile(A @ A.T, (1, 17, 1, 1))
+    proj = project_unscented(cam, X, cov)
+    rng = np.random.default_rng(0)
+    S = X[0][None] + rng.standard_normal((20000, 17, 3)) @ A.T
+    uv = cam.project(S)
+    mc_mean = uv.mean(0)
+    mc_cov = np.einsum("mja,mjb->jab", uv - mc_mean, uv - mc_mean) / (len(uv) - 1)
+    np.testing.assert_allclose(proj.uv_px[0], mc_mean, atol=0.3)
+    for j in range(17):
+        np.testing.assert_allclose(np.sqrt(np.linalg.eigvalsh(proj.cov_px2[0, j])),
+                                   np.sqrt(np.linalg.eigvalsh(mc_cov[j])), rtol=0.05)
+
+
+def test_joints_behind_camera_are_skipped_and_message_is_valid() -> None:
+    cam = ring_cameras(3, distortion=True)["cam00"]
+    X = scene_bodies(walkers(2), 0.0)[:, :17].copy()
+    X[1] = cam.center_world_m - 1.0 * cam.T_world_camera[:3, 2]  # person 1 entirely behind the camera
+    X[0, 3] = cam.center_world_m - 0.5 * cam.T_world_camera[:3, 2]  # one joint of person 0 behind
+    cov = np.tile(np.eye(3) * 1e-4, (2, 17, 1, 1))
+    conf = np.full((2, 17), 0.8)
+    fb = build_feedback("cam00", cam, [7, 8], X, cov, conf, frameset_id=3, capture_time_s=1.1,
+                        source_capture_time_s=1.0, now_s=1.05)
+    again = Feedback.model_validate(fb.model_dump())  # what model_construct built is valid
+    assert [p.track_id for p in again.persons] == [7]
+    p = again.persons[0]
+    assert p.confidence[3] == 0.0 and p.confidence[0] == 0.8
+    assert again.capture_time_s == 1.1 and again.source_capture_time_s == 1.0 and again.server_time_s == 1.05
+    assert p.box_px[0] == min(uv[0] for uv, c in zip(p.uv_px, p.confidence, strict=True) if c > 0)

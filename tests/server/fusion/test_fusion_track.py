@@ -1,0 +1,98 @@
+"""Tracker: ids through a crossing and a 0.5 s gap, death after 1 s, KF prediction."""
+
+from __future__ import annotations
+
+import numpy as np
+from fusion_synth import posed_body
+
+from api.joints import N_BODY
+from server.fusion.skeleton import SkeletonEstimate
+from server.fusion.track import Tracker
+
+
+def _skel(bodies: np.ndarray, rng: np.random.Generator, noise_m: float = 0.01) -> SkeletonEstimate:
+    K = bodies.shape[0]
+    cov = np.tile(np.eye(3) * noise_m**2, (K, N_BODY, 1, 1))
+    return SkeletonEstimate(bodies + rng.normal(0, noise_m, bodies.shape), cov, np.ones((K, N_BODY), bool))
+
+
+def _step(tr: Tracker, bodies: np.ndarray, t: float, rng: np.random.Generator,
+          noise_m: float = 0.01) -> dict[int, int]:
+    """One update; returns {person index: track id}."""
+    skel = _skel(bodies, rng, noise_m)
+    a = tr.assign(skel.xyz_m, t)
+    tr.update(t, a, skel, skel.xyz_m, np.full(skel.xyz_m.shape[:2], 0.9))
+    out = {}
+    for k in range(bodies.shape[0]):
+        d = [np.nanmean(np.linalg.norm(x.x - skel.xyz_m[k], axis=1)) for x in tr.tracks]
+        out[k] = tr.tracks[int(np.argmin(d))].track_id
+    return out
+
+
+def _crossing(t: float) -> np.ndarray:
+    a = posed_body(t, np.array([-1.5, -0.2]), np.array([1.0, 0.2]))
+    b = posed_body(t, np.array([1.5, -0.2]), np.array([-1.0, 0.2]))
+    return np.stack([a, b])
+
+
+def test_ids_survive_a_crossing() -> None:
+    rng = np.random.default_rng(0)
+    tr = Tracker(min_hits_to_publish=1)
+    first = None
+    for f in range(90):
+        ids = _step(tr, _crossing(f / 30), f / 30, rng)
+        first = first or ids
+        assert ids == first, f
+    assert len(tr.tracks) == 2
+
+
+def test_ids_survive_a_half_second_gap_and_die_after_one_second() -> None:
+    rng = np.random.default_rng(1)
+    tr = Tracker(min_hits_to_publish=1)
+    for f in range(30):
+        ids = _step(tr, _crossing(f / 30), f / 30, rng)
+    # 0.5 s without any observation, then both reappear where they walked to
+    for f in range(30, 45):
+        empty = _skel(np.zeros((0, N_BODY, 3)), rng)
+        tr.update(f / 30, np.zeros(0, np.int64), empty, empty.xyz_m, np.zeros((0, N_BODY)))
+    assert len(tr.tracks) == 2
+    assert ids == _step(tr, _crossing(45 / 30), 45 / 30, rng)
+    assert len(tr.published(45 / 30, 0.3)) == 2
+    # now only person 0 keeps being seen: person 1's track dies once 1.0 s has passed
+    for f in range(46, 46 + 40):
+        t = f / 30
+        keep = _step(tr, _crossing(t)[:1], t, rng)
+        alive = {x.track_id for x in tr.tracks}
+        if t - 45 / 30 <= 1.0:
+            assert ids[1] in alive, t
+        else:
+            assert ids[1] not in alive, t
+        assert keep[0] == ids[0]
+
+
+def test_kf_predicts_constant_velocity_motion() -> None:
+    rng = np.random.default_rng(2)
+    tr = Tracker(min_hits_to_publish=1)
+    v = np.array([1.0, 0.5, 0.0])
+    base = np.zeros((1, N_BODY, 3)) + np.arange(N_BODY)[None, :, None] * 0.05
+    for f in range(20):
+        _step(tr, base + v * f / 30, f / 30, rng, noise_m=0.002)
+    x, cov = tr.predict(20 / 30 + 0.1)
+    err = np.linalg.norm(x[0] - (base[0] + v * (20 / 30 + 0.1)), axis=1)
+    # 2 mm position noise leaves ~0.07 m/s velocity noise per axis: ~1.5 cm over the 0.13 s horizon
+    assert np.median(err) < 0.03
+    assert np.all(np.linalg.eigvalsh(cov[0]) > 0)
+
+
+def test_duplicates_merge_and_tentative_tracks_are_not_published() -> None:
+    rng = np.random.default_rng(3)
+    tr = Tracker(min_hits_to_publish=3)
+    body = _crossing(0.0)[:1]
+    _step(tr, body, 0.0, rng)
+    assert tr.published(0.0, 0.3) == []
+    # a second detection of the same person (e.g. a split cluster) must not leave two tracks
+    skel = _skel(np.concatenate([body, body + 0.05]), rng)
+    tr.update(1 / 30, tr.assign(skel.xyz_m, 1 / 30), skel, skel.xyz_m, np.full((2, N_BODY), 0.9))
+    assert len(tr.tracks) == 1
+    _step(tr, body, 2 / 30, rng)
+    assert len(tr.published(2 / 30, 0.3)) == 1

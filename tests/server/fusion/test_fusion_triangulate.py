@@ -1,0 +1,99 @@
+"""Triangulation: exactness with distortion, UT covariance vs Monte Carlo, leave-one-out."""
+
+from __future__ import annotations
+
+import numpy as np
+from fusion_synth import frameset_for, ring_cameras, scene_bodies, standing_body, walkers
+
+from server.fusion.detections import stack_detections
+from server.fusion.triangulate import triangulate
+
+
+def _members_by_person(det, n_persons: int, order: list[list[int]]) -> np.ndarray:
+    """Members matrix (C, V) when each view lists persons in the given order."""
+    V = len(det.sensor_ids)
+    members = np.full((n_persons, V), -1, dtype=np.int64)
+    for v in range(V):
+        rows = np.flatnonzero(det.view == v)
+        for i, p in enumerate(order[v]):
+            members[p, v] = rows[i]
+    return members
+
+
+def _unshuffled_frameset(cams, bodies_coco, noise_px=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    fs = frameset_for(cams, bodies_coco, 0.0, 0, rng, noise_px=noise_px)
+    return fs
+
+
+def test_point_seen_by_n_cameras_triangulates_exactly_with_distortion() -> None:
+    for n in (2, 3, 6):
+        cams = ring_cameras(n, distortion=True)
+        body = standing_body()[None, :17]
+        fs = _unshuffled_frameset(cams, body)
+        det = stack_detections(fs, cams)
+        members = np.arange(n, dtype=np.int64)[None, :]  # one person per view, in view order
+        tri = triangulate(det, members)
+        assert tri.valid.all()
+        np.testing.assert_allclose(tri.xyz_m[0], body[0], atol=1e-6)
+
+
+def test_unscented_covariance_matches_monte_carlo() -> None:
+    cams = ring_cameras(3, distortion=True)
+    body = standing_body()[None, :17]
+    fs = _unshuffled_frameset(cams, body, noise_px=2.0)  # covariance says 2 px, plus the 1 px² floor
+    det = stack_detections(fs, cams)
+    members = np.arange(3, dtype=np.int64)[None, :]
+    tri = triangulate(det, members, reproj_gate=np.inf)
+
+    rng = np.random.default_rng(3)
+    samples = []
+    L = np.linalg.cholesky(det.cov_n)  # (N, J, 2, 2)
+    for _ in range(3000):
+        noisy = det.xn + np.einsum("njab,njb->nja", L, rng.standard_normal(det.xn.shape))
+        det_s = type(det)(**{**det.__dict__, "xn": noisy})
+        samples.append(triangulate(det_s, members, reproj_gate=np.inf).xyz_m[0])
+    S = np.array(samples)  # (M, J, 3)
+    mc_cov = np.einsum("mja,mjb->jab", S - S.mean(0), S - S.mean(0)) / (len(S) - 1)
+    for j in (0, 5, 9, 15):
+        # Compare the covariances through their principal standard deviations (10 % tolerance:
+        # 3000 samples give ~2.6 % on a σ, the UT is exact only to second order).
+        ut = np.sqrt(np.linalg.eigvalsh(tri.cov_m2[0, j]))
+        mc = np.sqrt(np.linalg.eigvalsh(mc_cov[j]))
+        np.testing.assert_allclose(ut, mc, rtol=0.10)
+
+
+def test_leave_one_out_rejects_corrupted_view() -> None:
+    cams = ring_cameras(4, distortion=False)
+    body = standing_body()[None, :17]
+    fs = _unshuffled_frameset(cams, body, noise_px=0.3, seed=1)
+    det = stack_detections(fs, cams)
+    bad_view = 2
+    row = int(np.flatnonzero(det.view == bad_view)[0])
+    xn = det.xn.copy()
+    xn[row, 9] += [0.15, -0.1]  # left wrist wildly off in one camera
+    det_bad = type(det)(**{**det.__dict__, "xn": xn})
+    members = np.arange(4, dtype=np.int64)[None, :]
+    tri = triangulate(det_bad, members)
+    assert not tri.used[0, bad_view, 9]
+    assert tri.used[0, :, 9].sum() == 3
+    assert tri.used[0, bad_view, 0]  # the other joints of that view stay
+    assert np.linalg.norm(tri.xyz_m[0, 9] - body[0, 9]) < 0.01
+    no_loo = triangulate(det_bad, members, reproj_gate=np.inf)
+    assert np.linalg.norm(no_loo.xyz_m[0, 9] - body[0, 9]) > 0.05
+
+
+def test_two_persons_vectorised() -> None:
+    cams = ring_cameras(4)
+    bodies = scene_bodies(walkers(2), 0.5)[:, :17]
+    fs = frameset_for(cams, bodies, 0.0, 0, np.random.default_rng(0), noise_px=0.0)
+    det = stack_detections(fs, cams)
+    # percepts shuffle persons; identify each detection by its nose pixel
+    order = []
+    for v, cam in enumerate(det.cameras):
+        rows = np.flatnonzero(det.view == v)
+        nose = np.stack([cam.project(b[0]) for b in bodies])
+        order.append([int(np.argmin(np.linalg.norm(nose - det.uv_px[r, 0], axis=1))) for r in rows])
+    members = _members_by_person(det, 2, order)
+    tri = triangulate(det, members)
+    np.testing.assert_allclose(tri.xyz_m, bodies, atol=1e-6)
