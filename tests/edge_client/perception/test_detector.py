@@ -1,0 +1,65 @@
+"""BlazePose person detector: anchors, letterbox, NMS, detections on a real photo."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from edge_client.perception.detector import (
+    DETECTOR_SIZE,
+    PersonDetector,
+    letterbox_affine,
+    nms,
+    roi_from_alignment,
+    ssd_anchors,
+    to_rgb,
+)
+
+DATA = Path(__file__).resolve().parents[2] / "data"
+
+
+@pytest.fixture(scope="module")
+def detector() -> PersonDetector:
+    return PersonDetector()
+
+
+def test_anchor_count_matches_model_output(detector: PersonDetector) -> None:
+    a = ssd_anchors()
+    assert a.shape == (2254, 2)
+    raw = detector.session.run(None, {detector.input_name: np.zeros((1, 224, 224, 3), np.float32)})[0]
+    assert raw.shape == (1, 2254, 13)
+    assert a.min() > 0 and a.max() < DETECTOR_SIZE
+
+
+def test_letterbox_keeps_aspect_and_centres() -> None:
+    A = letterbox_affine(640, 480)
+    corners = np.array([[-0.5, -0.5], [639.5, 479.5]]) @ A[:, :2].T + A[:, 2]
+    np.testing.assert_allclose(corners[:, 0], [-0.5, 223.5], atol=1e-9)
+    np.testing.assert_allclose(corners[:, 1], [27.5, 195.5], atol=1e-9)
+
+
+def test_nms_drops_overlaps() -> None:
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [20, 20, 30, 30]], float)
+    assert list(nms(boxes, np.array([0.9, 0.95, 0.5]), 0.4)) == [1, 2]
+
+
+def test_roi_points_from_hips_to_scale_point_upright() -> None:
+    roi = roi_from_alignment(np.array([[100.0, 300.0]]), np.array([[100.0, 100.0]]))
+    assert roi.angle[0] == pytest.approx(0.0) and roi.side[0] == pytest.approx(500.0)
+
+
+def test_detects_the_astronaut_face(detector: PersonDetector) -> None:
+    det = detector.detect(to_rgb(cv2.imread(str(DATA / "astronaut.jpg"))))
+    assert det.n == 1 and det.score[0] > 0.7
+    x0, y0, x1, y1 = det.face_box[0]
+    # Hand-checked: her face spans about x 165–265, y 60–200 of the 512×512 photo.
+    assert 140 < x0 < (x0 + x1) / 2 < x1 < 290 and 40 < y0 < (y0 + y1) / 2 < y1 < 230
+    # Hips centre below the shoulders centre (upright).
+    assert det.keypoints[0, 0, 1] > det.keypoints[0, 2, 1] > y0
+
+
+def test_empty_image_has_nobody(detector: PersonDetector) -> None:
+    assert detector.detect(np.full((360, 640, 3), 128, np.uint8)).n == 0
