@@ -52,6 +52,9 @@ def _demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=1, help="world seed (default 1)")
     p.add_argument("--duration", type=float, default=None, help="stop by itself after S seconds")
     p.add_argument("--data-dir", default="data/demo", help="store folder (default data/demo)")
+    p.add_argument("--attach", metavar="URL", default=None,
+                   help="run only the simulated sensors against an existing backend (admin token from "
+                        "SMARTEDGE_ADMIN_TOKEN)")
     p.set_defaults(func=lambda a: __import__("smartedge.demo", fromlist=["x"]).run_demo(a))
 
 
@@ -80,6 +83,12 @@ def _bench(sub: argparse._SubParsersAction) -> None:
     shelf.add_argument("--speed", type=float, default=1.0, help="replay speed factor (1 = real time)")
     shelf.set_defaults(func=lambda a: __import__("smartedge.bench.shelf", fromlist=["x"]).main(a))
 
+    edge = bsub.add_parser("edge", help="edge perception on real images: per-stage latency and frames/s")
+    from smartedge.bench import edge as edge_bench
+
+    edge_bench.add_arguments(edge)
+    edge.set_defaults(func=edge_bench.main)
+
     sim = bsub.add_parser("sim", help="simulated world: MPJPE, ID switches, framesets/s, 2D error")
     sim.add_argument("--cameras", type=int, default=16)
     sim.add_argument("--persons", type=int, default=6)
@@ -87,6 +96,21 @@ def _bench(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--seed", type=int, default=1)
     sim.add_argument("--scene", default="room", choices=["room", "lab"])
     sim.set_defaults(func=lambda a: __import__("smartedge.bench.sim", fromlist=["x"]).main(a))
+
+
+def _detect(sub: argparse._SubParsersAction) -> None:
+    from edge_client.detect_cli import add_detect_arguments
+
+    p = sub.add_parser("detect", help="run the sensor's person detector and pose model on still images",
+                       description="Detect persons and their 17 COCO keypoints in images (greyscale works).")
+    add_detect_arguments(p)
+
+    def run(a: argparse.Namespace) -> int:
+        from edge_client.detect_cli import run_detect
+
+        return run_detect(a)
+
+    p.set_defaults(func=run)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,6 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     _sensor(sub)
     _demo(sub)
     _bench(sub)
+    _detect(sub)
     return parser
 
 
