@@ -134,8 +134,10 @@ class Hello(_Msg):
     intrinsics: Intrinsics
     extrinsics_guess: Extrinsics | None = Field(
         default=None, description="rough T_world_camera (tape measure); used until a calibration exists")
-    capabilities: list[Capability] = Field(default_factory=lambda: [Capability.keypoints])
-    software_version: str = SOFTWARE_VERSION
+    # Bounded like every sensor→server field, so no message can smuggle pixel data.
+    capabilities: list[Capability] = Field(default_factory=lambda: [Capability.keypoints],
+                                           max_length=len(Capability))
+    software_version: str = Field(default=SOFTWARE_VERSION, max_length=64)
     encoding: Encoding = Encoding.json
     nominal_rate_hz: Annotated[float, Field(gt=0, le=1000)] = 30.0
 
@@ -241,7 +243,7 @@ class Bye(_Msg):
     """Either side closes the session cleanly."""
 
     type: Literal["bye"] = "bye"
-    reason: str = ""
+    reason: str = Field(default="", max_length=256)
 
 
 SensorToServer = Annotated[Hello | Percepts | SensorStatus | Bye, Field(discriminator="type")]
