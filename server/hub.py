@@ -11,7 +11,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from typing import Protocol
+from typing import Any, Protocol
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -23,6 +23,7 @@ from server.fusion.types import Frameset, FusionOutput, Pipeline, View
 from server.ingest.framesets import FrameSync
 from server.ingest.stats import SensorStats
 from server.logs import kv
+from server.scene_log import SceneLog
 from server.settings import Settings
 from server.store.calibrations import active_extrinsics
 from server.store.cameras import camera_infos
@@ -61,6 +62,9 @@ class Hub:
         self._worker = PipelineWorker(pipeline, self._from_worker, settings.pipeline_queue_len)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._ticker: asyncio.Task[None] | None = None
+        self._scene_log = SceneLog(settings.scene_log_path) if settings.scene_log_path else None
+        self._dashboard: Any = None
+        self._feeder: Any = None
 
     # lifecycle -------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -68,6 +72,8 @@ class Hub:
         self.reload_cameras()
         self._worker.start()
         self._ticker = asyncio.create_task(self._tick(), name="frameset-ticker")
+        if self.settings.dashboard_port:
+            self._start_dashboard()
         log.info(kv("hub_started", cameras=len(self.cameras), calibration=self.calibration_version))
 
     async def stop(self) -> None:
@@ -79,6 +85,11 @@ class Hub:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._ticker
         await asyncio.to_thread(self._worker.stop)
+        if self._feeder is not None:
+            await asyncio.to_thread(self._feeder.stop)
+            self._dashboard.stop()
+        if self._scene_log is not None:
+            self._scene_log.close()
         log.info(kv("hub_stopped", processed=self._worker.processed_total,
                     dropped=self._worker.dropped_total))
 
@@ -183,7 +194,31 @@ class Hub:
             delays = {sid: self.pipeline_delay_s(sid) for sid in fs.views}
             self._worker.submit(Job(fs, dict(self.cameras), delays))
 
+    def _start_dashboard(self) -> None:
+        from server.dashboard import Dashboard, DashboardFeeder
+
+        self._dashboard = Dashboard(self.settings.dashboard_host, self.settings.dashboard_port)
+        self._dashboard.start()
+        self._feeder = DashboardFeeder(self._dashboard, max_rate_hz=self.settings.dashboard_rate_hz)
+        self._feeder.start()
+        log.info(kv("dashboard_started", url=self._dashboard.url))
+
+    def camera_status(self, now_s: float) -> dict[str, str]:
+        """live / stale / error / offline per camera, for the 3D view."""
+        out = {}
+        for sid in self.cameras:
+            stats = self._stats.get(sid)
+            if stats is None or not stats.connected:
+                out[sid] = "offline"
+            elif stats.percepts.rate(now_s) > 0:
+                out[sid] = "live"
+            else:
+                out[sid] = "error" if stats.last_error else "stale"
+        return out
+
     def _from_worker(self, output: FusionOutput) -> None:
+        if self._scene_log is not None:
+            self._scene_log.write(output.scene.model_copy(update={"fusion_ms": output.fusion_ms}))
         if self._loop is not None and not self._loop.is_closed():
             with contextlib.suppress(RuntimeError):  # loop closing during shutdown
                 self._loop.call_soon_threadsafe(self._deliver, output)
@@ -191,6 +226,9 @@ class Hub:
     def _deliver(self, output: FusionOutput) -> None:
         self.scene = output.scene.model_copy(update={"fusion_ms": output.fusion_ms})
         self.fusion_ms = output.fusion_ms
+        if self._feeder is not None:
+            # Fresh dict copies: the feeder reads them later on its own thread.
+            self._feeder.submit(dict(self.cameras), self.scene, self.camera_status(time.time()))
         if not self.settings.feedback_enabled:
             return
         for sid, feedback in output.feedback.items():

@@ -33,6 +33,11 @@ class Settings(BaseSettings):
     default_pipeline_delay_s: float = Field(default=0.10, ge=0)
     feedback_enabled: bool = True
     auto_register: bool = Field(default=False, description="accept unknown sensors on first hello")
+    dashboard_host: str = "127.0.0.1"
+    dashboard_port: int = Field(default=0, ge=0, le=65535, description="viser 3D view port; 0 = off")
+    dashboard_rate_hz: float = Field(default=15.0, gt=0, description="3D view refresh cap")
+    scene_log_path: Path | None = Field(
+        default=None, description="append every fused scene as a JSON line (benchmarks, recordings)")
 
     @model_validator(mode="after")
     def _resolve(self) -> Settings:

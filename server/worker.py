@@ -6,14 +6,24 @@ import logging
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from api.camera import CameraModel
+from api.rest import SceneState
 from server.fusion.types import Frameset, FusionOutput, Pipeline
 from server.logs import kv
 
 log = logging.getLogger(__name__)
+
+
+def with_frameset_facts(scene: SceneState, frameset: Frameset) -> SceneState:
+    """Stamp the scene with what only the frameset knows: its sensors and replayed frame number."""
+    frames = [v.percepts.source_frame for v in frameset.views.values() if v.percepts.source_frame >= 0]
+    source_frame = Counter(frames).most_common(1)[0][0] if frames else None
+    return scene.model_copy(update={"sensors_in_frameset": sorted(frameset.views),
+                                    "source_frame": source_frame})
 
 
 @dataclass(frozen=True)
@@ -78,5 +88,6 @@ class PipelineWorker:
                 continue
             if not output.fusion_ms:
                 output.fusion_ms = (time.perf_counter() - t0) * 1e3
+            output.scene = with_frameset_facts(output.scene, job.frameset)
             self.processed_total += 1
             self._on_output(output)

@@ -39,7 +39,8 @@ class ProcessGroup:
     log_dir: Path
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
 
-    def start(self, name: str, cmd: Sequence[str], env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    def start(self, name: str, cmd: Sequence[str],
+              env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
@@ -125,7 +126,8 @@ def start_server(group: ProcessGroup, *, port: int, data_dir: Path, admin_token:
     return base_url
 
 
-def register_sensor(base_url: str, admin_token: str, sensor_id: str, token: str, kind: str = "static") -> None:
+def register_sensor(base_url: str, admin_token: str, sensor_id: str, token: str,
+                    kind: str = "static") -> None:
     """Register a sensor with a known token; an existing registration with that id is kept."""
     r = httpx.post(f"{base_url}{API}/sensors", json={"sensor_id": sensor_id, "kind": kind, "token": token},
                    headers={"Authorization": f"Bearer {admin_token}"}, timeout=10.0)

@@ -21,8 +21,8 @@ from api.messages import (
     Hello,
     HelloAck,
     Notice,
-    PersonPercept,
     Percepts,
+    PersonPercept,
     SensorStatus,
 )
 
@@ -127,7 +127,8 @@ def test_invalid_percepts_name_the_field(mutate, field: str) -> None:
     assert any(field in ".".join(map(str, e["loc"])) for e in err.value.errors())
 
 
-@pytest.mark.parametrize("payload", [b"\xc1\xff garbage", b"\x93\x01\x02\x03", "{not json", '{"type": "nope"}'])
+@pytest.mark.parametrize(
+    "payload", [b"\xc1\xff garbage", b"\x93\x01\x02\x03", "{not json", '{"type": "nope"}'])
 def test_garbage_is_refused(payload) -> None:
     with pytest.raises((DecodeError, ValidationError)):
         decode(payload)
