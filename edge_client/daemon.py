@@ -1,0 +1,281 @@
+"""The sensor process: source → perception → link, and feedback back into perception.
+
+Threads and the loop:
+- the source's `frames()` blocks (it is paced in real time), so it runs in a capture thread that
+  hands each frame to the event loop;
+- perception runs in a one-thread executor. If it is still busy when a new frame arrives, the
+  waiting frame is replaced (newest wins) and counted as dropped, so latency never builds up;
+- the link (socket, reconnects, buffering), feedback handling and the 1 Hz status run on the loop.
+
+Local autonomy: nothing here waits for the backend. While it is away the sensor keeps perceiving
+(without feedback), the link buffers boundedly and resumes by itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from api.camera import Extrinsics, Intrinsics
+from api.messages import Capability, Feedback, Hello, Percepts, SensorStatus
+from edge_client.link import SensorLink
+from edge_client.recording import PerceptRecorder, RecordingHeader
+from edge_client.settings import Settings
+from edge_client.sources.base import Perception, Source, SourceFrame
+
+log = logging.getLogger(__name__)
+
+_MAX_REPORTED_DELAY_S = 60.0  # Percepts.feedback_delay_s is bounded by the contract
+
+
+class MovingAverage:
+    """Exponential moving average: value ← value + w·(sample − value), starting at `initial`."""
+
+    def __init__(self, initial: float, weight: float) -> None:
+        self.value = initial
+        self.weight = weight
+        self.samples = 0
+
+    def update(self, sample: float) -> float:
+        self.value += self.weight * (sample - self.value)
+        self.samples += 1
+        return self.value
+
+
+class FeedbackLog:
+    """JSON lines, one per received feedback, with its arrival time at the sensor (benchmarks)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self._file: IO[str] = Path(path).open("w", encoding="utf-8")
+
+    def write(self, feedback: Feedback, arrival_time_s: float) -> None:
+        self._file.write(json.dumps({
+            "arrival_time_s": arrival_time_s,
+            "source_capture_time_s": feedback.source_capture_time_s,
+            "capture_time_s": feedback.capture_time_s,
+            "server_time_s": feedback.server_time_s,
+            "frameset_id": feedback.frameset_id,
+            "persons": len(feedback.persons),
+            "round_trip_ms": (arrival_time_s - feedback.source_capture_time_s) * 1e3,
+        }) + "\n")
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@dataclass
+class SensorSummary:
+    """What one run did; printed as the last line (JSON) of `smartedge sensor`."""
+
+    sensor_id: str
+    frames_captured: int = 0
+    frames_perceived: int = 0
+    frames_dropped: int = 0  # perception was busy: a newer frame replaced this one
+    perception_errors: int = 0
+    percepts_recorded: int = 0
+    feedback_delay_s: float = 0.0
+    link: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+
+class Sensor:
+    """One edge sensor. `await run()` until the source ends, a limit is hit or `request_stop()`."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        source: Source,
+        perception: Perception,
+        *,
+        camera: tuple[Intrinsics, Extrinsics | None] | None = None,
+        record_path: str | Path | None = None,
+        feedback_log_path: str | Path | None = None,
+        duration_s: float | None = None,
+        max_frames: int | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.settings = settings
+        self.source = source
+        self.perception = perception
+        intrinsics, extrinsics = (source.intrinsics, source.extrinsics_guess) if camera is None else camera
+        self.hello = Hello(
+            sensor_id=settings.sensor_id, kind=settings.kind, intrinsics=intrinsics,
+            extrinsics_guess=extrinsics, capabilities=[Capability.keypoints], encoding=settings.encoding,
+            nominal_rate_hz=min(1000.0, max(1e-3, source.nominal_rate_hz)),
+        )
+        self.link = SensorLink(settings, self.hello, on_feedback=self._on_feedback, clock=clock)
+        self.duration_s = duration_s
+        self.max_frames = max_frames
+        self._clock = clock
+        self._record_path = record_path
+        self._feedback_log_path = feedback_log_path
+        self._recorder: PerceptRecorder | None = None
+        self._feedback_log: FeedbackLog | None = None
+        self.feedback_delay = MovingAverage(settings.feedback_delay_initial_s,
+                                            settings.feedback_delay_smoothing)
+        self.latest_feedback: Feedback | None = None
+        self.summary = SensorSummary(sensor_id=settings.sensor_id)
+        self._pending: SourceFrame | None = None
+        self._source_done = False
+        self._frame_ready = asyncio.Event()
+        self._stop = asyncio.Event()
+        self._stop_reason = ""
+        self._capture_stop = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def request_stop(self, reason: str = "shutdown") -> None:
+        """Stop soon (safe to call from a signal handler on the loop)."""
+        if not self._stop.is_set():
+            self._stop_reason = reason
+            log.info("stopping: %s", reason)
+        self._capture_stop.set()
+        self._stop.set()
+        self._frame_ready.set()
+
+    async def run(self) -> SensorSummary:
+        self._loop = asyncio.get_running_loop()
+        if self._record_path is not None:
+            header = RecordingHeader(self.settings.sensor_id, self.hello.intrinsics,
+                                     self.hello.extrinsics_guess)
+            self._recorder = PerceptRecorder(self._record_path, header)
+        if self._feedback_log_path is not None:
+            self._feedback_log = FeedbackLog(self._feedback_log_path)
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
+        capture = threading.Thread(target=self._capture, name="capture", daemon=True)
+        link_task = asyncio.create_task(self.link.run(), name="link")
+        status_task = asyncio.create_task(self._status_loop(), name="status")
+        capture.start()
+        try:
+            perceive_task = asyncio.create_task(self._perceive_loop(executor), name="perceive")
+            try:
+                await asyncio.wait_for(asyncio.shield(perceive_task), self.duration_s)
+            except TimeoutError:
+                self.request_stop(f"duration {self.duration_s} s reached")
+                await perceive_task
+        finally:
+            self.request_stop(self._stop_reason or "shutdown")
+            self.source.close()
+            status_task.cancel()
+            if self.link.connected and self.link.buffered:
+                await self.link.drain(self.settings.drain_timeout_s)
+            self.link.stop(self._stop_reason)
+            await asyncio.gather(link_task, status_task, return_exceptions=True)
+            await asyncio.to_thread(capture.join, 2.0)
+            executor.shutdown(wait=False)
+            if self._recorder is not None:
+                self.summary.percepts_recorded = self._recorder.count
+                self._recorder.close()
+            if self._feedback_log is not None:
+                self._feedback_log.close()
+        self.summary.feedback_delay_s = self.feedback_delay.value
+        self.summary.link = asdict(self.link.stats)
+        return self.summary
+
+    # --- capture thread -------------------------------------------------------------------
+
+    def _capture(self) -> None:
+        assert self._loop is not None
+        try:
+            for frame in self.source.frames():
+                if self._capture_stop.is_set():
+                    break
+                self._call_on_loop(self._on_frame, frame)
+        except Exception:
+            log.exception("the source failed; stopping")
+        finally:
+            self._call_on_loop(self._on_source_end)
+
+    def _call_on_loop(self, fn: Callable[..., None], *args: Any) -> None:
+        assert self._loop is not None
+        try:
+            self._loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # the loop is already closed: the process is exiting
+            pass
+
+    # --- on the loop ---------------------------------------------------------------------
+
+    def _on_frame(self, frame: SourceFrame) -> None:
+        self.summary.frames_captured += 1
+        if self._pending is not None:
+            self.summary.frames_dropped += 1
+        self._pending = frame
+        self._frame_ready.set()
+
+    def _on_source_end(self) -> None:
+        self._source_done = True
+        self._frame_ready.set()
+
+    def _on_feedback(self, feedback: Feedback, arrival_time_s: float) -> None:
+        delay_s = arrival_time_s - feedback.source_capture_time_s
+        if 0.0 <= delay_s <= _MAX_REPORTED_DELAY_S:  # a negative delay means unsynchronised clocks
+            self.feedback_delay.update(delay_s)
+        self.latest_feedback = feedback
+        if self._feedback_log is not None:
+            self._feedback_log.write(feedback, arrival_time_s)
+
+    async def _perceive_loop(self, executor: ThreadPoolExecutor) -> None:
+        loop = asyncio.get_running_loop()
+        while not self._stop.is_set():
+            if self._pending is None:
+                if self._source_done:
+                    self.request_stop("the source ended")
+                    break
+                self._frame_ready.clear()
+                await self._frame_ready.wait()
+                continue
+            frame, self._pending = self._pending, None
+            percepts = await loop.run_in_executor(executor, self._perceive, frame, self.latest_feedback,
+                                                  self.feedback_delay.value)
+            if percepts is None:
+                continue
+            self.summary.frames_perceived += 1
+            self.link.send_percepts(percepts)
+            if self.max_frames is not None and self.summary.frames_perceived >= self.max_frames:
+                self.request_stop(f"{self.max_frames} frames perceived")
+
+    def _perceive(
+        self, frame: SourceFrame, feedback: Feedback | None, feedback_delay_s: float
+    ) -> Percepts | None:
+        """Perception thread: one frame → Percepts (recorded here, off the loop)."""
+        try:
+            persons = self.perception.perceive(frame, feedback)
+            percepts = Percepts(
+                frame_index=frame.frame_index, capture_time_s=frame.capture_time_s,
+                sent_time_s=self._clock(), persons=persons,
+                feedback_delay_s=min(_MAX_REPORTED_DELAY_S, max(0.0, feedback_delay_s)),
+                source_frame=frame.source_frame,
+            )
+        except Exception:
+            self.summary.perception_errors += 1
+            log.exception("perception failed on frame %d; frame skipped", frame.frame_index)
+            return None
+        if self._recorder is not None:
+            self._recorder.write(percepts)
+        return percepts
+
+    async def _status_loop(self) -> None:
+        period_s = self.settings.status_period_s
+        last_t, last_n = time.monotonic(), 0
+        while True:
+            await asyncio.sleep(period_s)
+            now, n = time.monotonic(), self.summary.frames_perceived
+            status = SensorStatus(
+                fps=(n - last_n) / max(now - last_t, 1e-6),
+                latency_ms=self.link.stats.send_latency_s * 1e3,
+                dropped_frames=self.summary.frames_dropped + self.link.stats.percepts_dropped,
+                buffered=self.link.buffered,
+                feedback_delay_s=self.feedback_delay.value,
+            )
+            last_t, last_n = now, n
+            self.link.send_status(status)
+            log.debug("status %s", status.model_dump_json())

@@ -1,0 +1,119 @@
+"""A simulated camera: one camera of the deterministic simulated world, paced in real time.
+
+All sensor processes of one simulated world must agree on its state without talking to each
+other, so time is shared through a *world epoch*: an absolute time (seconds since 1970) at which
+the world's time is 0. The simulated time of a capture is `capture_time_s − world_epoch_s`, and
+captures fall on the grid `world_epoch_s + k / rate_hz`: every sensor at the same rate captures at
+the same instants (like hardware-triggered cameras) and frame k is the same instant everywhere.
+`default_world_epoch_s()` is the start of the current UTC hour — processes started within the
+same hour agree by default; orchestrators (demo, bench) pass one epoch to all of them.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any, Protocol
+
+from api.camera import Extrinsics, Intrinsics
+from edge_client.sources.base import SourceFrame
+
+_EPOCH_GRID_S = 3600.0
+
+
+def default_world_epoch_s(now_s: float | None = None) -> float:
+    """floor(now / 1 h) · 1 h: the start of the current UTC hour."""
+    t = time.time() if now_s is None else now_s
+    return math.floor(t / _EPOCH_GRID_S) * _EPOCH_GRID_S
+
+
+class SimWorld(Protocol):
+    """What the source needs of edge_client.sim's World."""
+
+    cameras: Any  # camera_id -> camera with .intrinsics and .T_world_camera (4×4)
+
+    def observe(self, camera_id: str, t: float, frame_index: int) -> Any: ...
+
+
+def make_world(scene: str, n_persons: int, seed: int, n_cameras: int | None) -> SimWorld:
+    """The simulator's World for a scene name (imported lazily: the simulator is heavy)."""
+    from edge_client.sim.world import World  # noqa: PLC0415 - optional heavy dependency
+
+    kwargs: dict[str, Any] = {}
+    if n_cameras is not None:
+        kwargs["n_cameras"] = n_cameras
+    return World(scene, n_persons=n_persons, seed=seed, **kwargs)  # type: ignore[no-any-return]
+
+
+class SimSource:
+    """Frames of one simulated camera; payload = the observation's top-down candidates.
+
+    Ground truth never goes into the payload: `SourceFrame.extra["observation"]` holds the whole
+    observation (with its ground truth) for benchmarks, and `extra["sim_time_s"]` the world time.
+    """
+
+    def __init__(
+        self,
+        scene: str,
+        camera_id: str,
+        n_persons: int = 6,
+        seed: int = 1,
+        rate_hz: float = 30.0,
+        t0: float | None = None,
+        world_epoch_s: float | None = None,
+        n_cameras: int | None = None,
+        world: SimWorld | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        self.world = world if world is not None else make_world(scene, n_persons, seed, n_cameras)
+        if camera_id not in self.world.cameras:
+            known = ", ".join(sorted(self.world.cameras))
+            raise ValueError(f"scene {scene!r} has no camera {camera_id!r}; it has: {known}")
+        self.scene = scene
+        self.camera_id = camera_id
+        camera = self.world.cameras[camera_id]
+        self.intrinsics: Intrinsics = camera.intrinsics
+        self.extrinsics_guess: Extrinsics | None = Extrinsics.from_matrix(camera.T_world_camera)
+        self.nominal_rate_hz = rate_hz
+        self._clock = clock
+        now_s = clock()
+        self.world_epoch_s = default_world_epoch_s(now_s) if world_epoch_s is None else world_epoch_s
+        start_s = now_s if t0 is None else t0
+        # The first grid instant at or after t0 (and not before the epoch: a future epoch is waited for).
+        self._first_tick = max(0, math.ceil((start_s - self.world_epoch_s) * rate_hz - 1e-9))
+        self.skipped_frames = 0
+        self._closed = threading.Event()
+
+    def capture_time_s(self, tick: int) -> float:
+        return self.world_epoch_s + tick / self.nominal_rate_hz
+
+    def frames(self) -> Iterator[SourceFrame]:
+        tick = self._first_tick
+        while not self._closed.is_set():
+            wait_s = self.capture_time_s(tick) - self._clock()
+            if wait_s > 0:
+                if self._closed.wait(wait_s):
+                    return
+            else:
+                # A capture that is more than a frame late was missed (the simulator was slow):
+                # a real camera would not have taken it either.
+                behind = math.floor(-wait_s * self.nominal_rate_hz)
+                self.skipped_frames += behind
+                tick += behind
+            capture_time_s = self.capture_time_s(tick)
+            sim_time_s = capture_time_s - self.world_epoch_s
+            observation = self.world.observe(self.camera_id, sim_time_s, tick)
+            yield SourceFrame(
+                frame_index=tick,
+                capture_time_s=capture_time_s,
+                payload=list(observation.candidates),
+                extra={"sim_time_s": sim_time_s, "observation": observation},
+            )
+            tick += 1
+
+    def close(self) -> None:
+        self._closed.set()

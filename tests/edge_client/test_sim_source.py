@@ -1,0 +1,92 @@
+"""SimSource: grid-aligned capture times from a shared world epoch, candidates as payload."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+from edge_samples import EXTRINSICS, INTRINSICS
+
+from edge_client.perception.candidates import TopDownCandidates
+from edge_client.sources.sim import SimSource, default_world_epoch_s
+
+
+@dataclass
+class FakeCamera:
+    intrinsics: Any = INTRINSICS
+    T_world_camera: Any = field(default_factory=lambda: np.asarray(EXTRINSICS.T_world_camera))
+
+
+@dataclass
+class FakeObservation:
+    candidates: list[TopDownCandidates]
+    t_s: float
+    gt_xyz_world_m: Any = None
+
+
+class FakeWorld:
+    def __init__(self) -> None:
+        self.cameras = {"cam_0": FakeCamera(), "cam_1": FakeCamera()}
+        self.calls: list[tuple[str, float, int]] = []
+
+    def observe(self, camera_id: str, t: float, frame_index: int) -> FakeObservation:
+        self.calls.append((camera_id, t, frame_index))
+        cand = TopDownCandidates(np.array([0.0, 0, 10, 10]), 0.9, np.zeros((17, 2, 2)), np.ones((17, 2)))
+        return FakeObservation([cand], t, gt_xyz_world_m=np.zeros((1, 19, 3)))
+
+
+def take(source: SimSource, n: int) -> list[Any]:
+    out = []
+    for f in source.frames():
+        out.append(f)
+        if len(out) == n:
+            source.close()
+    return out
+
+
+def test_frames_sit_on_the_epoch_grid_and_are_paced() -> None:
+    world = FakeWorld()
+    epoch_s = time.time() - 100.0
+    source = SimSource("room", "cam_1", rate_hz=50.0, world_epoch_s=epoch_s, world=world)
+    assert source.intrinsics == INTRINSICS and source.extrinsics_guess == EXTRINSICS
+    t_start = time.time()
+    frames = take(source, 6)
+    assert time.time() - t_start == pytest.approx(5 / 50.0, abs=0.04), "real-time paced"
+    ticks = [f.frame_index for f in frames]
+    assert ticks == list(range(ticks[0], ticks[0] + 6))
+    assert [f.capture_time_s for f in frames] == pytest.approx([epoch_s + k / 50.0 for k in ticks])
+    assert all(f.capture_time_s <= time.time() for f in frames), "never delivered before its capture"
+    assert [c[1] for c in world.calls] == pytest.approx([f.capture_time_s - epoch_s for f in frames])
+    assert all(c[0] == "cam_1" and c[2] == f.frame_index for c, f in zip(world.calls, frames, strict=True))
+    assert all(isinstance(f.payload[0], TopDownCandidates) for f in frames)
+    assert frames[0].extra["observation"].gt_xyz_world_m is not None, "ground truth stays in extra"
+
+
+def test_two_sensors_of_one_world_capture_the_same_instants() -> None:
+    epoch_s = time.time() - 10.0
+    source_a = SimSource("room", "cam_0", rate_hz=30.0, world_epoch_s=epoch_s, world=FakeWorld())
+    source_b = SimSource("room", "cam_1", rate_hz=30.0, world_epoch_s=epoch_s, world=FakeWorld())
+    a, b = take(source_a, 3), take(source_b, 3)
+    shared = {f.frame_index: f.capture_time_s for f in a}
+    common = [f for f in b if f.frame_index in shared]
+    assert common, "started within one frame period of each other"
+    assert all(shared[f.frame_index] == f.capture_time_s for f in common), "bit-identical capture times"
+
+
+def test_unknown_camera_and_default_epoch() -> None:
+    with pytest.raises(ValueError, match="no camera 'cam_9'; it has: cam_0, cam_1"):
+        SimSource("room", "cam_9", world=FakeWorld())
+    assert default_world_epoch_s(7300.5) == 7200.0
+    source = SimSource("room", "cam_0", world=FakeWorld())
+    assert source.world_epoch_s == default_world_epoch_s()
+
+
+def test_real_world_frames_have_candidates() -> None:
+    source = SimSource("room", "cam_0", n_persons=3, seed=2, rate_hz=30.0, n_cameras=4)
+    frames = take(source, 2)
+    assert source.world.n_persons == 3
+    assert all(isinstance(c, TopDownCandidates) for f in frames for c in f.payload)
+    assert frames[0].extra["sim_time_s"] == pytest.approx(frames[0].capture_time_s - source.world_epoch_s)
