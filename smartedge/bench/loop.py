@@ -1,0 +1,142 @@
+"""`smartedge bench loop`: the real sensor ⇄ backend loop over loopback.
+
+Starts the backend and N real sensor processes (simulated cameras), streams for `--duration`
+seconds and measures: percepts accepted by the backend vs produced by the sensors, bytes per
+person per frame in both encodings (the sensors' own recordings re-encoded exactly as the socket
+does), capture → feedback-arrival latency at the sensors, and the backend's CPU use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import secrets
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import psutil
+
+from api.codec import encode
+from api.messages import Encoding
+from edge_client.recording import iter_percepts
+from smartedge.bench.report import percentiles, print_summary, print_table
+from smartedge.orchestrate import (
+    API,
+    ProcessGroup,
+    free_port,
+    register_sensor,
+    smartedge_command,
+    start_server,
+)
+
+WARMUP_S = 2.0  # all sensors connect and the first framesets settle before latency counts
+
+
+def _bytes_per_person(recordings: list[Path]) -> dict[str, float | None]:
+    sizes = {Encoding.json: 0, Encoding.msgpack: 0}
+    persons = 0
+    for path in recordings:
+        for percepts in iter_percepts(path):
+            if not percepts.persons:
+                continue
+            persons += len(percepts.persons)
+            for enc in sizes:
+                payload = encode(percepts, enc)
+                sizes[enc] += len(payload.encode() if isinstance(payload, str) else payload)
+    return {"json": round(sizes[Encoding.json] / persons, 1) if persons else None,
+            "binary": round(sizes[Encoding.msgpack] / persons, 1) if persons else None}
+
+
+def _latencies_ms(logs: list[Path], after_capture_s: float) -> list[float]:
+    out = []
+    for path in logs:
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines():
+            rec = json.loads(line)
+            if rec["source_capture_time_s"] >= after_capture_s:
+                out.append(rec["round_trip_ms"])
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    from edge_client.sim.world import World
+
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="smartedge-bench-loop-"))
+    work.mkdir(parents=True, exist_ok=True)
+    world = World("room", args.persons, seed=1, n_cameras=args.sensors)
+    camera_ids = sorted(world.cameras, key=lambda c: int(c.split("_")[-1]))[: args.sensors]
+    admin = secrets.token_urlsafe(32)
+    epoch_s = math.floor(time.time())
+    print(f"bench loop: {args.sensors} sensors × {args.rate:g} Hz, {args.persons} persons, "
+          f"{args.duration:g} s, pipeline {args.pipeline}, work dir {work}", file=sys.stderr, flush=True)
+    with ProcessGroup(work / "logs") as group:
+        base_url = start_server(group, port=free_port(), data_dir=work / "server", admin_token=admin,
+                                pipeline=args.pipeline)
+        server_proc = psutil.Process(group.procs["server"].pid)
+        tokens = {cid: secrets.token_urlsafe(24) for cid in camera_ids}
+        for cid in camera_ids:
+            register_sensor(base_url, admin, cid, tokens[cid])
+            cam_file = work / f"{cid}.json"
+            cam_file.write_text(json.dumps(world.camera_file_dict(cid)))
+            group.start(f"sensor-{cid}", smartedge_command(
+                "sensor", "--server", base_url, "--id", cid, "--camera", str(cam_file),
+                "--source", f"sim:room?persons={args.persons}&seed=1&cameras={args.sensors}",
+                "--rate", str(args.rate), "--sim-epoch", str(epoch_s), "--encoding", args.encoding,
+                "--duration", str(args.duration + WARMUP_S), "--record", str(work / f"{cid}.rec.jsonl"),
+                "--feedback-log", str(work / f"{cid}.fb.jsonl")),
+                env={"SMARTEDGE_SENSOR_TOKEN": tokens[cid]})
+        started_s = time.time()
+        time.sleep(WARMUP_S)
+        server_proc.cpu_percent(None)
+        cpu_t0 = time.monotonic()
+        deadline = time.monotonic() + args.duration + 30.0
+        sensors = [n for n in group.procs if n.startswith("sensor-")]
+        cpu_percent: float | None = None
+        cpu_window_s = 0.0
+        while any(group.procs[n].poll() is None for n in sensors) and time.monotonic() < deadline:
+            time.sleep(0.25)
+            # CPU over the streaming window only, not the shutdown of the sensors.
+            if cpu_percent is None and time.monotonic() - cpu_t0 >= args.duration - 0.5:
+                cpu_percent = server_proc.cpu_percent(None)
+                cpu_window_s = time.monotonic() - cpu_t0
+        if cpu_percent is None:
+            cpu_percent = server_proc.cpu_percent(None)
+            cpu_window_s = time.monotonic() - cpu_t0
+        failed = [n for n in sensors if group.procs[n].returncode not in (0, None)]
+        time.sleep(0.5)  # let the last percepts land
+        infos = httpx.get(f"{base_url}{API}/sensors", headers={"Authorization": f"Bearer {admin}"},
+                          timeout=10).json()
+    if failed:
+        for name in failed:
+            print(f"{name} failed:\n{group.tail(name)}", file=sys.stderr)
+    accepted = sum(i["percepts_total"] for i in infos if i["sensor_id"] in tokens)
+    recordings = [work / f"{cid}.rec.jsonl" for cid in camera_ids]
+    produced = sum(sum(1 for _ in iter_percepts(p)) for p in recordings if p.exists())
+    latency = percentiles(_latencies_ms([work / f"{cid}.fb.jsonl" for cid in camera_ids],
+                                        started_s + WARMUP_S))
+    bpp = _bytes_per_person(recordings)
+    summary = {
+        "sensors": args.sensors, "rate_hz": args.rate, "persons": args.persons, "duration_s": args.duration,
+        "pipeline": args.pipeline, "percepts_sent": produced, "percepts_accepted": accepted,
+        "accepted_ratio": round(accepted / produced, 4) if produced else None,
+        "bytes_per_person_frame": bpp,
+        "feedback_latency_ms": latency,
+        "server_cpu_percent": round(cpu_percent, 1),
+        "sensors_failed": len(failed),
+    }
+    print_table([
+        ("percepts sent / accepted", f"{produced} / {accepted} ({summary['accepted_ratio']})"),
+        ("percepts/s accepted", f"{accepted / (args.duration + WARMUP_S):.0f}"),
+        ("bytes per person-frame json", f"{bpp['json']}"),
+        ("bytes per person-frame msgpack", f"{bpp['binary']} (target ≤ 400)"),
+        ("feedback latency p50 / p95 ms", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 20)"),
+        ("server CPU %", f"{cpu_percent:.1f} over {cpu_window_s:.1f} s (100 % = one core)"),
+        ("sensor processes failed", str(len(failed))),
+    ], "smartedge bench loop")
+    print_summary(summary)
+    return 1 if failed or not produced else 0
