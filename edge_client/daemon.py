@@ -217,9 +217,14 @@ class Sensor:
 
     def _on_feedback(self, feedback: Feedback, arrival_time_s: float) -> None:
         delay_s = arrival_time_s - feedback.source_capture_time_s
-        if 0.0 <= delay_s <= _MAX_REPORTED_DELAY_S:  # a negative delay means unsynchronised clocks
+        # A negative delay means unsynchronised clocks; feedback for percepts that waited out an
+        # outage in the buffer measures the outage, not the loop.
+        if 0.0 <= delay_s <= _MAX_REPORTED_DELAY_S and not self.link.was_backlogged(
+                feedback.source_capture_time_s):
             self.feedback_delay.update(delay_s)
-        self.latest_feedback = feedback
+        latest = self.latest_feedback
+        if latest is None or feedback.capture_time_s >= latest.capture_time_s:
+            self.latest_feedback = feedback
         if self._feedback_log is not None:
             self._feedback_log.write(feedback, arrival_time_s)
 

@@ -113,6 +113,9 @@ class SensorLink:
         self._attempt = 0
         self._encoding: Encoding | None = None
         self._in_flight = False  # a percept is off the buffer but not yet on the socket
+        # Capture times of percepts that waited in the buffer (an outage): their feedback does not
+        # measure the live loop's delay.
+        self._backlog_captures: deque[float] = deque(maxlen=settings.buffer_max_percepts)
         self.stats = LinkStats()
 
     @property
@@ -146,6 +149,10 @@ class SensorLink:
         self._bye_reason = reason
         self._stop.set()
 
+    def was_backlogged(self, capture_time_s: float) -> bool:
+        """True when the percepts captured at `capture_time_s` were sent late, from the buffer."""
+        return capture_time_s in self._backlog_captures
+
     async def drain(self, timeout_s: float) -> bool:
         """Wait (at most `timeout_s`) until the buffer is flushed; True when it is empty."""
         deadline = time.monotonic() + timeout_s
@@ -158,6 +165,7 @@ class SensorLink:
         url = self._settings.stream_url()
         while not self._stop.is_set():
             fatal = False
+            connects_before = self.stats.connects
             try:
                 await self._session(url)
             except HandshakeRefusedError as e:
@@ -174,10 +182,13 @@ class SensorLink:
                           " (check the token and sensor id)" if fatal else "")
             except (OSError, TimeoutError, ConnectionClosed, InvalidHandshake, DecodeError,
                     ValidationError) as e:
-                self.stats.connect_failures += 1
-                log.log(logging.WARNING if self._attempt == 0 else logging.DEBUG,
-                        "backend %s unreachable (%s: %s); running autonomously, retrying",
-                        url, type(e).__name__, e)
+                if self.stats.connects > connects_before:
+                    log.warning("lost the backend %s (%s); running autonomously, reconnecting", url, e)
+                else:
+                    self.stats.connect_failures += 1
+                    log.log(logging.WARNING if self._attempt == 0 else logging.DEBUG,
+                            "backend %s unreachable (%s: %s); running autonomously, retrying",
+                            url, type(e).__name__, e)
             if self._stop.is_set():
                 break
             delay_s = self._next_delay_s(fatal)
@@ -291,6 +302,8 @@ class SensorLink:
                     self._in_flight = False
                 self.stats.percepts_sent += 1
                 latency_s = max(0.0, now_s - percepts.capture_time_s)
+                if latency_s > self._settings.feedback_max_age_s:
+                    self._backlog_captures.append(percepts.capture_time_s)
                 self.stats.send_latency_s += alpha * (latency_s - self.stats.send_latency_s)
                 if self._outbox:  # flushing a backlog: let frames and feedback through between sends
                     await asyncio.sleep(0)

@@ -169,6 +169,15 @@ def test_feedback_delay_is_a_moving_average_from_0_1_s() -> None:
     sensor._on_feedback(fb, 99.0)  # arrival before capture: unsynchronised clocks, not a sample
     assert sensor.feedback_delay.samples == 1
     assert sensor.latest_feedback is fb
+    older = fb.model_copy(update={"capture_time_s": 99.0, "source_capture_time_s": 99.95})
+    sensor._on_feedback(older, 100.03)
+    assert sensor.feedback_delay.samples == 2
+    assert sensor.latest_feedback is fb, "late feedback for an older frame does not replace newer"
+    sensor.link._backlog_captures.append(95.0)
+    backlogged = fb.model_copy(update={"source_capture_time_s": 95.0, "capture_time_s": 101.0})
+    sensor._on_feedback(backlogged, 100.04)
+    assert sensor.feedback_delay.samples == 2, "an outage's backlog is not a loop-delay sample"
+    assert sensor.latest_feedback is backlogged
     avg = MovingAverage(1.0, 0.5)
     assert avg.update(0.0) == 0.5 and avg.update(0.0) == 0.25
 

@@ -102,7 +102,7 @@ def test_reconnects_after_the_server_goes_away_and_delivers_the_buffer() -> None
     async def scenario() -> None:
         backend = FakeBackend(token=TOKEN)
         port = await backend.start()
-        link = SensorLink(settings(backend.url), hello())
+        link = SensorLink(settings(backend.url, feedback_max_age_s=0.2), hello())
         task = asyncio.create_task(link.run())
         await wait_until(lambda: link.connected)
         for i in range(3):
@@ -123,6 +123,9 @@ def test_reconnects_after_the_server_goes_away_and_delivers_the_buffer() -> None
         assert link.buffered == 0
         assert link.stats.connects == 2
         assert link.stats.percepts_sent == 8 and link.stats.percepts_dropped == 0
+        sent = backend.messages(Percepts)
+        assert [link.was_backlogged(p.capture_time_s) for p in sent] == [False] * 3 + [True] * 5, \
+            "feedback for percepts that waited out the outage is not a loop-delay sample"
         await stop_link(link, task)
         await backend.stop()
 
