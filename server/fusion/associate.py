@@ -79,21 +79,25 @@ def epipolar_distances(det: Detections, valid: NDArray[np.bool_]) -> NDArray[np.
     if N == 0:
         return np.zeros((0, 0))
     x = np.concatenate([det.xn, np.ones((N, det.xn.shape[1], 1))], axis=-1)  # (N, J, 3)
-    E = essential_matrices(det.P)[det.view][:, det.view]  # (M, N, 3, 3): from m's view into n's
-    lines = np.einsum("mnab,mjb->nmja", E, x)  # line in n's image of m's joint
-    num = np.abs(np.einsum("nja,nmja->nmj", x, lines))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d_nm = num / np.linalg.norm(lines[..., :2], axis=-1)  # distance in n of m's line
+    # Lines per (view, detection) first — V views ≪ N detections: lines[w, m, a, j] is the line in
+    # view w of m's joint j, scaled to unit normal so that |x · line| is a point-line distance.
+    E = essential_matrices(det.P)  # (V, V, 3, 3): E[a, b] maps points of a to lines in b
+    xT = np.swapaxes(x, 1, 2)  # (N, 3, J)
+    lines = np.matmul(np.swapaxes(E[det.view], 0, 1), xT[None])  # (V, M, 3, J)
+    norm = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)  # zero only within a view (E = 0)
+    lines = lines / np.where(norm > 0, norm, np.inf)[:, :, None]
+    L0, L1, L2 = lines[det.view, :, 0], lines[det.view, :, 1], lines[det.view, :, 2]  # (N, M, J)
+    d_nm = np.abs(det.xn[:, None, :, 0] * L0 + det.xn[:, None, :, 1] * L1 + L2)  # in n, of m's line
 
     has_depth = det.depth_m > 0
     if np.any(has_depth):
         d_nm = np.where(has_depth[None, :, :], _segment_distances(det, x, has_depth, d_nm), d_nm)
 
-    sym = 0.5 * (d_nm + np.swapaxes(d_nm, 0, 1))
-    both = valid[:, None, :] & valid[None, :, :]
-    count = both.sum(axis=-1)
-    with np.errstate(invalid="ignore"):
-        D = np.where(both, sym, 0.0).sum(axis=-1) / np.maximum(count, 1)
+    vf = valid.astype(np.float64)
+    both = vf[:, None, :] * vf[None, :, :]
+    count = vf @ vf.T
+    D = 0.5 * (np.einsum("nmj,nmj->nm", d_nm, both) + np.einsum("mnj,nmj->nm", d_nm, both))
+    D /= np.maximum(count, 1)
     same_view = det.view[:, None] == det.view[None, :]
     D[(count < MIN_COMMON_JOINTS) | same_view | ~np.isfinite(D)] = np.inf
     return D

@@ -4,7 +4,7 @@ its image (mean and covariance through the lens model by the unscented transform
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -34,10 +34,40 @@ class ProjectedTracks:
     visible: NDArray[np.bool_]
 
 
-def project_unscented(
-    camera: CameraModel, xyz_m: NDArray[np.float64], cov_m2: NDArray[np.float64], kappa: float = UT_KAPPA
+def project_batch(
+    cameras: Sequence[CameraModel], xyz_world_m: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """World points (S, ..., 3), one leading row per camera -> distorted pixels (S, ..., 2).
+
+    Same model as CameraModel.project (radial-tangential), vectorised over cameras; NaN where
+    z ≤ 1 cm.
+    """
+    S = len(cameras)
+    extra = (1,) * (xyz_world_m.ndim - 2)
+    R = np.stack([c.R_cw for c in cameras]).reshape(S, *extra, 3, 3)
+    t = np.stack([c.t_cw for c in cameras]).reshape(S, *extra, 3)
+    Kc = np.stack([c.K for c in cameras]).reshape(S, *extra, 3, 3)
+    k1, k2, p1, p2, k3 = np.moveaxis(np.stack([c.dist for c in cameras]).reshape(S, *extra, 5), -1, 0)
+    pc = np.einsum("...ij,...j->...i", R, xyz_world_m) + t
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = pc[..., 0] / z, pc[..., 1] / z
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    u = Kc[..., 0, 0] * xd + Kc[..., 0, 1] * yd + Kc[..., 0, 2]
+    v = Kc[..., 1, 1] * yd + Kc[..., 1, 2]
+    uv = np.stack([u, v], axis=-1)
+    return np.where((z > 0.01)[..., None], uv, np.nan)
+
+
+def project_unscented_multi(
+    cameras: Sequence[CameraModel], xyz_m: NDArray[np.float64], cov_m2: NDArray[np.float64],
+    kappa: float = UT_KAPPA,
 ) -> ProjectedTracks:
-    """Project world joints xyz_m (T, J, 3) with covariances (T, J, 3, 3) into distorted pixels.
+    """Project world joints xyz_m (S, T, J, 3) with covariances (S, T, J, 3, 3) into the distorted
+    pixels of camera s (S cameras) -> arrays with a leading S axis.
 
     A joint is visible when it and all its sigma points are in front of the camera and its mean
     lies within OUTSIDE_MARGIN_FRAC of the image size around the image.
@@ -45,43 +75,82 @@ def project_unscented(
     finite = np.isfinite(xyz_m[..., 0]) & np.all(np.isfinite(cov_m2), axis=(-1, -2))
     mean = np.where(finite[..., None], xyz_m, 0.0)
     cov = np.where(finite[..., None, None], cov_m2, np.eye(3) * 1e-6)
-    pts, w = sigma_points(mean, cov, kappa)  # (T, J, 7, 3)
-    uv_s = camera.project(pts)  # NaN behind the camera
+    pts, w = sigma_points(mean, cov, kappa)  # (S, T, J, 7, 3)
+    uv_s = project_batch(cameras, pts)  # NaN behind the camera
     in_front = np.all(np.isfinite(uv_s[..., 0]), axis=-1)
     uv, cov_px = weighted_moments(np.nan_to_num(uv_s), w)
-    W, H = camera.width_px, camera.height_px
+    W = np.array([c.width_px for c in cameras], dtype=np.float64).reshape(-1, 1, 1)
+    H = np.array([c.height_px for c in cameras], dtype=np.float64).reshape(-1, 1, 1)
     mx, my = OUTSIDE_MARGIN_FRAC * W, OUTSIDE_MARGIN_FRAC * H
     inside = (uv[..., 0] > -mx) & (uv[..., 0] < W - 1 + mx) & (uv[..., 1] > -my) & (uv[..., 1] < H - 1 + my)
     return ProjectedTracks(uv_px=uv, cov_px2=cov_px, visible=finite & in_front & inside)
 
 
+def project_unscented(
+    camera: CameraModel, xyz_m: NDArray[np.float64], cov_m2: NDArray[np.float64], kappa: float = UT_KAPPA
+) -> ProjectedTracks:
+    """One camera: xyz_m (T, J, 3), cov_m2 (T, J, 3, 3) -> uv (T, J, 2), cov (T, J, 2, 2), visible."""
+    p = project_unscented_multi([camera], xyz_m[None], cov_m2[None], kappa)
+    return ProjectedTracks(p.uv_px[0], p.cov_px2[0], p.visible[0])
+
+
 def feedback_persons(
-    track_ids: list[int], proj: ProjectedTracks, conf: NDArray[np.float64], occluded: NDArray[np.bool_]
+    track_ids: Sequence[int], proj: ProjectedTracks, conf: NDArray[np.float64], occluded: NDArray[np.bool_]
 ) -> list[FeedbackPerson]:
     """FeedbackPerson per track with at least one visible joint; invisible joints get zeros.
 
-    conf: (T, 17) fused confidence; occluded: (T, 17).
+    proj: one camera's (T, 17, …) arrays; conf: (T, 17) fused confidence; occluded: (T, 17).
     """
-    out: list[FeedbackPerson] = []
     vis = proj.visible
+    any_vis = vis.any(axis=1)
+    if not np.any(any_vis):
+        return []
     uv = np.where(vis[..., None], proj.uv_px, 0.0)
     cov = np.clip(proj.cov_px2, -MAX_COV_PX2, MAX_COV_PX2)
     cov3 = np.where(vis[..., None], np.stack([cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]], -1), 0.0)
     c = np.where(vis, np.clip(conf, 0.0, 1.0), 0.0)
-    for t, tid in enumerate(track_ids):
-        if not np.any(vis[t]):
-            continue
-        u = uv[t, vis[t]]
-        box = [float(u[:, 0].min()), float(u[:, 1].min()), float(u[:, 0].max()), float(u[:, 1].max())]
-        # model_construct: every field is built here from finite, range-checked arrays.
-        out.append(FeedbackPerson.model_construct(
-            track_id=int(tid), box_px=box, uv_px=uv[t].tolist(), cov_px2=cov3[t].tolist(),
-            confidence=c[t].tolist(), occluded=[bool(o) for o in occluded[t]]))
+    big = np.where(vis[..., None], uv, np.inf)
+    lo = big.min(axis=1)
+    hi = np.where(vis[..., None], uv, -np.inf).max(axis=1)
+    boxes = np.concatenate([lo, hi], axis=1).tolist()
+    uv_l, cov_l, c_l, occ_l = uv.tolist(), cov3.tolist(), c.tolist(), occluded.tolist()
+    # model_construct: every field is built here from finite, range-checked arrays.
+    return [FeedbackPerson.model_construct(track_id=int(track_ids[t]), box_px=boxes[t], uv_px=uv_l[t],
+                                           cov_px2=cov_l[t], confidence=c_l[t], occluded=occ_l[t])
+            for t in np.flatnonzero(any_vis)]
+
+
+def build_feedback_batch(
+    sensor_ids: Sequence[str], cameras: Sequence[CameraModel], track_ids: Sequence[int],
+    xyz_m: NDArray[np.float64], cov_m2: NDArray[np.float64], conf: NDArray[np.float64], *,
+    frameset_id: int, capture_time_s: Sequence[float], source_capture_time_s: Sequence[float], now_s: float,
+    occlusion: OcclusionTest | None = None,
+) -> dict[str, Feedback]:
+    """Feedback for S sensors from tracks predicted to each sensor's `capture_time_s`.
+
+    xyz_m: (S, T, 17, 3), cov_m2: (S, T, 17, 3, 3) COCO joints of the T tracks as predicted for each
+    sensor; conf: (T, 17).
+    """
+    T = len(track_ids)
+    if T:
+        proj = project_unscented_multi(cameras, xyz_m, cov_m2)
+    out: dict[str, Feedback] = {}
+    for s, sid in enumerate(sensor_ids):
+        if T:
+            occ = occlusion(sid, xyz_m[s]) if occlusion is not None else np.zeros((T, N_COCO), bool)
+            persons = feedback_persons(
+                track_ids, ProjectedTracks(proj.uv_px[s], proj.cov_px2[s], proj.visible[s]), conf, occ)
+        else:
+            persons = []
+        out[sid] = Feedback.model_construct(
+            frameset_id=int(frameset_id), capture_time_s=float(capture_time_s[s]),
+            source_capture_time_s=float(source_capture_time_s[s]), server_time_s=float(now_s),
+            persons=persons)
     return out
 
 
 def build_feedback(
-    sensor_id: str, camera: CameraModel, track_ids: list[int], xyz_m: NDArray[np.float64],
+    sensor_id: str, camera: CameraModel, track_ids: Sequence[int], xyz_m: NDArray[np.float64],
     cov_m2: NDArray[np.float64], conf: NDArray[np.float64], *, frameset_id: int, capture_time_s: float,
     source_capture_time_s: float, now_s: float, occlusion: OcclusionTest | None = None,
 ) -> Feedback:
@@ -89,11 +158,7 @@ def build_feedback(
 
     xyz_m: (T, 17, 3), cov_m2: (T, 17, 3, 3), conf: (T, 17) COCO joints of the tracks.
     """
-    T = len(track_ids)
-    proj = project_unscented(camera, xyz_m, cov_m2) if T else ProjectedTracks(
-        np.zeros((0, N_COCO, 2)), np.zeros((0, N_COCO, 2, 2)), np.zeros((0, N_COCO), bool))
-    occ = occlusion(sensor_id, xyz_m) if (occlusion is not None and T) else np.zeros((T, N_COCO), bool)
-    persons = feedback_persons(track_ids, proj, conf, occ)
-    return Feedback.model_construct(
-        frameset_id=int(frameset_id), capture_time_s=float(capture_time_s),
-        source_capture_time_s=float(source_capture_time_s), server_time_s=float(now_s), persons=persons)
+    return build_feedback_batch(
+        [sensor_id], [camera], track_ids, xyz_m[None], cov_m2[None], conf, frameset_id=frameset_id,
+        capture_time_s=[capture_time_s], source_capture_time_s=[source_capture_time_s], now_s=now_s,
+        occlusion=occlusion)[sensor_id]

@@ -16,12 +16,13 @@ from numpy.typing import NDArray
 
 from api.camera import CameraModel
 from api.joints import N_BODY, N_COCO, PELVIS
+from api.messages import Feedback
 from api.rest import Person3D, SceneState
 from server.fusion import sanity
 from server.fusion.associate import associate
 from server.fusion.detections import stack_detections
-from server.fusion.feedback import OcclusionTest, build_feedback
-from server.fusion.skeleton import SkeletonInput, body_from_coco, default_bones, refine
+from server.fusion.feedback import OcclusionTest, build_feedback_batch
+from server.fusion.skeleton import SkeletonInput, SkeletonSolver, body_from_coco, default_bones, refine
 from server.fusion.track import Track, Tracker, VelocityModel
 from server.fusion.triangulate import triangulate
 from server.fusion.types import Frameset, FusionOutput
@@ -46,6 +47,7 @@ class FusionSettings:
     max_feet_above_floor_m: float = sanity.MAX_FEET_ABOVE_FLOOR_M
     merge_dist_m: float = sanity.MERGE_MEAN_DIST_M
     personal_bones: bool = False
+    skeleton_solver: SkeletonSolver = "numpy"  # same graph and LM as "gtsam", ~7× faster (skeleton.py)
     velocity_model: VelocityModel = "kf"
     accel_psd: float = 4.0
     death_s: float = 1.0
@@ -87,7 +89,7 @@ class FusionPipeline:
         det = stack_detections(frameset, cameras)
 
         # 1. association, seeded by the tracks' predictions
-        pred, _ = self.tracker.predict(t)
+        pred, pred_cov = self.tracker.predict(t)
         usable = (det.conf >= s.min_joint_conf).sum(axis=1) >= s.min_view_joints
         assoc = associate(det, usable, pred[:, :N_COCO] if s.seed_from_tracks else None,
                           epipolar_gate=s.epipolar_gate, seed_gate=s.seed_gate,
@@ -109,28 +111,30 @@ class FusionPipeline:
         xyz_body, cov_body, conf_body = xyz_body[keep], cov_body[keep], conf_body[keep]
 
         # 3. skeleton graph, initialised from the assigned tracks' predictions
-        assignment = self.tracker.assign(xyz_body, t)
-        skel_in = self._skeleton_input(xyz_body, cov_body, assignment, t)
-        skel = refine(skel_in)
+        assignment = self.tracker.assign(xyz_body, t, pred)
+        skel_in = self._skeleton_input(xyz_body, cov_body, assignment, pred, pred_cov)
+        skel = refine(skel_in, s.skeleton_solver)
 
         # 4. tracking
         self.tracker.update(t, assignment, skel, xyz_body, conf_body)
         published = self.tracker.published(t, s.publish_unseen_s)
 
         # 5. scene and feedback
+        x_pub, c_pub = self.tracker.predict_tracks(published, t)
         scene = SceneState(frameset_id=frameset.frameset_id, capture_time_s=t,
-                           persons=[self._person3d(tr, t) for tr in published],
+                           persons=[self._person3d(tr, x_pub[i], c_pub[i]) for i, tr in enumerate(published)],
                            sensors_in_frameset=list(det.sensor_ids))
-        feedback = {}
-        if s.feedback:
-            for sid in det.sensor_ids:
-                view_t = frameset.views[sid].percepts.capture_time_s
-                t_fb = view_t + pipeline_delay_s.get(sid, s.default_pipeline_delay_s)
-                xyz, cov, conf = self._predict_coco(published, t_fb)
-                feedback[sid] = build_feedback(
-                    sid, cameras[sid], [tr.track_id for tr in published], xyz, cov, conf,
-                    frameset_id=frameset.frameset_id, capture_time_s=t_fb, source_capture_time_s=view_t,
-                    now_s=now_s, occlusion=self.occlusion)
+        feedback: dict[str, Feedback] = {}
+        if s.feedback and det.sensor_ids:
+            view_t = det.capture_time_s
+            t_fb = view_t + np.array([pipeline_delay_s.get(sid, s.default_pipeline_delay_s)
+                                      for sid in det.sensor_ids])
+            x_fb, c_fb = self.tracker.predict_tracks(published, t_fb)  # (S, T, 19, …)
+            conf = np.stack([tr.conf[:N_COCO] for tr in published]) if published else np.zeros((0, N_COCO))
+            feedback = build_feedback_batch(
+                det.sensor_ids, det.cameras, [tr.track_id for tr in published], x_fb[:, :, :N_COCO],
+                c_fb[:, :, :N_COCO], conf, frameset_id=frameset.frameset_id, capture_time_s=t_fb.tolist(),
+                source_capture_time_s=view_t.tolist(), now_s=now_s, occlusion=self.occlusion)
         fusion_ms = (time.perf_counter() - t_start) * 1e3
         scene.fusion_ms = fusion_ms
         return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms)
@@ -138,32 +142,26 @@ class FusionPipeline:
     # ---- helpers --------------------------------------------------------------------------------
     def _skeleton_input(
         self, xyz_body: NDArray[np.float64], cov_body: NDArray[np.float64], assignment: NDArray[np.int64],
-        t: float,
+        pred: NDArray[np.float64], pred_cov: NDArray[np.float64],
     ) -> SkeletonInput:
+        """Skeleton graph input; pred/pred_cov: (T, 19, …) all tracks predicted to the frameset time."""
         K = xyz_body.shape[0]
-        pred_x = np.full((K, N_BODY, 3), np.nan)
-        pred_c = np.full((K, N_BODY, 3, 3), np.nan)
+        has = assignment >= 0
+        idx = np.where(has, assignment, 0)
+        if len(pred):
+            pred_x = np.where(has[:, None, None], pred[idx], np.nan)
+            pred_c = np.where(has[:, None, None, None], pred_cov[idx], np.nan)
+        else:
+            pred_x, pred_c = np.full((K, N_BODY, 3), np.nan), np.full((K, N_BODY, 3, 3), np.nan)
         bone_mean, bone_sigma = default_bones(K)
-        for k, ti in enumerate(assignment):
-            if ti < 0:
-                continue
-            tr = self.tracker.tracks[int(ti)]
-            pred_x[k], pred_c[k] = self.tracker.predict_track(tr, t)
-            bone_mean[k], bone_sigma[k] = tr.bones(self.settings.personal_bones)
+        if self.settings.personal_bones:
+            for k in np.flatnonzero(has):
+                bone_mean[k], bone_sigma[k] = self.tracker.tracks[int(assignment[k])].bones(True)
         return SkeletonInput(xyz_body, cov_body, pred_x, pred_c, bone_mean, bone_sigma)
 
-    def _predict_coco(
-        self, tracks: Sequence[Track], t: float
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        if not tracks:
-            return np.zeros((0, N_COCO, 3)), np.zeros((0, N_COCO, 3, 3)), np.zeros((0, N_COCO))
-        x, c = self.tracker.predict_tracks(list(tracks), t)
-        xyz, cov = x[:, :N_COCO], c[:, :N_COCO]
-        conf = np.stack([tr.conf[:N_COCO] for tr in tracks])
-        return xyz, cov, conf
-
-    def _person3d(self, tr: Track, t: float) -> Person3D:
-        x, c = self.tracker.predict_track(tr, t)
+    @staticmethod
+    def _person3d(tr: Track, x: NDArray[np.float64], c: NDArray[np.float64]) -> Person3D:
+        """x (19, 3), c (19, 3, 3): the track at the frameset time."""
         ok = np.isfinite(x[:, 0]) & np.all(np.isfinite(c), axis=(1, 2))
         sigma = np.sqrt(np.maximum(np.linalg.eigvalsh(np.where(ok[:, None, None], c, np.eye(3)))[:, -1], 0))
         v = tr.v[PELVIS]

@@ -121,16 +121,19 @@ class Tracker:
 
     # ---- prediction ---------------------------------------------------------------------------
     def predict_tracks(
-        self, tracks: list[Track], t: float
+        self, tracks: list[Track], t: float | NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Tracks predicted to time t: joints (T, 19, 3) and position covariance (T, 19, 3, 3).
+        """Tracks predicted to time t (scalar, or (S,) times for S targets at once).
 
-        KF: with F = [[I, Δt I], [0, I]] the position block of F P Fᵀ + Q is
+        Returns joints (T, 19, 3) and position covariance (T, 19, 3, 3), with a leading S axis when
+        t is an array. KF: with F = [[I, Δt I], [0, I]] the position block of F P Fᵀ + Q is
         Pxx + Δt (Pxv + Pvx) + Δt² Pvv + q Δt³/3 I. Moving average: last covariance + 0.12² I.
         """
+        lead = np.shape(t)
         if not tracks:
-            return np.zeros((0, N_BODY, 3)), np.zeros((0, N_BODY, 3, 3))
-        dt = np.array([t - tr.time_s for tr in tracks])[:, None, None]
+            return np.zeros((*lead, 0, N_BODY, 3)), np.zeros((*lead, 0, N_BODY, 3, 3))
+        t_arr = np.asarray(t, dtype=np.float64)[..., None]
+        dt = (t_arr - np.array([tr.time_s for tr in tracks]))[..., None, None]  # (..., T, 1, 1)
         x = np.stack([tr.x for tr in tracks]) + dt * np.stack([tr.v for tr in tracks])
         P = np.stack([tr.P for tr in tracks])
         dt4 = dt[..., None]
@@ -138,7 +141,7 @@ class Tracker:
             cov = (P[..., :3, :3] + dt4 * (P[..., :3, 3:] + P[..., 3:, :3]) + dt4**2 * P[..., 3:, 3:]
                    + self.accel_psd * np.abs(dt4) ** 3 / 3 * np.eye(3))
         else:
-            cov = P[..., :3, :3] + MA_PRED_VAR_M2 * np.eye(3)
+            cov = np.broadcast_to(P[..., :3, :3] + MA_PRED_VAR_M2 * np.eye(3), (*lead, *P.shape[:2], 3, 3))
         return x, cov
 
     def predict_track(self, tr: Track, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -151,13 +154,19 @@ class Tracker:
         return self.predict_tracks(self.tracks, t)
 
     # ---- assignment -------------------------------------------------------------------------
-    def assign(self, xyz_body: NDArray[np.float64], t: float) -> NDArray[np.int64]:
-        """Track index (into self.tracks) for each person (K, 19, 3) at time t, -1 = new person."""
+    def assign(
+        self, xyz_body: NDArray[np.float64], t: float, pred: NDArray[np.float64] | None = None
+    ) -> NDArray[np.int64]:
+        """Track index (into self.tracks) for each person (K, 19, 3) at time t, -1 = new person.
+
+        pred: (T, 19, 3) the tracks already predicted to t (computed here when None).
+        """
         K, T = xyz_body.shape[0], len(self.tracks)
         out = np.full(K, -1, dtype=np.int64)
         if K == 0 or T == 0:
             return out
-        pred, _ = self.predict(t)
+        if pred is None:
+            pred, _ = self.predict(t)
         D = mean_joint_distance(xyz_body, pred)
         gate = self.gate_m + self.gate_sigma_v_mps * np.array([t - tr.last_seen_s for tr in self.tracks])
         cost = D / gate[None, :]
@@ -220,11 +229,15 @@ class Tracker:
                 Kg = P[upd, :, :3] @ np.linalg.inv(S)  # (n, 6, 3)
                 innov = z[upd] - x[upd, :3]
                 x[upd] += np.einsum("nij,nj->ni", Kg, innov)
-                P[upd] = P[upd] - Kg @ P[upd, :3, :]
+                Pu = P[upd] - Kg @ P[upd, :3, :]
+                P[upd] = 0.5 * (Pu + np.swapaxes(Pu, 1, 2))
             # Unmeasured joints follow the skeleton (prediction pulled by the bones).
             pos_only = est & ~meas & ~fresh
+            # The prediction–skeleton correlation is unknown: drop the cross terms (keeps P PSD).
             x[pos_only, :3] = z[pos_only]
             P[pos_only, :3, :3] = R[pos_only]
+            P[pos_only, :3, 3:] = 0.0
+            P[pos_only, 3:, :3] = 0.0
             if np.any(fresh):
                 known_v = np.isfinite(tr.x[:, 0])
                 v0 = np.mean(x[known_v, 3:], axis=0) if np.any(known_v) else np.zeros(3)

@@ -15,6 +15,21 @@ UT_KAPPA: Final = 0.5
 _CHOL_JITTER: Final = 1e-12
 
 
+def psd_sqrt(cov: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A square root L (L Lᵀ = cov) of symmetric PSD matrices (..., n, n).
+
+    Cholesky when every matrix is positive definite; otherwise (round-off made one slightly
+    indefinite) the symmetric eigen-square-root with negative eigenvalues clipped to zero.
+    """
+    n = cov.shape[-1]
+    sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    try:
+        return np.linalg.cholesky(sym + _CHOL_JITTER * np.eye(n))
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(sym)
+        return V * np.sqrt(np.maximum(w, 0.0))[..., None, :]
+
+
 def sigma_points(
     mean: NDArray[np.float64], cov: NDArray[np.float64], kappa: float = UT_KAPPA
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -24,7 +39,7 @@ def sigma_points(
     mean ± columns of sqrt((n+κ)·cov) — and weights (2n+1,) summing to one.
     """
     n = mean.shape[-1]
-    L = np.linalg.cholesky((n + kappa) * cov + _CHOL_JITTER * np.eye(n))
+    L = psd_sqrt((n + kappa) * cov)
     cols = np.swapaxes(L, -1, -2)  # (..., n, n): row i = column i of L
     m = mean[..., None, :]
     points = np.concatenate([m, m + cols, m - cols], axis=-2)

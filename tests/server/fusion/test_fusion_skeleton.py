@@ -77,3 +77,23 @@ def test_marginal_covariances_shrink_with_bones() -> None:
     without = marginal_covariances(xyz, prior, ok, bs, np.zeros((1, len(BONE_PAIRS)), bool))
     np.testing.assert_allclose(without[0], prior[0])
     assert np.all(np.trace(with_bones[0], axis1=1, axis2=2) < np.trace(prior[0], axis1=1, axis2=2))
+
+
+def test_numpy_solver_equals_gtsam() -> None:
+    rng = np.random.default_rng(4)
+    body = np.stack([standing_body(s) for s in (0.9, 1.0, 1.1)])
+    xyz = body + rng.normal(0, 0.03, body.shape)
+    xyz[0, B["l_wrist"]] = np.nan
+    xyz[1, [B["nose"], B["l_eye"], B["r_eye"]]] = np.nan
+    pred = body + rng.normal(0, 0.02, body.shape)
+    pred[2] = np.nan  # person 2 has no track
+    inp = _input(xyz, 0.03, pred=pred)
+    # run both to convergence: they find the same optimum and the same marginals
+    a = refine(inp, solver="numpy", relative_tol=1e-12)
+    b = refine(inp, solver="gtsam", relative_tol=1e-12)
+    np.testing.assert_allclose(a.xyz_m, b.xyz_m, atol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(a.cov_m2, b.cov_m2, rtol=1e-4, atol=1e-10, equal_nan=True)
+    # with the production tolerance they agree to well below a millimetre
+    c = refine(inp, solver="numpy")
+    d = refine(inp, solver="gtsam")
+    np.testing.assert_allclose(c.xyz_m, d.xyz_m, atol=1e-3, equal_nan=True)
