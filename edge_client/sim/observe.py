@@ -3,7 +3,8 @@
 The model, per camera frame (all vectorised over persons × joints):
 - projection with the camera's distortion (api.camera.CameraModel.project);
 - occlusion: the segment camera → joint meets a furniture box (slab test) or a sphere of another
-  person's body (spheres on joints, bones and torso);
+  person's body (spheres on joints, bones and torso); the face is hidden from behind, the far ear
+  from the side;
 - a person is detected when enough of it is in view (and not randomly missed); its box is the
   extent of its keypoints, padded;
 - per joint: Gaussian pixel noise σ = min(σ_max, σ0 + k_d·depth + k_b·blur) (blur = pixel streak
@@ -52,7 +53,7 @@ class NoiseModel:
     conf_range: tuple[float, float] = (0.3, 0.95)  # visible joints stay within this
     full_size_px: float = 300.0  # box height at which a person gets the top confidence
     dropout_p: float = 0.03
-    swap_p: float = 0.03  # per person and left/right joint pair
+    swap_p: float = 0.01  # per person and left/right joint pair (~8 % of persons have one)
     second_candidate_p: float = 0.5
     miss_p: float = 0.02  # a detectable person is missed
     min_visible_joints: int = 4
@@ -69,8 +70,8 @@ class SimObservation:
     each (-1 = false positive); candidate_swapped (N, 17) joints whose top candidate is the
     left/right partner's location. Ground truth over all P world persons: gt_person_ids (P,),
     gt_xyz_world_m (P, 19, 3) BODY19, gt_uv_px (P, 17, 2) distorted pixels (NaN behind the camera),
-    gt_in_image (P, 17), gt_occluded (P, 17) (by furniture or another person), gt_visible =
-    in image and not occluded.
+    gt_in_image (P, 17), gt_occluded (P, 17) (in the image but hidden by furniture, another person
+    or the own head), gt_visible = in image and not occluded.
     """
 
     camera_id: str
@@ -201,6 +202,30 @@ def person_occlusion(
     return hidden
 
 
+# Facing-away threshold: cosine between the head's forward direction and the camera's view of it.
+_FACE_AWAY_COS: Final = 0.2
+_FAR_EAR_COS: Final = 0.5
+
+
+def head_self_occlusion(center_m: NDArray[np.float64], body_m: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Face joints hidden by the person's own head: body_m (P, 19, 3) -> (P, 17).
+
+    Seen from behind (the camera's horizontal view direction within ~78° of the face's forward
+    direction), nose and eyes are hidden; seen from the side, the far ear is.
+    """
+    hidden = np.zeros((body_m.shape[0], N_COCO), dtype=bool)
+    fwd = (body_m[:, B["nose"]] - body_m[:, B["neck"]])[:, :2]
+    left = (body_m[:, B["l_ear"]] - body_m[:, B["r_ear"]])[:, :2]
+    view = (body_m[:, B["nose"]] - center_m)[:, :2]
+    view /= np.maximum(np.linalg.norm(view, axis=-1, keepdims=True), 1e-9)
+    away = np.einsum("pc,pc->p", fwd, view) / np.maximum(np.linalg.norm(fwd, axis=-1), 1e-9)
+    side = np.einsum("pc,pc->p", left, view) / np.maximum(np.linalg.norm(left, axis=-1), 1e-9)
+    hidden[:, [B["nose"], B["l_eye"], B["r_eye"]]] = (away > _FACE_AWAY_COS)[:, None]
+    hidden[:, B["l_ear"]] = side > _FAR_EAR_COS
+    hidden[:, B["r_ear"]] = side < -_FAR_EAR_COS
+    return hidden
+
+
 def observe_frame(
     camera: SimCamera,
     t_s: float,
@@ -226,6 +251,7 @@ def observe_frame(
     blur = np.linalg.norm(uv - uv_all[1], axis=-1)
     C = model.center_world_m
     occluded = box_occlusion(C, J, boxes_m) | person_occlusion(C, J, xyz_world_m)
+    occluded |= head_self_occlusion(C, xyz_world_m)
     occluded &= inside
     visible = inside & ~occluded
 

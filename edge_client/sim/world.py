@@ -42,12 +42,15 @@ class World:
             raise ValueError(f"unknown scene {scene!r}; expected one of {SCENES}")
         if n_persons < 0:
             raise ValueError("n_persons must be ≥ 0")
+        if seed < 0:
+            raise ValueError("seed must be ≥ 0 (it seeds numpy SeedSequences)")
         self.seed = int(seed)
         self.n_persons = n_persons
         self.noise = noise or NoiseModel()
         self.data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
         if scene == "room":
-            self.scene: Scene = room_scene(n_cameras or DEFAULT_ROOM_CAMERAS, self.data_dir)
+            n = DEFAULT_ROOM_CAMERAS if n_cameras is None else n_cameras
+            self.scene: Scene = room_scene(n, self.data_dir)
         else:
             if not (self.data_dir / "bonn_lab" / "camera_extrinsics_reference.yaml").is_file():
                 raise FileNotFoundError(f"lab scene needs {self.data_dir / 'bonn_lab'}")
@@ -87,8 +90,14 @@ class World:
         return X.copy()
 
     def observe(self, camera_id: str, t_s: float, frame_index: int) -> SimObservation:
-        """Detector output and ground truth of camera `camera_id` for the frame at t_s."""
-        cam = self.cameras[camera_id]
+        """Detector output and ground truth of camera `camera_id` for the frame at t_s.
+
+        frame_index (≥ 0) seeds the frame's noise together with the world seed and the camera
+        index, so the same (camera, frame) always gives the same detections.
+        """
+        cam = self._camera(camera_id)
+        if frame_index < 0:
+            raise ValueError("frame_index must be ≥ 0")
         P = self.n_persons
         # Both instants in one batch: the joints now and at the start of the exposure (blur).
         both = pose_joints(np.tile(self.bone_lengths_m, (2, 1)),
@@ -100,5 +109,12 @@ class World:
 
     def camera_file_dict(self, camera_id: str) -> dict[str, Any]:
         """Content of a camera file for `camera_id`: {"intrinsics": …, "T_world_camera": 4×4 list}."""
-        cam = self.cameras[camera_id]
+        cam = self._camera(camera_id)
         return {"intrinsics": cam.intrinsics.model_dump(), "T_world_camera": cam.T_world_camera.tolist()}
+
+    def _camera(self, camera_id: str) -> SimCamera:
+        try:
+            return self.cameras[camera_id]
+        except KeyError:
+            have = ", ".join(self.cameras)
+            raise KeyError(f"unknown camera {camera_id!r}; this world has {have}") from None

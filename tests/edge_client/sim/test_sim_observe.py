@@ -11,7 +11,13 @@ from api.camera import CameraModel
 from api.joints import COCO_FLIP, N_COCO, B
 from edge_client.sim import NoiseModel, SimObservation, World
 from edge_client.sim.bodies import PoseParams, pose_joints, sample_bones
-from edge_client.sim.observe import box_occlusion, joint_sigma_px, observe_frame, person_occlusion
+from edge_client.sim.observe import (
+    box_occlusion,
+    head_self_occlusion,
+    joint_sigma_px,
+    observe_frame,
+    person_occlusion,
+)
 from edge_client.sim.scenes import BUILTIN_INTRINSICS, SimCamera, look_at
 
 QUIET = NoiseModel(dropout_p=0.0, swap_p=0.0, miss_p=0.0, false_positive_p=0.0, second_candidate_p=0.0)
@@ -196,3 +202,23 @@ def test_world_observations_are_consistent_and_reproducible() -> None:
         ea = a.candidates[0].uv_px[:, 0] - a.gt_uv_px[pid]
         ec = c.candidates[c.candidate_person_ids.tolist().index(pid)].uv_px[:, 0] - c.gt_uv_px[pid]
         assert not np.allclose(ea, ec)
+
+
+def test_the_own_head_hides_the_face_from_behind_and_the_far_ear_from_the_side() -> None:
+    cam = _camera(center=(0.0, 0.0, 1.6), target=(4.0, 0.0, 1.5))
+    C = cam.model.center_world_m
+    face = [B["nose"], B["l_eye"], B["r_eye"]]
+    towards, away, left_side = (_people([(4.0, 0.0)], heading=h) for h in (np.pi, 0.0, np.pi / 2))
+    assert not head_self_occlusion(C, towards)[0].any()
+    assert head_self_occlusion(C, away)[0, face].all()
+    # Facing +y, the body's left is -x, towards the camera: the right ear is the far one.
+    side = head_self_occlusion(C, left_side)[0]
+    assert side[B["r_ear"]] and not side[B["l_ear"]] and not side[face].any()
+
+
+def test_an_empty_world_observes_nothing_but_false_positives() -> None:
+    w = World("room", 0, seed=1, noise=replace(QUIET, false_positive_p=1.0))
+    assert w.joints_world_m(3.0).shape == (0, 19, 3)
+    o = w.observe("cam_0", 3.0, 90)
+    assert o.gt_uv_px.shape == (0, N_COCO, 2)
+    assert o.candidate_person_ids.tolist() == [-1]

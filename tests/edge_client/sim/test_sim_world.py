@@ -154,3 +154,10 @@ def test_bad_arguments_are_refused() -> None:
         World("room", 2, n_cameras=17)
     with pytest.raises(FileNotFoundError):
         World("lab", 2, data_dir="/nonexistent")
+    with pytest.raises(ValueError, match="seed"):
+        World("room", 2, seed=-1)
+    w = World("room", 2, n_cameras=4)
+    with pytest.raises(KeyError, match="cam_9"):
+        w.observe("cam_9", 0.0, 0)
+    with pytest.raises(ValueError, match="frame_index"):
+        w.observe("cam_1", 0.0, -1)
