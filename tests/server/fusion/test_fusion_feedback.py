@@ -50,3 +50,27 @@ def test_joints_behind_camera_are_skipped_and_message_is_valid() -> None:
     assert p.confidence[3] == 0.0 and p.confidence[0] == 0.8
     assert again.capture_time_s == 1.1 and again.source_capture_time_s == 1.0 and again.server_time_s == 1.05
     assert p.box_px[0] == min(uv[0] for uv, c in zip(p.uv_px, p.confidence, strict=True) if c > 0)
+
+
+def test_slightly_indefinite_covariance_still_projects() -> None:
+    # round-off in a filter can leave a covariance a hair indefinite; the UT must not fail on it
+    cam = ring_cameras(3)["cam00"]
+    X = scene_bodies(walkers(1), 0.0)[:, :17]
+    cov = np.tile(np.diag([1e-4, 1e-4, -1e-12]), (1, 17, 1, 1))
+    proj = project_unscented(cam, X, cov)
+    assert np.isfinite(proj.cov_px2).all() and proj.visible.all()
+
+
+def test_multi_camera_projection_equals_per_camera() -> None:
+    from server.fusion.feedback import project_unscented_multi
+
+    cams = list(ring_cameras(4).values())
+    X = scene_bodies(walkers(2), 0.2)[:, :17]
+    cov = np.tile(np.eye(3) * 4e-4, (*X.shape[:2], 1, 1))
+    multi = project_unscented_multi(cams, np.broadcast_to(X, (4, *X.shape)),
+                                    np.broadcast_to(cov, (4, *cov.shape)))
+    for s, cam in enumerate(cams):
+        one = project_unscented(cam, X, cov)
+        np.testing.assert_allclose(multi.uv_px[s], one.uv_px)
+        np.testing.assert_allclose(multi.cov_px2[s], one.cov_px2)
+        np.testing.assert_allclose(multi.uv_px[s], cam.project(X), atol=0.5)
