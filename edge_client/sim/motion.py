@@ -81,6 +81,23 @@ def evaluate_segments(
     return xy, heading, speed, rows[:, D0] + s, sit
 
 
+def segment_xy(rows: NDArray[np.float64], t_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Only the floor positions xy_m (N, 2) of `evaluate_segments` (the planner's hot path)."""
+    T = rows[:, TACT]
+    tw = np.minimum(np.maximum(t_s - rows[:, T0] - rows[:, TTURN], 0.0), T)
+    v, tr = rows[:, VCRUISE], rows[:, TRAMP]
+    s = np.where(
+        tw < tr,
+        0.5 * (v / tr) * tw * tw,
+        np.where(tw > T - tr, rows[:, LEN] - 0.5 * (v / tr) * (T - tw) ** 2, 0.5 * v * tr + v * (tw - tr)),
+    )
+    return rows[:, X0:Y0 + 1] + s[:, None] * rows[:, DX:DY + 1]
+
+
+def _last_at_or_before(col: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.int64]:
+    return np.minimum(np.maximum(np.searchsorted(col, t, side="right") - 1, 0), col.shape[0] - 1)
+
+
 def _wrap(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
@@ -127,8 +144,7 @@ class MotionPlans:
         if n == 0:
             return np.broadcast_to(self._end_pos[p], (t_s.shape[0], 2)).copy()
         t = np.minimum(t_s, self._end[p])
-        idx = np.clip(np.searchsorted(self._rows[p][:n, T0], t, side="right") - 1, 0, n - 1)
-        return evaluate_segments(self._rows[p][idx], t)[0]
+        return segment_xy(self._rows[p][_last_at_or_before(self._rows[p][:n, T0], t)], t)
 
     def _index(self, p: int, t: float) -> int:
         """Index of person p's segment containing t (the last one starting at or before t)."""
@@ -199,19 +215,15 @@ class MotionPlans:
         horizon = max(t1, float(self._end[others].max())) if others.any() else t1
         ts = np.arange(t0, horizon + COLLISION_DT_S, COLLISION_DT_S)
         seg = np.stack(rows)
-        idx = np.clip(np.searchsorted(seg[:, T0], ts, side="right") - 1, 0, len(rows) - 1)
-        mine = evaluate_segments(seg[idx], np.minimum(ts, t1))[0]
+        mine = segment_xy(seg[_last_at_or_before(seg[:, T0], ts)], np.minimum(ts, t1))
         qs = [q for q in range(self.n_persons) if q != p and self._n[q] > 0]
         if not qs:
             return True
         # All other people at all sample times in one evaluation.
         t_q = [np.minimum(ts, self._end[q]) for q in qs]
-        seg_q = [
-            self._rows[q][np.clip(np.searchsorted(self._rows[q][: self._n[q], T0], tq, side="right") - 1,
-                                  0, self._n[q] - 1)]
-            for q, tq in zip(qs, t_q, strict=True)
-        ]
-        theirs = evaluate_segments(np.concatenate(seg_q), np.concatenate(t_q))[0].reshape(len(qs), -1, 2)
+        seg_q = [self._rows[q][_last_at_or_before(self._rows[q][: self._n[q], T0], tq)]
+                 for q, tq in zip(qs, t_q, strict=True)]
+        theirs = segment_xy(np.concatenate(seg_q), np.concatenate(t_q)).reshape(len(qs), -1, 2)
         d = np.linalg.norm(theirs - mine[None], axis=-1)  # (Q, T)
         return not np.any((d < PERSON_CLEARANCE_M) & (d < d[:, :1] - 0.05))
 
@@ -220,9 +232,10 @@ class MotionPlans:
             self._rows[p] = np.concatenate([self._rows[p], np.zeros_like(self._rows[p])])
         self._rows[p][self._n[p]] = row
         self._n[p] += 1
-        xy, psi, _, dist, _ = evaluate_segments(row[None], np.array([np.inf]))
         self._end[p] = row[T0] + row[TTURN] + row[TACT]
-        self._end_pos[p], self._end_psi[p], self._end_dist[p] = xy[0], psi[0], dist[0]
+        self._end_pos[p] = row[X0:Y0 + 1] + row[LEN] * row[DX:DY + 1]
+        self._end_psi[p] = row[PSI0] + row[DPSI]
+        self._end_dist[p] = row[D0] + row[LEN]
 
     def _extend(self, p: int) -> None:
         rng = self._rngs[p]

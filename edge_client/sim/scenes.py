@@ -90,8 +90,8 @@ class Scene:
         ij = np.floor((xy_m - self.grid_origin_xy_m) / self.cell_m).astype(np.int64)
         nx, ny = self.free.shape
         inside = (ij[..., 0] >= 0) & (ij[..., 0] < nx) & (ij[..., 1] >= 0) & (ij[..., 1] < ny)
-        i = np.clip(ij[..., 0], 0, nx - 1)
-        j = np.clip(ij[..., 1], 0, ny - 1)
+        i = np.minimum(np.maximum(ij[..., 0], 0), nx - 1)
+        j = np.minimum(np.maximum(ij[..., 1], 0), ny - 1)
         return inside & self.free[i, j]
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import subprocess
 import sys
 import textwrap
@@ -38,22 +39,24 @@ def test_same_seed_same_world_whatever_the_query_order() -> None:
         assert np.array_equal(ca.box_px, cb.box_px) and ca.score == cb.score
 
 
+def _digest(w: World) -> str:
+    X = np.stack([w.joints_world_m(t) for t in (300.0, 61.5, 7.25, 0.0)][::-1])
+    o = w.observe("cam_3", 61.5, 1845)
+    parts = [X.tobytes(), o.candidate_person_ids.tobytes()]
+    parts += [c.uv_px.tobytes() + c.conf.tobytes() + c.box_px.tobytes() for c in o.candidates]
+    return hashlib.sha256(b"".join(parts)).hexdigest()
+
+
 def test_same_seed_agrees_across_processes() -> None:
     code = textwrap.dedent(
         """
-        import hashlib, numpy as np
         from edge_client.sim import World
-        w = World("room", 6, seed=5)
-        X = np.stack([w.joints_world_m(t) for t in (0.0, 7.25, 61.5, 300.0)])
-        print(hashlib.sha256(X.tobytes()).hexdigest())
+        from tests.edge_client.sim.test_sim_world import _digest
+        print(_digest(World("room", 6, seed=5)))
         """
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
-    w = World("room", 6, seed=5)
-    X = np.stack([w.joints_world_m(t) for t in (300.0, 61.5, 7.25, 0.0)][::-1])
-    import hashlib
-
-    assert out.stdout.strip() == hashlib.sha256(X.tobytes()).hexdigest()
+    assert out.stdout.strip() == _digest(World("room", 6, seed=5))
 
 
 def test_different_seeds_differ() -> None:
