@@ -27,8 +27,9 @@ SIZE_CORRELATION: Final = 0.8
 # the simulated spread of any bone at this fraction of its mean so faces stay plausible.
 MAX_RELATIVE_SIGMA: Final = 0.25
 
-# Gait (Winter, "Biomechanics and Motor Control of Human Movement": hip flexion ±25–30°, knee
-# up to ~60° in swing, arm swing ±20° at normal speed ~1.3 m/s, stride ≈ 1.6 leg lengths).
+# Gait: typical textbook values for level walking (e.g. Winter, "Biomechanics and Motor Control of
+# Human Movement"): hip flexion/extension ±25°, knee up to ~55–60° in swing, arm swing ±20° at a
+# normal ~1.3 m/s, stride (two steps) ≈ 1.6 leg lengths.
 NORMAL_SPEED_M_S: Final = 1.3
 HIP_SWING_RAD: Final = np.deg2rad(25.0)
 KNEE_FLEX_RAD: Final = np.deg2rad(55.0)
@@ -38,6 +39,10 @@ TORSO_LEAN_RAD: Final = np.deg2rad(6.0)  # forward lean at normal speed
 STRIDE_PER_LEG_LENGTH: Final = 1.6
 
 _BONE_INDEX = {(a, b): i for i, (a, b, _, _) in enumerate(BONES)}
+# The nose sits this fraction of the neck–nose bone above the neck (its direction's z component).
+_NOSE_RISE: Final = 0.94
+
+
 def _lr_partner(j: int) -> int:
     name = BODY19[j]
     if name.startswith("l_"):
@@ -47,9 +52,9 @@ def _lr_partner(j: int) -> int:
     return j
 
 
-# Left and right bones share one sample (bodies are symmetric).
 def _mirror_index() -> NDArray[np.int64]:
-    """For every bone, the index of its left/right mirror (itself for centre bones)."""
+    """For every bone, the index of its left/right mirror (itself for centre bones); left and
+    right bones share one sample (bodies are symmetric)."""
     out = np.arange(len(BONES))
     for i, (a, b, _, _) in enumerate(BONES):
         out[i] = _BONE_INDEX[(_lr_partner(a), _lr_partner(b))]
@@ -72,7 +77,7 @@ def body_height_m(bones_m: NDArray[np.float64]) -> NDArray[np.float64]:
         + b[..., bone("r_knee", "r_ankle")]
         + b[..., bone("r_hip", "r_knee")]
         + b[..., bone("pelvis", "neck")]
-        + 0.94 * b[..., bone("neck", "nose")]
+        + _NOSE_RISE * b[..., bone("neck", "nose")]
         + CROWN_ABOVE_NOSE_M
     )
 
@@ -156,7 +161,7 @@ _SIDE_Y: Final = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])  # (2, 3) left, r
 _MIRROR_Y: Final = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, 1.0]])
 # Face directions in the body frame (unit): nose from neck, eyes from nose, ears from eyes (left;
 # the right side mirrors y).
-_NOSE_DIR: Final = _unit((0.35, 0.0, 0.94))
+_NOSE_DIR: Final = _unit((0.35, 0.0, _NOSE_RISE))
 _EYE_DIRS: Final = _unit((0.0, 0.55, 0.83)) * _MIRROR_Y
 _EAR_DIRS: Final = _unit((-0.75, 0.66, 0.0)) * _MIRROR_Y
 SEATED_ARM_RAD: Final = np.deg2rad(20.0)

@@ -55,7 +55,8 @@ class NoiseModel:
     dropout_p: float = 0.03
     swap_p: float = 0.01  # per person and left/right joint pair (~8 % of persons have one)
     second_candidate_p: float = 0.5
-    miss_p: float = 0.02  # a detectable person is missed
+    miss_p: float = 0.02  # a detectable person is missed …
+    occluded_miss_gain: float = 0.5  # … plus this × (occluded share of its in-image joints)²
     min_visible_joints: int = 4
     min_box_height_px: float = 20.0
     false_positive_p: float = 0.05  # per frame
@@ -257,8 +258,8 @@ def observe_frame(
 
     # One batch of random numbers per frame (cheap, and a fixed draw order per frame).
     gauss = rng.standard_normal((P, N_COCO, 2))
-    U = rng.random((P, N_COCO, 8))
-    Up = rng.random((P, 6))
+    U = rng.random((P, N_COCO, 7))
+    Up = rng.random((P, 2))
     Upair = rng.random((P, _LR_PAIRS.shape[0]))
 
     sigma = np.where(inside, joint_sigma_px(nm, z, blur, occluded), 0.0)
@@ -308,11 +309,12 @@ def observe_frame(
     cand_uv[..., 1] = np.clip(cand_uv[..., 1], 0.0, h - 1.0)
 
     n_valid = (cand_conf[:, :, 0] > 0).sum(axis=1)
+    occ_frac = occluded.sum(axis=1) / np.maximum(inside.sum(axis=1), 1)
     detected = (
         (visible.sum(axis=1) >= nm.min_visible_joints)
         & (n_valid >= nm.min_visible_joints)
         & (box_h >= nm.min_box_height_px)
-        & (Up[:, 0] >= nm.miss_p)
+        & (Up[:, 0] >= nm.miss_p + nm.occluded_miss_gain * occ_frac**2)
     )
 
     # Boxes: the extent of the top candidates, padded (more above the head), inside the image.

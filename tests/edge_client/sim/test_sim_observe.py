@@ -86,8 +86,22 @@ def test_a_box_between_camera_and_person_lowers_confidences() -> None:
             o.candidates[0].conf[legs, 0] > 0
         ]
         for o in hid
+        if o.candidates
     ])
     assert np.median(err_hid) > 2.0 * np.median(err_free)
+
+
+def test_mostly_hidden_people_are_missed_more_often() -> None:
+    cam = _camera()
+    X = _people([(4.0, 0.0)])
+    wall = np.array([[3.3, -1.0, 0.0, 3.6, 1.0, 1.45]])  # only head and shoulders show
+    obs = [_observe(cam, X, f, wall) for f in range(200)]
+    frac = obs[0].gt_occluded[0].mean()
+    assert frac > 0.5
+    missed = np.mean([not o.candidates for o in obs])
+    expected = QUIET.occluded_miss_gain * frac**2
+    assert 0.5 * expected < missed < 1.5 * expected
+    assert all(_observe(cam, X, f).candidates for f in range(200))
 
 
 def test_pixel_noise_matches_the_configured_sigma() -> None:
