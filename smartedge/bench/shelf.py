@@ -1,0 +1,139 @@
+"""`smartedge bench shelf`: the Shelf benchmark, live, through the real system.
+
+Starts the backend (fusion pipeline) and five real sensor processes replaying the Shelf OpenPose
+detections of frames 300–600 in real time (25 Hz) over WebSockets, with the feedback loop live
+(or ignored by the sensors with --no-feedback). The backend logs every fused scene; afterwards the
+fused poses are written in the data README's JSON-lines format and scored with its PCP protocol
+on the frames that have ground truth in the data folder (300–450 here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from api.joints import N_COCO
+from api.rest import SceneState
+from smartedge.bench.pcp import load_ground_truth, pcp, pose_line
+from smartedge.bench.report import percentiles, print_summary, print_table
+from smartedge.orchestrate import ProcessGroup, free_port, register_sensor, smartedge_command, start_server
+
+N_CAMERAS = 5
+START_DELAY_S = 4.0  # sensors connect (and the server learns their cameras) before frame 300 plays
+GT_FILE = "gt_dev_frames_300_450.txt"
+ACTORS = ("actor1", "actor2", "actor3")
+
+
+def scene_predictions(scene_log: Path) -> dict[int, list[tuple[int, np.ndarray]]]:
+    """Fused scenes → {Shelf frame: [(track id, COCO-17 joints (17, 3), NaN = unknown)]}.
+
+    A frame fused more than once (a late view) keeps the scene with the most views.
+    """
+    best: dict[int, tuple[int, list[tuple[int, np.ndarray]]]] = {}
+    for line in scene_log.read_text().splitlines():
+        scene = SceneState.model_validate_json(line)
+        if scene.source_frame is None:
+            continue
+        persons = []
+        for p in scene.persons:
+            joints = np.array([j if j is not None else [np.nan] * 3 for j in p.joints_xyz_m[:N_COCO]],
+                              dtype=np.float64)
+            persons.append((p.track_id, joints))
+        n_views = len(scene.sensors_in_frameset)
+        if scene.source_frame not in best or n_views >= best[scene.source_frame][0]:
+            best[scene.source_frame] = (n_views, persons)
+    return {frame: persons for frame, (_, persons) in sorted(best.items())}
+
+
+def fusion_times_ms(scene_log: Path) -> list[float]:
+    out = []
+    for line in scene_log.read_text().splitlines():
+        ms = json.loads(line).get("fusion_ms")
+        if ms is not None:
+            out.append(float(ms))
+    return out
+
+
+def feedback_latencies_ms(logs: list[Path]) -> list[float]:
+    out = []
+    for path in logs:
+        if path.exists():
+            out += [json.loads(line)["round_trip_ms"] for line in path.read_text().splitlines()]
+    return out
+
+
+def run_live(data: Path, work: Path, feedback: bool) -> tuple[Path, list[Path]]:
+    """Backend + five replaying sensors; returns the scene log and the sensors' feedback logs."""
+    admin = secrets.token_urlsafe(32)
+    scene_log = work / "scenes.jsonl"
+    scene_log.unlink(missing_ok=True)
+    with ProcessGroup(work / "logs") as group:
+        base_url = start_server(group, port=free_port(), data_dir=work / "server", admin_token=admin,
+                                pipeline="fusion", extra_env={"SMARTEDGE_SCENE_LOG_PATH": str(scene_log)})
+        t0 = time.time() + START_DELAY_S
+        fb_logs = []
+        for cam in range(N_CAMERAS):
+            sid, token = f"shelf_{cam}", secrets.token_urlsafe(24)
+            register_sensor(base_url, admin, sid, token)
+            fb_logs.append(work / f"{sid}.fb.jsonl")
+            cmd = ["sensor", "--server", base_url, "--id", sid, "--source", f"shelf:{data}:{cam}",
+                   "--t0", f"{t0:.6f}", "--feedback-log", str(fb_logs[-1])]
+            group.start(f"sensor-{sid}", smartedge_command(*cmd, *([] if feedback else ["--no-feedback"])),
+                        env={"SMARTEDGE_SENSOR_TOKEN": token})
+        sensors = [n for n in group.procs if n.startswith("sensor-")]
+        deadline = time.monotonic() + START_DELAY_S + 301 / 25 + 60
+        while any(group.procs[n].poll() is None for n in sensors):
+            if time.monotonic() > deadline:
+                raise RuntimeError("Shelf sensors did not finish in time")
+            time.sleep(0.2)
+        failed = [n for n in sensors if group.procs[n].returncode != 0]
+        if failed:
+            raise RuntimeError("\n".join(f"{n} failed:\n{group.tail(n)}" for n in failed))
+        time.sleep(0.5)  # the last framesets reach the log
+    return scene_log, fb_logs
+
+
+def main(args: argparse.Namespace) -> int:
+    data = Path(args.data).resolve()
+    if not (data / "calibration.json").is_file():
+        print(f"no Shelf data at {data} (expected calibration.json, detection/, {GT_FILE})", file=sys.stderr)
+        return 2
+    feedback = not args.no_feedback
+    work = Path(tempfile.mkdtemp(prefix="smartedge-bench-shelf-"))
+    if not args.json:
+        print(f"bench shelf: 5 sensor processes replaying frames 300–600, feedback "
+              f"{'on' if feedback else 'off'}, work dir {work}", file=sys.stderr, flush=True)
+    scene_log, fb_logs = run_live(data, work, feedback)
+    predictions = scene_predictions(scene_log)
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as f:
+            for frame, persons in predictions.items():
+                f.write(pose_line(frame, persons) + "\n")
+    gt_path = data / GT_FILE
+    scores = pcp(predictions, load_ground_truth(gt_path)) if gt_path.exists() else \
+        {"actor1": None, "actor2": None, "actor3": None, "avg": None}
+    fusion = percentiles(fusion_times_ms(scene_log))
+    latency = percentiles(feedback_latencies_ms(fb_logs))
+    summary = {"pcp": scores, "fusion_ms": fusion, "feedback_latency_ms": latency, "feedback": feedback,
+               "framesets": len(predictions)}
+    if not args.json:
+        def fmt(v: float | None) -> str:
+            return "—" if v is None else f"{v:.1f}"
+
+        print_table([
+            ("PCP actor1 / actor2 / actor3", " / ".join(fmt(scores[a]) for a in ACTORS)),
+            ("PCP average", f"{fmt(scores['avg'])} (published: 96.9 without / 97.4 with feedback)"),
+            ("fusion ms p50 / p95", f"{fusion['p50']} / {fusion['p95']} (target ≤ 5 / ≤ 10)"),
+            ("feedback latency ms p50 / p95", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 30)"),
+            ("framesets scored", str(len(predictions))),
+            ("feedback", "on" if feedback else "off"),
+        ], "smartedge bench shelf")
+    print_summary(summary)
+    return 0
