@@ -32,11 +32,13 @@ MEASUREMENT_COV_FLOOR_M2: Final = 0.015**2
 # A prediction used as the prior of an unmeasured joint is never trusted more than (3 cm)².
 PREDICTION_COV_FLOOR_M2: Final = 0.03**2
 # LM stopping: the problem is nearly linear near the triangulation; a handful of iterations do.
-LM_MAX_ITERATIONS: Final = 20
+LM_MAX_ITERATIONS: Final = 10
 LM_RELATIVE_TOL: Final = 1e-4
 # GTSAM's LevenbergMarquardtParams defaults, reproduced by the numpy solver.
 LM_LAMBDA_INITIAL: Final = 1e-5
 LM_LAMBDA_FACTOR: Final = 10.0
+# GTSAM's default absolute error tolerance (whitened cost units): a smaller decrease is converged.
+LM_ABSOLUTE_TOL: Final = 1e-5
 
 SkeletonSolver = Literal["numpy", "gtsam"]
 
@@ -93,11 +95,13 @@ def default_bones(k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
 
 
 def refine(
-    inp: SkeletonInput, solver: SkeletonSolver = "numpy", relative_tol: float = LM_RELATIVE_TOL
+    inp: SkeletonInput, solver: SkeletonSolver = "numpy", relative_tol: float = LM_RELATIVE_TOL,
+    absolute_tol: float = LM_ABSOLUTE_TOL,
 ) -> SkeletonEstimate:
     """Solve all persons' skeleton graphs and return joints with marginal covariances.
 
-    LM stops when the relative cost decrease falls below `relative_tol`.
+    LM stops when the relative cost decrease falls below `relative_tol` or the absolute one below
+    `absolute_tol` (GTSAM's two criteria).
     """
     K = inp.xyz_m.shape[0]
     measured = np.isfinite(inp.xyz_m[..., 0])
@@ -121,7 +125,7 @@ def refine(
 
     solve = _solve_gtsam if solver == "gtsam" else _solve_numpy
     xyz = solve(prior_xyz, prior_cov, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
-                relative_tol)
+                relative_tol, absolute_tol)
     xyz = np.where(in_graph[..., None], xyz, np.nan)
     cov = marginal_covariances(xyz, prior_cov, in_graph, inp.bone_sigma_m, bone_ok)
     return SkeletonEstimate(xyz_m=xyz, cov_m2=cov, measured=measured)
@@ -130,7 +134,7 @@ def refine(
 def _solve_gtsam(
     prior_xyz: NDArray[np.float64], prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool_],
     bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_],
-    init: NDArray[np.float64], relative_tol: float,
+    init: NDArray[np.float64], relative_tol: float, absolute_tol: float,
 ) -> NDArray[np.float64]:
     K = prior_xyz.shape[0]
     graph = gtsam.NonlinearFactorGraph()
@@ -149,7 +153,7 @@ def _solve_gtsam(
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(LM_MAX_ITERATIONS)
     params.setRelativeErrorTol(relative_tol)
-    params.setAbsoluteErrorTol(0.0)
+    params.setAbsoluteErrorTol(absolute_tol)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     xyz = np.full((K, N_BODY, 3), np.nan)
     keys = np.flatnonzero(in_graph.reshape(-1))
@@ -180,6 +184,39 @@ def _bone_jacobian(
     return r, A.reshape(K, len(BONE_PAIRS), 3 * N_BODY)
 
 
+def _stretch_curvature(
+    xyz: NDArray[np.float64], bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64],
+    bone_ok: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """Second-order term ρ ∇²ρ of the stretched range factors as a matrix square root Q (K, 36, 57).
+
+    For ρ = (d − mean)/σ the Hessian of ½ρ² is ∇ρ∇ρᵀ + ρ ∇²ρ, with ∇²ρ = (I − u uᵀ)/(d σ) on the
+    (a, a), (b, b) blocks and its negative on (a, b). Gauss–Newton drops the second term, which
+    makes it crawl (linear convergence) when a limb is measured several σ too long — common on
+    Shelf. Adding it where ρ > 0 (there it is PSD) restores Newton's quadratic convergence; the
+    optimum is unchanged. QᵀQ is the term: rows √(ρ/(dσ))·[e_i at a, −e_i at b], e_1, e_2 ⟂ u.
+    """
+    K = xyz.shape[0]
+    nb = len(BONE_PAIRS)
+    a, b = BONE_PAIRS[:, 0], BONE_PAIRS[:, 1]
+    d = xyz[:, a] - xyz[:, b]
+    length = np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
+    u = d / length[..., None]
+    rho = (length - bone_mean) / bone_sigma
+    scale = np.sqrt(np.where(bone_ok & (rho > 0), rho / (length * bone_sigma), 0.0))  # (K, 18)
+    helper = np.where(np.abs(u[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    e1 = np.cross(u, helper)
+    e1 /= np.maximum(np.linalg.norm(e1, axis=-1, keepdims=True), 1e-12)  # zero only for absent bones
+    e2 = np.cross(u, e1)
+    Q = np.zeros((K, nb, 2, N_BODY, 3))
+    rows = np.arange(nb)
+    for i, e in enumerate((e1, e2)):
+        g = e * scale[..., None]
+        Q[:, rows, i, a] = g
+        Q[:, rows, i, b] = -g
+    return Q.reshape(K, 2 * nb, 3 * N_BODY)
+
+
 def _prior_information(prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool_]) -> NDArray[np.float64]:
     """Block-diagonal prior information (K, 57, 57); identity for joints outside the graph."""
     K = prior_cov.shape[0]
@@ -193,50 +230,64 @@ def _prior_information(prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool
 def _solve_numpy(
     prior_xyz: NDArray[np.float64], prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool_],
     bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_],
-    init: NDArray[np.float64], relative_tol: float,
+    init: NDArray[np.float64], relative_tol: float, absolute_tol: float,
 ) -> NDArray[np.float64]:
-    """Levenberg–Marquardt on the same graph, batched over persons (λ per person, as GTSAM's)."""
+    """Levenberg–Marquardt on the same graph, batched over persons (λ per person, as GTSAM's).
+
+    Differs from GTSAM's only in the step: the curvature of stretched bones is kept (see
+    _stretch_curvature), so it takes fewer iterations to the same optimum.
+    """
     K = prior_xyz.shape[0]
     n = 3 * N_BODY
     Hp = _prior_information(prior_cov, in_graph)
     mu = prior_xyz.reshape(K, n)
     gmask = np.repeat(in_graph, 3, axis=1).astype(np.float64)  # (K, 57)
 
-    def cost_terms(x: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        e = (x - mu) * gmask
-        He = np.einsum("kij,kj->ki", Hp, e)
-        r, A = _bone_jacobian(x.reshape(K, N_BODY, 3), bone_mean, bone_sigma, bone_ok)
-        cost = 0.5 * (np.einsum("ki,ki->k", e, He) + np.einsum("kb,kb->k", r, r))
+    def cost_terms(x: NDArray[np.float64], ix: NDArray[np.int64]) -> tuple[NDArray[np.float64], ...]:
+        """Cost (k,), prior gradient Σ⁻¹e (k, 57), bone residuals and Jacobian of persons ix at x."""
+        e = (x - mu[ix]) * gmask[ix]
+        He = np.matmul(Hp[ix], e[..., None])[..., 0]
+        r, A = _bone_jacobian(x.reshape(-1, N_BODY, 3), bone_mean[ix], bone_sigma[ix], bone_ok[ix])
+        cost = 0.5 * (np.sum(e * He, axis=1) + np.sum(r * r, axis=1))
         return cost, He, r, A
 
+    everyone = np.arange(K)
     x = init.reshape(K, n).copy()
     lam = np.full(K, LM_LAMBDA_INITIAL)
-    cost, He, r, A = cost_terms(x)
+    cost, He, r, A = cost_terms(x, everyone)
     active = np.ones(K, dtype=bool)
     eye = np.eye(n)
     for _ in range(LM_MAX_ITERATIONS):
-        H = Hp + np.matmul(np.swapaxes(A, 1, 2), A)
-        grad = He + np.einsum("kbi,kb->ki", A, r)
-        while True:  # inner LM loop: raise λ for persons whose step did not lower the cost
-            step = np.linalg.solve(H + lam[:, None, None] * eye, -grad[..., None])[..., 0] * gmask
-            x_new = x + step
-            c_new, He_new, r_new, A_new = cost_terms(x_new)
-            better = c_new <= cost
-            retry = active & ~better & (lam < 1e5)
-            if not np.any(retry):
-                break
-            lam = np.where(retry, lam * LM_LAMBDA_FACTOR, lam)
-        acc = active & better
-        rel = np.where(cost > 0, (cost - c_new) / np.maximum(cost, 1e-300), 0.0)
-        x = np.where(acc[:, None], x_new, x)
-        He = np.where(acc[:, None], He_new, He)
-        r = np.where(acc[:, None], r_new, r)
-        A = np.where(acc[:, None, None], A_new, A)
-        lam = np.where(acc, lam / LM_LAMBDA_FACTOR, lam)
-        cost = np.where(acc, c_new, cost)
-        active &= better & (rel > relative_tol)
-        if not np.any(active):
+        ia = np.flatnonzero(active)  # persons still iterating: solve only those
+        if ia.size == 0:
             break
+        At = np.swapaxes(A[ia], 1, 2)
+        Q = _stretch_curvature(x[ia].reshape(-1, N_BODY, 3), bone_mean[ia], bone_sigma[ia], bone_ok[ia])
+        H = Hp[ia] + np.matmul(At, A[ia]) + np.matmul(np.swapaxes(Q, 1, 2), Q)
+        grad = He[ia] + np.matmul(At, r[ia][..., None])[..., 0]
+        pending = np.arange(ia.size)  # positions in ia still looking for a cost-lowering step
+        while pending.size:
+            ip = ia[pending]
+            step = np.linalg.solve(H[pending] + lam[ip, None, None] * eye, -grad[pending][..., None])[..., 0]
+            step *= gmask[ip]
+            # Decrease the linearised model promises; below the absolute tolerance we are converged.
+            promised = -np.sum(grad[pending] * step, axis=1) - 0.5 * np.sum(
+                step * np.matmul(H[pending], step[..., None])[..., 0], axis=1)
+            x_new = x[ip] + step
+            c_new, He_new, r_new, A_new = cost_terms(x_new, ip)
+            better = c_new <= cost[ip]
+            ok = ip[better]
+            decrease = cost[ok] - c_new[better]
+            rel = decrease / np.maximum(cost[ok], 1e-300)
+            x[ok], He[ok], r[ok], A[ok], cost[ok] = x_new[better], He_new[better], r_new[better], \
+                A_new[better], c_new[better]
+            lam[ok] /= LM_LAMBDA_FACTOR
+            active[ok] = (rel > relative_tol) & (decrease > absolute_tol)
+            bad = ip[~better]
+            lam[bad] *= LM_LAMBDA_FACTOR
+            gave_up = (lam[bad] >= 1e5) | (promised[~better] <= absolute_tol)
+            active[bad[gave_up]] = False
+            pending = pending[~better][~gave_up]
     return x.reshape(K, N_BODY, 3)
 
 

@@ -89,10 +89,10 @@ def test_numpy_solver_equals_gtsam() -> None:
     pred[2] = np.nan  # person 2 has no track
     inp = _input(xyz, 0.03, pred=pred)
     # run both to convergence: they find the same optimum and the same marginals
-    a = refine(inp, solver="numpy", relative_tol=1e-12)
-    b = refine(inp, solver="gtsam", relative_tol=1e-12)
-    np.testing.assert_allclose(a.xyz_m, b.xyz_m, atol=1e-6, equal_nan=True)
-    np.testing.assert_allclose(a.cov_m2, b.cov_m2, rtol=1e-4, atol=1e-10, equal_nan=True)
+    a = refine(inp, solver="numpy", relative_tol=1e-12, absolute_tol=0.0)
+    b = refine(inp, solver="gtsam", relative_tol=1e-12, absolute_tol=0.0)
+    np.testing.assert_allclose(a.xyz_m, b.xyz_m, atol=1e-5, equal_nan=True)  # 10 µm (10-iteration cap)
+    np.testing.assert_allclose(a.cov_m2, b.cov_m2, rtol=2e-3, atol=1e-9, equal_nan=True)
     # with the production tolerance they agree to well below a millimetre
     c = refine(inp, solver="numpy")
     d = refine(inp, solver="gtsam")
