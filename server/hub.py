@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
 from sqlalchemy.orm import Session, sessionmaker
@@ -32,6 +33,9 @@ from server.store.sensors import list_sensors
 from server.worker import Job, PipelineWorker
 
 log = logging.getLogger(__name__)
+
+
+FramesetListener = Callable[[Frameset, Mapping[str, CameraModel]], None]
 
 
 class SensorLink(Protocol):
@@ -65,6 +69,7 @@ class Hub:
         self._scene_log = SceneLog(settings.scene_log_path) if settings.scene_log_path else None
         self._dashboard: Any = None
         self._feeder: Any = None
+        self._frameset_listeners: list[FramesetListener] = []
 
     # lifecycle -------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -189,8 +194,24 @@ class Hub:
         return self._delay_s.get(sensor_id, self.settings.default_pipeline_delay_s)
 
     # pipeline loop -------------------------------------------------------------------------------
+    def add_frameset_listener(self, listener: FramesetListener) -> None:
+        """Also hand every emitted frameset (and the cameras it was fused with) to `listener`.
+
+        Called on the event loop: a listener must only enqueue (e.g. a calibration run's queue).
+        """
+        self._frameset_listeners.append(listener)
+
+    def remove_frameset_listener(self, listener: FramesetListener) -> None:
+        with contextlib.suppress(ValueError):
+            self._frameset_listeners.remove(listener)
+
     def _submit(self, framesets: list[Frameset]) -> None:
         for fs in framesets:
+            for listener in list(self._frameset_listeners):
+                try:
+                    listener(fs, self.cameras)
+                except Exception:  # a listener bug must not stop fusion
+                    log.exception(kv("frameset_listener_failed", frameset_id=fs.frameset_id))
             delays = {sid: self.pipeline_delay_s(sid) for sid in fs.views}
             self._worker.submit(Job(fs, dict(self.cameras), delays))
 
