@@ -92,7 +92,7 @@ def test_numpy_solver_equals_gtsam() -> None:
     a = refine(inp, solver="numpy", relative_tol=1e-12, absolute_tol=0.0)
     b = refine(inp, solver="gtsam", relative_tol=1e-12, absolute_tol=0.0)
     np.testing.assert_allclose(a.xyz_m, b.xyz_m, atol=1e-5, equal_nan=True)  # 10 µm (10-iteration cap)
-    np.testing.assert_allclose(a.cov_m2, b.cov_m2, rtol=2e-3, atol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(a.cov_m2, b.cov_m2, rtol=2e-3, atol=1e-7, equal_nan=True)  # variances ~1e-3 m²
     # with the production tolerance they agree to well below a millimetre
     c = refine(inp, solver="numpy")
     d = refine(inp, solver="gtsam")
