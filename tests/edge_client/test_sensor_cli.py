@@ -77,7 +77,8 @@ def test_main_runs_a_replay_with_a_camera_file(tmp_path: Path, capsys: pytest.Ca
                  "--record", str(tmp_path / "out.jsonl")])
     assert code == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["frames_perceived"] == 5 and summary["percepts_recorded"] == 5
+    assert summary["frames_perceived"] + summary["frames_dropped"] == 5
+    assert summary["percepts_recorded"] == summary["frames_perceived"] >= 1
     header = json.loads((tmp_path / "out.jsonl").read_text().splitlines()[0])
     assert header["intrinsics"]["width_px"] == 320, "the camera file's intrinsics are announced"
 

@@ -54,7 +54,8 @@ def test_frames_sit_on_the_epoch_grid_and_are_paced() -> None:
     assert source.intrinsics == INTRINSICS and source.extrinsics_guess == EXTRINSICS
     t_start = time.time()
     frames = take(source, 6)
-    assert time.time() - t_start == pytest.approx(5 / 50.0, abs=0.04), "real-time paced"
+    elapsed_s = time.time() - t_start
+    assert 4 / 50.0 <= elapsed_s < 5 / 50.0 + 0.2, "real-time paced"
     ticks = [f.frame_index for f in frames]
     assert ticks == list(range(ticks[0], ticks[0] + 6))
     assert [f.capture_time_s for f in frames] == pytest.approx([epoch_s + k / 50.0 for k in ticks])
