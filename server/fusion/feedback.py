@@ -106,7 +106,9 @@ def feedback_persons(
     if not np.any(any_vis):
         return []
     uv = np.where(vis[..., None], proj.uv_px, 0.0)
-    cov = np.clip(proj.cov_px2, -MAX_COV_PX2, MAX_COV_PX2)
+    # Scale the whole 2×2 down (not element-wise clipping, which breaks positive definiteness).
+    peak = np.maximum(proj.cov_px2[..., 0, 0], proj.cov_px2[..., 1, 1])
+    cov = proj.cov_px2 * np.minimum(1.0, MAX_COV_PX2 / np.maximum(peak, 1e-12))[..., None, None]
     cov3 = np.where(vis[..., None], np.stack([cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]], -1), 0.0)
     c = np.where(vis, np.clip(conf, 0.0, 1.0), 0.0)
     big = np.where(vis[..., None], uv, np.inf)
