@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from itertools import chain
 from typing import Final
 
 import numpy as np
@@ -20,8 +21,6 @@ from server.fusion.types import Frameset
 # heatmap peak can resolve is about a pixel, so every 2×2 covariance gets this on its diagonal.
 MIN_KEYPOINT_VAR_PX2: Final = 1.0
 
-# Half step of the central difference used for the Jacobian of undistortion (pixels).
-_UNDISTORT_STEP_PX: Final = 0.5
 
 
 @dataclass(frozen=True)
@@ -55,57 +54,77 @@ class Detections:
         return int(self.view.shape[0])
 
 
-def undistort_jacobian(camera: CameraModel, uv_px: NDArray[np.float64]) -> NDArray[np.float64]:
-    """d(normalised)/d(pixel) at pixels (..., 2) -> (..., 2, 2)."""
-    if not camera.has_distortion:
-        Kinv = np.linalg.inv(camera.K)[:2, :2]
-        return np.broadcast_to(Kinv, (*uv_px.shape[:-1], 2, 2)).copy()
-    h = _UNDISTORT_STEP_PX
-    offsets = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
-    xn = camera.undistort_to_normalised(uv_px[..., None, :] + offsets)  # (..., 4, 2)
-    d_du = (xn[..., 0, :] - xn[..., 1, :]) / (2 * h)
-    d_dv = (xn[..., 2, :] - xn[..., 3, :]) / (2 * h)
-    return np.stack([d_du, d_dv], axis=-1)
+def undistort_jacobian(
+    camera: CameraModel, uv_px: NDArray[np.float64], xn: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """d(normalised)/d(pixel) at pixels uv_px (..., 2) of one camera -> (..., 2, 2)."""
+    if xn is None:
+        xn = camera.undistort_to_normalised(uv_px)
+    lead = xn.shape[:-1]
+    return _undistort_jacobian(np.broadcast_to(camera.K, (*lead, 3, 3)),
+                               np.broadcast_to(camera.dist[:5], (*lead, 5)), xn)
+
+
+def _undistort_jacobian(
+    K: NDArray[np.float64], dist: NDArray[np.float64], xn: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Inverse of the analytic Jacobian of radial-tangential distortion + K at undistorted points.
+
+    K: (..., 3, 3), dist: (..., 5) per point, xn: (..., 2) -> (..., 2, 2).
+    """
+    k1, k2, p1, p2, k3 = np.moveaxis(dist, -1, 0)
+    x, y = xn[..., 0], xn[..., 1]
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r²
+    Jd = np.empty((*x.shape, 2, 2))
+    Jd[..., 0, 0] = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+    Jd[..., 0, 1] = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+    Jd[..., 1, 0] = Jd[..., 0, 1]
+    Jd[..., 1, 1] = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+    return np.linalg.inv(K[..., :2, :2] @ Jd)
+
+
+def _floats(rows: list[list[float]] | list[list[list[float]]], shape: tuple[int, ...]) -> NDArray[np.float64]:
+    """Nested lists of floats -> array of `shape` (np.fromiter is ~3× faster than np.array here)."""
+    flat = rows
+    for _ in range(len(shape) - 1):
+        flat = chain.from_iterable(flat)  # type: ignore[assignment]
+    return np.fromiter(flat, dtype=np.float64, count=int(np.prod(shape))).reshape(shape)
 
 
 def stack_detections(frameset: Frameset, cameras: Mapping[str, CameraModel]) -> Detections:
     """Stack the persons of every view that has a camera model (views without one are skipped)."""
     sensor_ids = tuple(sorted(s for s in frameset.views if s in cameras))
     cams = tuple(cameras[s] for s in sensor_ids)
-    view_rows: list[NDArray[np.int64]] = []
-    uv_l, xn_l, conf_l, cov_l, dep_l, dsig_l = [], [], [], [], [], []
-    for v, sid in enumerate(sensor_ids):
-        persons = frameset.views[sid].percepts.persons
-        if not persons:
-            continue
-        cam = cams[v]
-        uv = np.array([p.uv_px for p in persons], dtype=np.float64)
-        c = np.array([p.cov_px2 for p in persons], dtype=np.float64)
-        cov_px = np.empty((*c.shape[:2], 2, 2))
-        cov_px[..., 0, 0] = c[..., 0] + MIN_KEYPOINT_VAR_PX2
-        cov_px[..., 0, 1] = cov_px[..., 1, 0] = c[..., 1]
-        cov_px[..., 1, 1] = c[..., 2] + MIN_KEYPOINT_VAR_PX2
-        Jac = undistort_jacobian(cam, uv)
-        zeros = np.zeros((len(persons), N_COCO))
-        view_rows.append(np.full(len(persons), v, dtype=np.int64))
-        uv_l.append(uv)
-        xn_l.append(cam.undistort_to_normalised(uv))
-        conf_l.append(np.array([p.confidence for p in persons], dtype=np.float64))
-        cov_l.append(Jac @ cov_px @ np.swapaxes(Jac, -1, -2))
-        dep_l.append(np.array([p.depth_m if p.depth_m is not None else zeros[0] for p in persons],
-                              dtype=np.float64))
-        dsig_l.append(np.array([p.depth_sigma_m if p.depth_sigma_m is not None else zeros[0]
-                                for p in persons], dtype=np.float64))
-    P = (np.stack([c.P_norm for c in cams]) if cams else np.zeros((0, 3, 4)))
+    persons = [(v, p) for v, sid in enumerate(sensor_ids) for p in frameset.views[sid].percepts.persons]
+    N = len(persons)
+    P = np.stack([c.P_norm for c in cams]) if cams else np.zeros((0, 3, 4))
     times = np.array([frameset.views[s].percepts.capture_time_s for s in sensor_ids], dtype=np.float64)
-    if not view_rows:
-        e2 = np.zeros((0, N_COCO, 2))
-        e1 = np.zeros((0, N_COCO))
-        return Detections(sensor_ids, cams, times, np.zeros(0, dtype=np.int64), e2, e2.copy(), e1,
-                          np.zeros((0, N_COCO, 2, 2)), e1.copy(), e1.copy(), P)
-    return Detections(
-        sensor_ids=sensor_ids, cameras=cams, capture_time_s=times,
-        view=np.concatenate(view_rows), uv_px=np.concatenate(uv_l), xn=np.concatenate(xn_l),
-        conf=np.concatenate(conf_l), cov_n=np.concatenate(cov_l), depth_m=np.concatenate(dep_l),
-        depth_sigma_m=np.concatenate(dsig_l), P=P,
-    )
+    view = np.array([v for v, _ in persons], dtype=np.int64)
+    uv = _floats([p.uv_px for _, p in persons], (N, N_COCO, 2))
+    c = _floats([p.cov_px2 for _, p in persons], (N, N_COCO, 3))
+    conf = _floats([p.confidence for _, p in persons], (N, N_COCO))
+    zero = [0.0] * N_COCO
+    depth = _floats([p.depth_m if p.depth_m is not None else zero for _, p in persons], (N, N_COCO))
+    depth_sigma = _floats([p.depth_sigma_m if p.depth_sigma_m is not None else zero for _, p in persons],
+                          (N, N_COCO))
+    xn = np.empty_like(uv)
+    for v, cam in enumerate(cams):  # one undistortion call per camera
+        rows = view == v
+        if np.any(rows):
+            xn[rows] = cam.undistort_to_normalised(uv[rows])
+    cov_px = np.empty((N, N_COCO, 2, 2))
+    cov_px[..., 0, 0] = c[..., 0] + MIN_KEYPOINT_VAR_PX2
+    cov_px[..., 0, 1] = cov_px[..., 1, 0] = c[..., 1]
+    cov_px[..., 1, 1] = c[..., 2] + MIN_KEYPOINT_VAR_PX2
+    if N:
+        K = np.stack([c.K for c in cams])[view][:, None]
+        dist = np.stack([c.dist[:5] for c in cams])[view][:, None]
+        Jac = _undistort_jacobian(np.broadcast_to(K, (N, N_COCO, 3, 3)),
+                                  np.broadcast_to(dist, (N, N_COCO, 5)), xn)
+        cov_n = Jac @ cov_px @ np.swapaxes(Jac, -1, -2)
+    else:
+        cov_n = cov_px
+    return Detections(sensor_ids=sensor_ids, cameras=cams, capture_time_s=times, view=view, uv_px=uv, xn=xn,
+                      conf=conf, cov_n=cov_n, depth_m=depth, depth_sigma_m=depth_sigma, P=P)

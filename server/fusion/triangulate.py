@@ -78,8 +78,8 @@ def normal_terms(
     w = conf[..., None] / np.linalg.norm(rows, axis=-1)
     wr = rows * w[..., None]
     a = wr[..., :3]
-    M = np.einsum("...ki,...kj->...ij", a, a)
-    r = -np.einsum("...ki,...k->...i", a, wr[..., 3])
+    M = np.matmul(np.swapaxes(a, -1, -2), a)
+    r = -np.matmul(np.swapaxes(a, -1, -2), wr[..., 3:4])[..., 0]
     return M, r
 
 
@@ -184,8 +184,15 @@ def _unscented_covariance(
     w0 = kappa / (n_eff + kappa)  # (C, J)
     wi = np.where(ok, (0.5 / (n_eff + kappa))[:, None, :, None], 0.0)
     Xs = np.where(ok[..., None], Xs, 0.0)
-    mean = w0[..., None] * X0 + np.einsum("cvjs,cvjsa->cja", wi, Xs)
+    C, V, J = wi.shape[:3]
+    wi = np.broadcast_to(wi, Xs.shape[:-1])
+    ok = np.broadcast_to(ok, Xs.shape[:-1])
+    # sigma points as (C, J, 4V) rows for matrix products
+    Xs_f = np.moveaxis(Xs, 1, 2).reshape(C, J, 4 * V, 3)
+    wi_f = np.moveaxis(wi, 1, 2).reshape(C, J, 4 * V)
+    mean = w0[..., None] * X0 + np.matmul(wi_f[..., None, :], Xs_f)[..., 0, :]
     d0 = X0 - mean
-    ds = np.where(ok[..., None], Xs - mean[:, None, :, None], 0.0)
-    return (w0[..., None, None] * np.einsum("cja,cjb->cjab", d0, d0)
-            + np.einsum("cvjs,cvjsa,cvjsb->cjab", wi, ds, ds))
+    ok_f = np.moveaxis(ok, 1, 2).reshape(C, J, 4 * V)
+    ds = np.where(ok_f[..., None], Xs_f - mean[:, :, None, :], 0.0)  # (C, J, 4V, 3)
+    return (w0[..., None, None] * d0[..., :, None] * d0[..., None, :]
+            + np.matmul(np.swapaxes(ds * wi_f[..., None], -1, -2), ds))

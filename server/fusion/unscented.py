@@ -56,7 +56,7 @@ def weighted_moments(
     weights: (S,) or broadcastable to (..., S).
     """
     w = np.broadcast_to(weights, points.shape[:-1])
-    mean = np.einsum("...s,...sm->...m", w, points)
+    mean = np.matmul(w[..., None, :], points)[..., 0, :]
     d = points - mean[..., None, :]
-    cov = np.einsum("...s,...sm,...sk->...mk", w, d, d)
+    cov = np.matmul(np.swapaxes(d * w[..., None], -1, -2), d)
     return mean, cov

@@ -90,3 +90,23 @@ def test_birth_delay_and_occlusion_hook() -> None:
     assert counts == [0, 0, 1, 1]
     assert sorted(set(calls)) == sorted(cams)
     assert out.feedback["cam00"].persons[0].occluded[0] is True
+
+
+def test_empty_views_unknown_cameras_and_missing_sensors_do_not_break_the_pipeline() -> None:
+    from api.messages import Percepts
+    from server.fusion.types import Frameset, View
+
+    cams = ring_cameras(3)
+    ws = walkers(1, seed=4)
+    rng = np.random.default_rng(3)
+    pipe = FusionPipeline(FusionSettings(min_hits_to_publish=1))
+    empty = Frameset(0, 0.0, {s: View(s, Percepts(frame_index=0, capture_time_s=0.0, persons=[]), 0.0)
+                              for s in cams})
+    out = pipe.process(empty, cams, {}, 0.0)
+    assert out.scene.persons == [] and all(fb.persons == [] for fb in out.feedback.values())
+    assert pipe.process(Frameset(1, 0.03, {}), cams, {}, 0.03).scene.persons == []
+    fs = frameset_for(cams, scene_bodies(ws, 0.07)[:, :17], 0.07, 2, rng)
+    views = dict(fs.views)
+    views["stranger"] = View("stranger", views["cam00"].percepts, 0.07)  # no camera model: ignored
+    out = pipe.process(Frameset(2, 0.07, views), cams, {}, 0.07)
+    assert len(out.scene.persons) == 1 and "stranger" not in out.feedback

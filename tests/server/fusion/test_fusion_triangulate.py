@@ -97,3 +97,15 @@ def test_two_persons_vectorised() -> None:
     members = _members_by_person(det, 2, order)
     tri = triangulate(det, members)
     np.testing.assert_allclose(tri.xyz_m, bodies, atol=1e-6)
+
+
+def test_undistort_jacobian_matches_finite_differences() -> None:
+    from server.fusion.detections import undistort_jacobian
+
+    cam = ring_cameras(1, distortion=True)["cam00"]
+    uv = np.array([[10.0, 20.0], [516.0, 388.0], [1000.0, 700.0], [300.0, 650.0]])
+    h = 1e-3
+    und = cam.undistort_to_normalised
+    fd = np.stack([(und(uv + [h, 0]) - und(uv - [h, 0])) / (2 * h),
+                   (und(uv + [0, h]) - und(uv - [0, h])) / (2 * h)], axis=-1)
+    np.testing.assert_allclose(undistort_jacobian(cam, uv), fd, rtol=1e-5, atol=1e-9)
