@@ -3,6 +3,20 @@ feedback out. The stages live in their own modules; this file only composes them
 
     detections → associate → triangulate → sanity → assign to tracks → skeleton graph → track
                → feedback (per sensor, predicted by its pipeline delay)
+
+Measured choices (Shelf 300–450 with the edge's bottom-up assembly, no feedback; synthetic walkers
+from tests/server/fusion/fusion_synth.py):
+- PCP 98.7 avg (actor1 100.0, actor3 97.3; actor2 has no ground truth there); the remaining
+  misses are actor3's right arm in frames 300–312, triangulated consistently by 3 views 17–23 cm
+  from the ground truth.
+- view/person joint minimums (> 8 / > 9, reference): relaxing the view minimum to 5 or the person
+  minimum to 6 leaves PCP at 98.7; the latter adds 2 short spurious tracks — reference kept.
+- seeding association from the tracks: same PCP on Shelf, 3 tracks instead of 6 (fewer spurious
+  births); on crowded synthetic walkers 4 vs 6 and 0 vs 2 id switches — kept on.
+- personal running bone lengths vs the table: synthetic (people 0.9–1.1× scale) −0.1 to −0.4 mm
+  MPJPE, Shelf 98.6 vs 98.7 — no clear gain, off by default.
+- birth delay: min_hits_to_publish = 11 (reference "> 10") costs Shelf PCP 98.7 → 90.0 (the first
+  frames are lost); per-frame benchmarks must use 1.
 """
 
 from __future__ import annotations
@@ -23,7 +37,7 @@ from server.fusion.associate import associate
 from server.fusion.detections import stack_detections
 from server.fusion.feedback import OcclusionTest, build_feedback_batch
 from server.fusion.skeleton import SkeletonInput, SkeletonSolver, body_from_coco, default_bones, refine
-from server.fusion.track import Track, Tracker, VelocityModel
+from server.fusion.track import DEATH_S, GATE_M, GATE_SIGMA_V_MPS, KF_ACCEL_PSD, Track, Tracker, VelocityModel
 from server.fusion.triangulate import triangulate
 from server.fusion.types import Frameset, FusionOutput
 
@@ -47,16 +61,16 @@ class FusionSettings:
     max_feet_above_floor_m: float = sanity.MAX_FEET_ABOVE_FLOOR_M
     merge_dist_m: float = sanity.MERGE_MEAN_DIST_M
     personal_bones: bool = False
-    skeleton_solver: SkeletonSolver = "numpy"  # same graph and LM as "gtsam", ~7× faster (skeleton.py)
+    skeleton_solver: SkeletonSolver = "numpy"  # same graph/optimum as "gtsam", shorter tail (skeleton.py)
     velocity_model: VelocityModel = "kf"
-    accel_psd: float = 4.0
-    death_s: float = 1.0
+    accel_psd: float = KF_ACCEL_PSD
+    death_s: float = DEATH_S
     tentative_death_s: float = 0.2
     # Reference: published after > 10 observations. Benchmarks scored per frame (Shelf PCP) use 1:
     # a birth delay only loses frames there, false positives cost nothing.
     min_hits_to_publish: int = 11
-    gate_m: float = 0.35
-    gate_sigma_v_mps: float = 1.5
+    gate_m: float = GATE_M
+    gate_sigma_v_mps: float = GATE_SIGMA_V_MPS
     publish_unseen_s: float = 0.3  # a confirmed track missed this long is not reported (still alive)
     default_pipeline_delay_s: float = 0.10  # reference: 0.10 s initial pipeline delay
     feedback: bool = True

@@ -9,10 +9,11 @@ Gauss–Newton information matrix at the solution, assembled and inverted in num
 person — much cheaper than gtsam.Marginals from Python).
 
 Two solvers for the same graph: `gtsam` (LevenbergMarquardtOptimizer over PriorFactorPoint3 and
-RangeFactor3) and `numpy`, the same factors and the same LM iteration batched over persons. From
-Python, building the GTSAM graph and running its LM costs ≈ 2 ms per frameset for 4 persons
-(≈ 0.5 ms per person, measured on the 2-core target), the numpy solver ≈ 0.3 ms, so `numpy` is the
-default; a test keeps the two equal.
+RangeFactor3) and `numpy`, the same factors and LM batched over persons, whose step also keeps the
+curvature of stretched bones (Newton instead of Gauss–Newton there). Same optimum (a test keeps
+them equal); measured on Shelf 300–450 (2–3 persons), refine() CPU median 1.4 vs 1.6 ms, p95 2.5 vs
+5.9 ms — on limbs measured several σ too long Gauss–Newton crawls (20+ iterations). `numpy` is the
+default for that tail.
 """
 
 from __future__ import annotations

@@ -22,9 +22,11 @@ from api.joints import BONE_MEAN_M, BONE_PAIRS, BONE_SIGMA_M, N_BODY
 from server.fusion.sanity import MERGE_MEAN_DIST_M, mean_joint_distance
 from server.fusion.skeleton import SkeletonEstimate
 
-# White-noise acceleration spectral density of a joint, m²/s³. Human joints accelerate at a few
-# m/s² (wrists more, hips less); chosen by one-step prediction error on the synthetic walkers
-# (tests/server/fusion/synth.py), see the report in pipeline.py.
+# White-noise acceleration spectral density of a joint, m²/s³. Chosen by the error of 100 ms
+# predictions (the feedback horizon) on synthetic walkers with swinging limbs (5 cameras, 4 persons,
+# 2 px noise): q = 0.5/1/2/4/8/16 → 53.5/50.1/48.5/48.5/50.3/53.9 mm; the reference 3-frame moving
+# average ("ma3") 54.3 mm. MPJPE of the filtered output: KF q = 4 9.3 mm, ma3 11.2 mm. On Shelf
+# 300–450 PCP is 98.7 (KF) vs 98.6 (ma3). So the KF replaces the reference's moving average.
 KF_ACCEL_PSD: Final = 4.0
 # Velocity σ of a freshly seen joint (m/s): anything a walking person's joint does.
 KF_INIT_VEL_SIGMA_MPS: Final = 1.0
