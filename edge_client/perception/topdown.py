@@ -43,6 +43,11 @@ CROP_SCALE = 1.25
 SIGMA1_HM_PX = 2.0  # training-target σ of top-down heatmap regressors (SimpleBaseline/HRNet)
 
 
+# Feedback density (peak 1) at a detected candidate above which that candidate explains the peak
+# (the same rule as bottomup.BottomUpSettings.explain_threshold).
+EXPLAIN_DENSITY = 0.5
+
+
 @dataclass(frozen=True)
 class TopDownSettings:
     """feedback: fusion settings; conf_threshold: part threshold (0.30); sigma1_hm_px: σ of a c = 1
@@ -94,7 +99,12 @@ def topdown_joints(
             uv, conf, model.sigma(conf), fb.uv_px[p][:, None, :], fb.cov_px2[p][:, None, :],
             fb.valid[p][:, None], fs.alpha, fs.beta, floor_px2, cap_px,
         )
-        scores = np.concatenate([fused.score, fused.fb_score], axis=1)  # (17, K+1)
+        # A feedback peak that a detected candidate already explains is that candidate (as NMS on a
+        # fused heatmap would merge them): the detection keeps its own location, boosted. Without
+        # this the prediction replaces every nearby detection and the loop only echoes itself.
+        explained = fused.density.max(axis=1) >= EXPLAIN_DENSITY if K else np.zeros((N_COCO, 1), bool)
+        fb_score = np.where(explained, 0.0, fused.fb_score)
+        scores = np.concatenate([fused.score, fb_score], axis=1)  # (17, K+1)
         uvs = np.concatenate([uv, fb.uv_px[p][:, None, :]], axis=1)
         best = np.argmax(scores, axis=1)
         score = scores[j, best]
