@@ -6,6 +6,10 @@
    ≤ 4 columns, or ≤ 8 lens coefficients), model lists hold ≤ 64 persons. No bytes, dicts, Any or
    unbounded strings/lists. Bounds are *probed*: a list one element longer than the largest
    accepted length must be refused by validation.
+   One reviewed exception: a semantic point cloud (`SemanticCloud`, when the contract has it) is
+   3D geometry in metres plus class labels per point — no intensity or colour channel — so its
+   per-point arrays may hold up to MAX_CLOUD_POINTS rows of ≤ 3 columns (`BULK_GEOMETRY`). A new
+   outgoing message fails here until it has a sample and is reviewed the same way.
 2. The daemon: everything it puts on the socket decodes as one of those message classes (pydantic
    with extra="forbid" refuses unknown keys), so nothing else reaches the wire.
 """
@@ -13,6 +17,7 @@
 from __future__ import annotations
 
 import asyncio
+import importlib
 import types
 import typing
 from enum import Enum
@@ -23,6 +28,7 @@ from edge_fake_backend import FakeBackend
 from edge_samples import EXTRINSICS, INTRINSICS, person
 from pydantic import BaseModel, ValidationError
 
+import api.messages as contract
 from api.messages import Bye, Hello, Percepts, SensorStatus, SensorToServer
 from edge_client.daemon import Sensor
 from edge_client.settings import Settings
@@ -39,6 +45,13 @@ SAMPLES: dict[type[BaseModel], BaseModel] = {
     SensorStatus: SensorStatus(fps=30.0),
     Bye: Bye(reason="done"),
 }
+# Point geometry + class labels, reviewed as not-an-image (see the module docstring).
+BULK_GEOMETRY = {"SemanticCloud.xyz_q", "SemanticCloud.class_ids", "SemanticCloud.class_prob_q"}
+_CLOUD = getattr(contract, "SemanticCloud", None)
+if _CLOUD is not None:
+    _K = int(importlib.import_module("api.semantics").TOP_K_CLASSES)
+    SAMPLES[_CLOUD] = _CLOUD(frame_index=1, capture_time_s=1.0, xyz_q=[[1, 2, 3], [4, 5, 6]],
+                             class_ids=[list(range(_K))] * 2, class_prob_q=[[200] + [0] * (_K - 1)] * 2)
 
 
 def sensor_to_server_classes() -> list[type[BaseModel]]:
@@ -149,6 +162,14 @@ def check(top: type[BaseModel], data: dict[str, Any], tp: Any, path: list[Any], 
         item_base, _ = strip(item)
         is_model = isinstance(item_base, type) and issubclass(item_base, BaseModel)
         limit = MAX_MODEL_LIST if is_model else max(MAX_ARRAY_ROWS, MAX_LENS_COEFFS)
+        if name in BULK_GEOMETRY:
+            max_points = getattr(contract, "MAX_CLOUD_POINTS", 0)
+            if bound > max_points:
+                problems.append(f"{name}: {bound} points > MAX_CLOUD_POINTS {max_points}")
+            row = get_path(data, [*path, 0])
+            if len(row) > 3:
+                problems.append(f"{name}: {len(row)} values per point > 3")
+            return 0
         if get_origin(item_base) is list and bound > MAX_ARRAY_ROWS:
             problems.append(f"{name}: {bound} rows > {MAX_ARRAY_ROWS}")
         if bound > limit:
@@ -182,6 +203,8 @@ def test_no_field_can_hold_an_image(cls: type[BaseModel]) -> None:
     problems: list[str] = []
     capacity = check(cls, data, cls, [], problems)
     assert not problems, "\n".join(problems)
+    if cls.__name__ == "SemanticCloud":
+        return
     # Percepts is the largest: 64 persons × (4 box + 1 score + 17 × (2 uv + 1 conf + 3 cov + 2 depth)
     # + 1 track id) + 5 header numbers ≈ 9 k bounded numbers, keypoint-shaped — not a pixel buffer.
     assert capacity <= MAX_MODEL_LIST * (6 + MAX_ARRAY_ROWS * 8) + 5
