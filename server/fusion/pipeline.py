@@ -136,7 +136,7 @@ class FusionPipeline:
         # 5. scene and feedback
         x_pub, c_pub = self.tracker.predict_tracks(published, t)
         scene = SceneState(frameset_id=frameset.frameset_id, capture_time_s=t,
-                           persons=[self._person3d(tr, x_pub[i], c_pub[i]) for i, tr in enumerate(published)],
+                           persons=self._persons3d(published, x_pub, c_pub),
                            sensors_in_frameset=list(det.sensor_ids))
         feedback: dict[str, Feedback] = {}
         if s.feedback and det.sensor_ids:
@@ -174,17 +174,24 @@ class FusionPipeline:
         return SkeletonInput(xyz_body, cov_body, pred_x, pred_c, bone_mean, bone_sigma)
 
     @staticmethod
-    def _person3d(tr: Track, x: NDArray[np.float64], c: NDArray[np.float64]) -> Person3D:
-        """x (19, 3), c (19, 3, 3): the track at the frameset time."""
-        ok = np.isfinite(x[:, 0]) & np.all(np.isfinite(c), axis=(1, 2))
-        sigma = np.sqrt(np.maximum(np.linalg.eigvalsh(np.where(ok[:, None, None], c, np.eye(3)))[:, -1], 0))
-        v = tr.v[PELVIS]
-        return Person3D(
-            track_id=tr.track_id,
-            joints_xyz_m=[x[j].tolist() if ok[j] else None for j in range(N_BODY)],
-            joint_sigma_m=[float(sigma[j]) if ok[j] else None for j in range(N_BODY)],
-            velocity_mps=v.tolist() if np.all(np.isfinite(v)) else [0.0, 0.0, 0.0],
-            age_frames=tr.hits)
+    def _persons3d(tracks: Sequence[Track], x: NDArray[np.float64], c: NDArray[np.float64]) -> list[Person3D]:
+        """x (T, 19, 3), c (T, 19, 3, 3): the tracks at the frameset time."""
+        if not tracks:
+            return []
+        ok = np.isfinite(x[..., 0]) & np.all(np.isfinite(c), axis=(-1, -2))
+        largest = np.linalg.eigvalsh(np.where(ok[..., None, None], c, np.eye(3)))[..., -1]
+        sigma = np.sqrt(np.maximum(largest, 0.0))
+        xs, sig, oks = x.tolist(), sigma.tolist(), ok.tolist()
+        out = []
+        for i, tr in enumerate(tracks):
+            v = tr.v[PELVIS]
+            out.append(Person3D(
+                track_id=tr.track_id,
+                joints_xyz_m=[xs[i][j] if oks[i][j] else None for j in range(N_BODY)],
+                joint_sigma_m=[sig[i][j] if oks[i][j] else None for j in range(N_BODY)],
+                velocity_mps=v.tolist() if np.all(np.isfinite(v)) else [0.0, 0.0, 0.0],
+                age_frames=tr.hits))
+        return out
 
 
 def fuse_offline(

@@ -188,10 +188,19 @@ class Tracker:
         assignment: (K,) from `assign`; raw_xyz_body: (K, 19, 3) triangulated joints (bone statistics);
         conf_body: (K, 19) 2D confidence of the triangulated joints.
         """
-        for k, ti in enumerate(assignment):
-            if ti >= 0:
-                self._update_track(self.tracks[int(ti)], t, skel, k, conf_body[k])
-                self.tracks[int(ti)].add_bone_samples(raw_xyz_body[k])
+        ks = np.flatnonzero(assignment >= 0)
+        if self.velocity_model == "kf" and ks.size:
+            self._kf_update([self.tracks[int(assignment[k])] for k in ks], t, skel, ks)
+        for k in ks:
+            tr = self.tracks[int(assignment[k])]
+            if self.velocity_model != "kf":
+                self._ma_update(tr, t, skel, int(k))
+            meas = skel.measured[k] & skel.valid[k]
+            tr.conf = np.where(meas, conf_body[k], tr.conf * UNMEASURED_CONF_DECAY)
+            tr.measured = meas
+            tr.hits += 1
+            tr.time_s = tr.last_seen_s = t
+            tr.add_bone_samples(raw_xyz_body[k])
         for k in np.flatnonzero(assignment < 0):
             if not np.any(skel.valid[k]):
                 continue
@@ -212,56 +221,58 @@ class Tracker:
         self._next_id += 1
         return tr
 
-    def _update_track(
-        self, tr: Track, t: float, skel: SkeletonEstimate, k: int, conf: NDArray[np.float64]
+    def _kf_update(
+        self, tracks: list[Track], t: float, skel: SkeletonEstimate, ks: NDArray[np.int64]
     ) -> None:
+        """Kalman predict + update of n tracks at once with skeleton rows ks (n,), per joint."""
+        z, R = skel.xyz_m[ks], skel.cov_m2[ks]  # (n, 19, 3), (n, 19, 3, 3)
+        meas = skel.measured[ks] & skel.valid[ks]
+        est = skel.valid[ks]
+        x_old = np.stack([tr.x for tr in tracks])
+        fresh = est & ~np.isfinite(x_old[..., 0])  # first estimate of a joint: initialise it
+        FQ = [cv_transition(t - tr.time_s, self.accel_psd) for tr in tracks]
+        F = np.stack([f for f, _ in FQ])[:, None]  # (n, 1, 6, 6)
+        Q = np.stack([q for _, q in FQ])[:, None]
+        state = np.concatenate([x_old, np.stack([tr.v for tr in tracks])], axis=-1)  # (n, 19, 6)
+        x = np.matmul(F, state[..., None])[..., 0]
+        P = F @ np.stack([tr.P for tr in tracks]) @ np.swapaxes(F, -1, -2) + Q  # (n, 19, 6, 6)
+        upd = meas & ~fresh
+        if np.any(upd):
+            S = P[upd][:, :3, :3] + R[upd]
+            Kg = P[upd][:, :, :3] @ np.linalg.inv(S)  # (m, 6, 3)
+            x[upd] += np.matmul(Kg, (z[upd] - x[upd][:, :3])[..., None])[..., 0]
+            Pu = P[upd] - Kg @ P[upd][:, :3, :]
+            P[upd] = 0.5 * (Pu + np.swapaxes(Pu, 1, 2))
+        # Unmeasured joints follow the skeleton (prediction pulled by the bones); the
+        # prediction–skeleton correlation is unknown, so the cross terms go (keeps P PSD).
+        pos_only = est & ~meas & ~fresh
+        x[..., :3] = np.where(pos_only[..., None], z, x[..., :3])
+        P[pos_only, :3, :3] = R[pos_only]
+        P[pos_only, :3, 3:] = 0.0
+        P[pos_only, 3:, :3] = 0.0
+        if np.any(fresh):
+            known = np.isfinite(x_old[..., 0])  # (n, 19)
+            v_mean = np.where(known[..., None], np.nan_to_num(x[..., 3:]), 0.0).sum(axis=1) / np.maximum(
+                known.sum(axis=1), 1)[:, None]  # (n, 3) mean velocity of the known joints
+            x[..., :3] = np.where(fresh[..., None], z, x[..., :3])
+            x[..., 3:] = np.where(fresh[..., None], v_mean[:, None, :], x[..., 3:])
+            P[fresh] = 0.0
+            P[fresh, :3, :3] = R[fresh]
+            P[fresh, 3:, 3:] = KF_INIT_VEL_SIGMA_MPS**2 * np.eye(3)
+        for i, tr in enumerate(tracks):
+            tr.x, tr.v, tr.P = x[i, :, :3].copy(), x[i, :, 3:].copy(), P[i]
+
+    def _ma_update(self, tr: Track, t: float, skel: SkeletonEstimate, k: int) -> None:
+        """Reference model: position from the skeleton, velocity over the last 3 framesets."""
         z, R = skel.xyz_m[k], skel.cov_m2[k]
-        meas = skel.measured[k] & skel.valid[k]
         est = skel.valid[k]
-        fresh = est & ~np.isfinite(tr.x[:, 0])  # first estimate of a joint: initialise it
-        dt = t - tr.time_s
-        if self.velocity_model == "kf":
-            F, Q = cv_transition(dt, self.accel_psd)
-            x = np.concatenate([tr.x, tr.v], axis=1)  # (19, 6)
-            x = x @ F.T
-            P = F @ tr.P @ F.T + Q
-            upd = meas & ~fresh
-            if np.any(upd):
-                S = P[upd, :3, :3] + R[upd]
-                Kg = P[upd, :, :3] @ np.linalg.inv(S)  # (n, 6, 3)
-                innov = z[upd] - x[upd, :3]
-                x[upd] += np.einsum("nij,nj->ni", Kg, innov)
-                Pu = P[upd] - Kg @ P[upd, :3, :]
-                P[upd] = 0.5 * (Pu + np.swapaxes(Pu, 1, 2))
-            # Unmeasured joints follow the skeleton (prediction pulled by the bones).
-            pos_only = est & ~meas & ~fresh
-            # The prediction–skeleton correlation is unknown: drop the cross terms (keeps P PSD).
-            x[pos_only, :3] = z[pos_only]
-            P[pos_only, :3, :3] = R[pos_only]
-            P[pos_only, :3, 3:] = 0.0
-            P[pos_only, 3:, :3] = 0.0
-            if np.any(fresh):
-                known_v = np.isfinite(tr.x[:, 0])
-                v0 = np.mean(x[known_v, 3:], axis=0) if np.any(known_v) else np.zeros(3)
-                x[fresh, :3] = z[fresh]
-                x[fresh, 3:] = v0
-                P[fresh] = 0.0
-                P[fresh, :3, :3] = R[fresh]
-                P[fresh, 3:, 3:] = KF_INIT_VEL_SIGMA_MPS**2 * np.eye(3)
-            tr.x, tr.v, tr.P = x[:, :3].copy(), x[:, 3:].copy(), P
-        else:
-            x_new = np.where(est[:, None], z, tr.x + dt * tr.v)
-            tr.history.append((t, x_new.copy()))
-            t0, x0 = tr.history[0]
-            if t - t0 > 1e-6:
-                tr.v = np.nan_to_num((x_new - x0) / (t - t0))
-            tr.x = x_new
-            tr.P[:, :3, :3] = np.where(est[:, None, None], R, tr.P[:, :3, :3] + MA_PRED_VAR_M2 * np.eye(3))
-        tr.time_s = t
-        tr.conf = np.where(meas, conf, tr.conf * UNMEASURED_CONF_DECAY)
-        tr.measured = meas
-        tr.hits += 1
-        tr.last_seen_s = t
+        x_new = np.where(est[:, None], z, tr.x + (t - tr.time_s) * tr.v)
+        tr.history.append((t, x_new.copy()))
+        t0, x0 = tr.history[0]
+        if t - t0 > 1e-6:
+            tr.v = np.nan_to_num((x_new - x0) / (t - t0))
+        tr.x = x_new
+        tr.P[:, :3, :3] = np.where(est[:, None, None], R, tr.P[:, :3, :3] + MA_PRED_VAR_M2 * np.eye(3))
 
     def _expire(self, t: float) -> None:
         self.tracks = [
