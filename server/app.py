@@ -11,7 +11,7 @@ from api.version import SOFTWARE_VERSION
 from server.fusion.passthrough import PassThroughPipeline
 from server.fusion.types import Pipeline
 from server.hub import Hub
-from server.routes import calibrations, cameras, health, scene, sensors, stream
+from server.routes import calibrations, cameras, console, health, metrics, scene, sensors, stream
 from server.settings import Settings
 from server.store.db import make_engine, make_session_factory
 from server.store.migrate import upgrade_to_head
@@ -39,4 +39,7 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
     app.state.settings = settings
     for module in (health, sensors, stream, cameras, scene, calibrations):
         app.include_router(module.router, prefix=API_PREFIX)
+    # Outside /api/v1: the console's pages at / and Prometheus's conventional /metrics.
+    for module in (console, metrics):
+        app.include_router(module.router)
     return app

@@ -24,6 +24,7 @@ from server.fusion.types import Frameset, FusionOutput, Pipeline, View
 from server.ingest.framesets import FrameSync
 from server.ingest.stats import SensorStats
 from server.logs import kv
+from server.metrics import HubMetrics
 from server.scene_log import SceneLog
 from server.settings import Settings
 from server.store.calibrations import active_extrinsics
@@ -70,6 +71,12 @@ class Hub:
         self._dashboard: Any = None
         self._feeder: Any = None
         self._frameset_listeners: list[FramesetListener] = []
+        self.metrics = HubMetrics()
+        # Switchable at run time (3D view control); starts from the setting.
+        self.feedback_enabled = settings.feedback_enabled
+        # Each sensor's latest percepts and feedback, for the 3D view's per-sensor 2D panel.
+        self._latest_percepts: dict[str, Percepts] = {}
+        self._latest_feedback: dict[str, Feedback] = {}
 
     # lifecycle -------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -133,6 +140,7 @@ class Hub:
     def on_percepts(self, sensor_id: str, percepts: Percepts, n_bytes: int, now_s: float) -> int | None:
         """Take one sensor's percepts; returns the frameset id they joined (None: late, dropped)."""
         self.stats(sensor_id).on_percepts(len(percepts.persons), n_bytes, percepts.capture_time_s, now_s)
+        self._latest_percepts[sensor_id] = percepts
         if percepts.feedback_delay_s > 0:
             self._delay_s[sensor_id] = percepts.feedback_delay_s
         added = self.sync.add(View(sensor_id, percepts, now_s), now_s)
@@ -155,6 +163,8 @@ class Hub:
         now_s = time.time()
         latency_s = now_s - message.source_capture_time_s if isinstance(message, Feedback) else None
         self.stats(sensor_id).on_sent(n_bytes, latency_s, now_s)
+        if latency_s is not None:
+            self.metrics.feedback_latency_s.observe(latency_s)
 
     # cameras -----------------------------------------------------------------------------------
     def reload_cameras(self) -> None:
@@ -217,12 +227,33 @@ class Hub:
 
     def _start_dashboard(self) -> None:
         from server.dashboard import Dashboard, DashboardFeeder
+        from server.dashboard.controls import RestControls
 
-        self._dashboard = Dashboard(self.settings.dashboard_host, self.settings.dashboard_port)
+        def set_feedback(enabled: bool) -> None:
+            self.feedback_enabled = enabled  # a plain attribute swap, safe from viser's threads
+
+        controls = RestControls(f"http://{self.settings.host}:{self.settings.port}",
+                                self.settings.admin_token or "", lambda: self.feedback_enabled, set_feedback)
+        self._dashboard = Dashboard(self.settings.dashboard_host, self.settings.dashboard_port,
+                                    controls=controls, record_dir=self.settings.data_dir / "recordings")
         self._dashboard.start()
         self._feeder = DashboardFeeder(self._dashboard, max_rate_hz=self.settings.dashboard_rate_hz)
         self._feeder.start()
         log.info(kv("dashboard_started", url=self._dashboard.url))
+
+    @property
+    def dashboard_url(self) -> str | None:
+        """The 3D view's URL while it runs."""
+        return self._dashboard.url if self._dashboard is not None else None
+
+    @property
+    def viewer_connections(self) -> int:
+        """Browsers connected to the 3D view."""
+        return self._dashboard.client_count if self._dashboard is not None else 0
+
+    @property
+    def pipeline_dropped_total(self) -> int:
+        return self._worker.dropped_total
 
     def camera_status(self, now_s: float) -> dict[str, str]:
         """live / stale / error / offline per camera, for the 3D view."""
@@ -247,10 +278,13 @@ class Hub:
     def _deliver(self, output: FusionOutput) -> None:
         self.scene = output.scene.model_copy(update={"fusion_ms": output.fusion_ms})
         self.fusion_ms = output.fusion_ms
+        self.metrics.fusion_s.observe(output.fusion_ms / 1e3)
+        self._latest_feedback.update(output.feedback)
         if self._feeder is not None:
             # Fresh dict copies: the feeder reads them later on its own thread.
-            self._feeder.submit(dict(self.cameras), self.scene, self.camera_status(time.time()))
-        if not self.settings.feedback_enabled:
+            self._feeder.submit(dict(self.cameras), self.scene, self.camera_status(time.time()),
+                                dict(self._latest_percepts), dict(self._latest_feedback))
+        if not self.feedback_enabled:
             return
         for sid, feedback in output.feedback.items():
             link = self._links.get(sid)

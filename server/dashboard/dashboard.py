@@ -1,4 +1,5 @@
-"""The live 3D view: a viser server showing cameras, fused skeletons and trails in the world frame.
+"""The live 3D view: a viser server showing cameras, fused skeletons, trails, joint uncertainty and a
+per-sensor 2D panel (detections beside feedback), with controls (feedback, pause, record, calibration).
 
 Threading: viser's scene and GUI calls are meant to be made from ordinary (non-asyncio) threads —
 every outgoing message goes through a locked buffer and wakes viser's own event loop with
@@ -9,19 +10,30 @@ lock serialises: update() may be called from any thread, but concurrent calls ta
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Mapping
+from datetime import UTC, datetime
+from pathlib import Path
 
 import viser
 
 from api.camera import CameraModel
+from api.messages import Feedback, Percepts
 from api.rest import SceneState
 from server.dashboard.camera_layer import CameraLayer
+from server.dashboard.controls import Controls, ControlsPanel
 from server.dashboard.palette import SENSOR_STATUSES
 from server.dashboard.panel import Panel
 from server.dashboard.person_layer import PersonLayer
+from server.dashboard.sensor_2d import SensorPanel
 from server.dashboard.trails import DEFAULT_TRAIL_WINDOW_S
+from server.dashboard.uncertainty_layer import UncertaintyLayer
+from server.logs import kv
+from server.scene_log import SceneLog
+
+log = logging.getLogger(__name__)
 
 FLOOR_SIZE_M = 20.0
 
@@ -29,7 +41,8 @@ FLOOR_SIZE_M = 20.0
 class _Drawing:
     """Everything that exists only while the viser server runs."""
 
-    def __init__(self, server: viser.ViserServer, trail_window_s: float) -> None:
+    def __init__(self, server: viser.ViserServer, trail_window_s: float, controls: Controls | None,
+                 record_dir: Path | None) -> None:
         self.server = server
         server.scene.set_up_direction("+z")
         server.initial_camera.position = (5.5, -5.5, 4.0)
@@ -39,26 +52,55 @@ class _Drawing:
         )
         self.cameras = CameraLayer(server.scene)
         self.persons = PersonLayer(server.scene, trail_window_s=trail_window_s)
+        self.uncertainty = UncertaintyLayer(server.scene)
         self.panel = Panel(
             server.gui,
             {
                 "cameras": self.cameras.frame,
                 "skeletons": self.persons.skeleton_frame,
                 "trails": self.persons.trail_frame,
+                "uncertainty": self.uncertainty.frame,
             },
         )
+        self.controls = ControlsPanel(server.gui, controls, can_record=record_dir is not None)
+        self.sensor_panel = SensorPanel(server.gui)
+        self.record_dir = record_dir
+        self.recording: SceneLog | None = None
         self.last_frameset_id: int | None = None
+
+    def follow_record_toggle(self) -> None:
+        """Open or close the recording to match the checkbox (called on the drawing thread)."""
+        wanted = bool(self.controls.record.value)
+        if wanted and self.recording is None and self.record_dir is not None:
+            path = self.record_dir / f"view-{datetime.now(UTC):%Y%m%dT%H%M%SZ}.jsonl"
+            self.recording = SceneLog(path)
+            self.controls.record_path.value = str(path)
+            log.info(kv("view_recording_started", path=path))
+        elif not wanted and self.recording is not None:
+            self.recording.close()
+            self.recording = None
+            log.info(kv("view_recording_stopped"))
+
+    def close(self) -> None:
+        if self.recording is not None:
+            self.recording.close()
+            self.recording = None
 
 
 class Dashboard:
     """The 3D view served on http://host:port/ (port 0 picks a free port; see `port` after start)."""
 
     def __init__(
-        self, host: str = "127.0.0.1", port: int = 8081, trail_window_s: float = DEFAULT_TRAIL_WINDOW_S
+        self, host: str = "127.0.0.1", port: int = 8081, trail_window_s: float = DEFAULT_TRAIL_WINDOW_S,
+        controls: Controls | None = None, record_dir: Path | None = None,
     ) -> None:
+        """`controls`: what the feedback and calibration controls act on (none: those are not shown);
+        `record_dir`: where the record control writes (none: no record control)."""
         self.host = host
         self._requested_port = port
         self._trail_window_s = trail_window_s
+        self._controls = controls
+        self._record_dir = record_dir
         self._lock = threading.Lock()
         self._drawing: _Drawing | None = None
 
@@ -87,6 +129,24 @@ class Dashboard:
     def panel(self) -> Panel:
         return self._require().panel
 
+    @property
+    def uncertainty(self) -> UncertaintyLayer:
+        return self._require().uncertainty
+
+    @property
+    def controls(self) -> ControlsPanel:
+        return self._require().controls
+
+    @property
+    def sensor_panel(self) -> SensorPanel:
+        return self._require().sensor_panel
+
+    @property
+    def client_count(self) -> int:
+        """Browsers connected to the view right now (0 when not started)."""
+        drawing = self._drawing
+        return 0 if drawing is None else len(drawing.server.get_clients())
+
     def start(self) -> None:
         with self._lock:
             if self._drawing is not None:
@@ -95,7 +155,7 @@ class Dashboard:
                 host=self.host, port=self._requested_port, label="smartedge", verbose=False
             )
             try:
-                self._drawing = _Drawing(server, self._trail_window_s)
+                self._drawing = _Drawing(server, self._trail_window_s, self._controls, self._record_dir)
             except BaseException:
                 server.stop()
                 raise
@@ -104,6 +164,7 @@ class Dashboard:
         """Stop serving; idempotent. A later update() raises until start() is called again."""
         with self._lock:
             if self._drawing is not None:
+                self._drawing.close()
                 self._drawing.server.stop()
                 self._drawing = None
 
@@ -112,24 +173,38 @@ class Dashboard:
         cameras: Mapping[str, CameraModel],
         scene: SceneState,
         sensor_status: Mapping[str, str],
+        percepts: Mapping[str, Percepts] | None = None,
+        feedback: Mapping[str, Feedback] | None = None,
     ) -> None:
         """Show this state. Idempotent: only nodes whose drawn values changed are sent.
 
         `sensor_status` maps sensor id to "live", "stale", "error" or "offline" (cameras without an
         entry are shown offline); an unknown status raises ValueError before anything is drawn.
+        `percepts` / `feedback`: each sensor's latest, for the 2D panel. While "pause view" is
+        ticked nothing changes (recording pauses too).
         """
         unknown = {s for s in sensor_status.values() if s not in SENSOR_STATUSES}
         if unknown:
             raise ValueError(f"unknown sensor status {sorted(unknown)}; expected one of {SENSOR_STATUSES}")
         with self._lock:
             drawing = self._require()
+            if drawing.controls.paused:
+                return
+            drawing.follow_record_toggle()
             time_s = scene.capture_time_s if scene.capture_time_s is not None else time.monotonic()
             new_frame = scene.frameset_id != drawing.last_frameset_id
             # One atomic batch per update, so a browser never shows half a frame.
             with drawing.server.atomic():
                 drawing.cameras.update(cameras, sensor_status)
                 drawing.persons.update(scene.persons, time_s, new_frame)
+                drawing.uncertainty.update(scene.persons)
                 drawing.panel.update(scene, sensor_status)
+                drawing.sensor_panel.update(
+                    {sid: (c.intrinsics.width_px, c.intrinsics.height_px) for sid, c in cameras.items()},
+                    percepts or {}, feedback or {},
+                )
+            if new_frame and drawing.recording is not None:
+                drawing.recording.write(scene)
             drawing.last_frameset_id = scene.frameset_id
 
     def _require(self) -> _Drawing:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from api.camera import CameraModel
+from api.messages import Feedback, Percepts
 from api.rest import SceneState
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,8 @@ class SceneSink(Protocol):
     """What the feeder draws into; Dashboard is one."""
 
     def update(
-        self, cameras: Mapping[str, CameraModel], scene: SceneState, sensor_status: Mapping[str, str]
+        self, cameras: Mapping[str, CameraModel], scene: SceneState, sensor_status: Mapping[str, str],
+        percepts: Mapping[str, Percepts] | None = None, feedback: Mapping[str, Feedback] | None = None,
     ) -> None: ...
 
 
@@ -36,6 +38,8 @@ class _State:
     cameras: Mapping[str, CameraModel]
     scene: SceneState
     sensor_status: Mapping[str, str]
+    percepts: Mapping[str, Percepts] | None
+    feedback: Mapping[str, Feedback] | None
 
 
 @dataclass(frozen=True)
@@ -83,11 +87,13 @@ class DashboardFeeder:
             thread.join(timeout_s)
 
     def submit(
-        self, cameras: Mapping[str, CameraModel], scene: SceneState, sensor_status: Mapping[str, str]
+        self, cameras: Mapping[str, CameraModel], scene: SceneState, sensor_status: Mapping[str, str],
+        percepts: Mapping[str, Percepts] | None = None, feedback: Mapping[str, Feedback] | None = None,
     ) -> None:
-        """Replace the pending state; never blocks on drawing."""
+        """Replace the pending state; never blocks on drawing. `percepts` / `feedback`: each sensor's
+        latest (messages are immutable once received, so a shallow dict copy is a safe snapshot)."""
         with self._cond:
-            self._latest = _State(cameras, scene, sensor_status)
+            self._latest = _State(cameras, scene, sensor_status, percepts, feedback)
             self._submitted += 1
             self._cond.notify()
 
@@ -110,7 +116,9 @@ class DashboardFeeder:
             assert state is not None
             next_draw_s = time.monotonic() + self._min_interval_s
             try:
-                self._sink.update(state.cameras, state.scene, state.sensor_status)
+                self._sink.update(
+                    state.cameras, state.scene, state.sensor_status, state.percepts, state.feedback
+                )
                 ok = True
             except Exception:
                 # A bad frame must not end the live view; the next state may draw fine.

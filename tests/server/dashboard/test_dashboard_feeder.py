@@ -10,6 +10,7 @@ from contextlib import contextmanager
 import pytest
 
 from api.camera import CameraModel
+from api.messages import Feedback, Percepts
 from api.rest import SceneState
 from server.dashboard import Dashboard, DashboardFeeder
 from server.dashboard.synthetic import ring_cameras, walking_scene
@@ -24,8 +25,10 @@ class RecordingSink:
         self.drawn = threading.Event()
 
     def update(
-        self, cameras: Mapping[str, CameraModel], scene: SceneState, sensor_status: Mapping[str, str]
+        self, cameras: Mapping[str, CameraModel], scene: SceneState, sensor_status: Mapping[str, str],
+        percepts: Mapping[str, Percepts] | None = None, feedback: Mapping[str, Feedback] | None = None,
     ) -> None:
+        self.percepts, self.feedback = percepts, feedback
         self.threads.add(threading.current_thread().name)
         time.sleep(self.draw_s)
         if scene.frameset_id in self.fail_on:
