@@ -33,6 +33,14 @@ DETECTION_THRESHOLD: Final = 0.5  # reference parameters, "detection threshold 0
 NMS_IOU: Final = 0.40  # reference parameters, "NMS IoU 0.40"
 ROI_SCALE: Final = 1.25  # reference parameters: crops 1.25× the box (MediaPipe's RectTransformation)
 MAX_PERSONS: Final = 16
+# Two detections (or crops) are one person when their hips centres are closer than this fraction
+# of the smaller body radius |scale point − hips| (hips to above the head; people standing
+# shoulder to shoulder are ~0.6 radii apart).
+SAME_PERSON_FRAC: Final = 0.5
+# Frames at least this elongated are searched in square windows (`square_windows`); squarer ones
+# (4:3, portraits) are letterboxed whole — windowing a 512×600 portrait lost Grace Hopper's
+# detection, whose body spans both windows.
+WINDOW_MIN_ASPECT: Final = 1.5
 
 F64 = NDArray[np.float64]
 
@@ -104,6 +112,53 @@ def letterbox_affine(width: int, height: int, size: int = DETECTOR_SIZE) -> F64:
                      [0.0, s, 0.5 * (size - s * height) + 0.5 * s - 0.5]])
 
 
+def square_windows(width: int, height: int) -> F64:
+    """Square detector windows (K, 3) as x0, y0, side (image px) covering a width × height image.
+
+    The detector sees a 224-px square: letterboxing a 16:9 frame would leave a person ~0.56 of the
+    input height, below the scale MediaPipe's short-range detector was trained for (people
+    filling much of the frame). Windows of side min(W, H), evenly spread along the long axis with
+    overlap (K = ⌈long / short⌉; one window for a square image), keep the full frame resolution of
+    the short side. All windows go through the model in one batch. Frames less elongated than
+    WINDOW_MIN_ASPECT get no windows (an empty (0, 3) array): the caller letterboxes them whole.
+    """
+    side = min(width, height)
+    long_ = max(width, height)
+    if long_ < WINDOW_MIN_ASPECT * side:
+        return np.zeros((0, 3))
+    k = -(-long_ // side)
+    starts = np.linspace(0.0, long_ - side, k) if k > 1 else np.zeros(1)
+    x0, y0 = (starts, np.zeros(k)) if width >= height else (np.zeros(k), starts)
+    return np.stack([x0, y0, np.full(k, float(side))], axis=-1)
+
+
+def window_affine(x0: float, y0: float, side: float, size: int = DETECTOR_SIZE) -> F64:
+    """2×3 affine image px → detector input px for the square window at (x0, y0) of `side` px."""
+    A = letterbox_affine(int(side), int(side), size)
+    A[:, 2] -= A[:, :2] @ np.array([x0, y0])
+    return A
+
+
+def suppress_same_person(centre: F64, radius: F64, score: F64,
+                         frac: float = SAME_PERSON_FRAC) -> NDArray[np.int64]:
+    """Greedy duplicate removal by body position; kept indices, best first.
+
+    centre: (D, 2) hips centres, image px; radius: (D,) body radii |scale point − hips|; score: (D,).
+    A candidate is dropped when its centre lies within frac · min(r_kept, r_candidate) of a kept
+    one. Unlike box IoU this keeps side-by-side people whose (large, upper-body-portrait) crops
+    overlap, and still merges two crops that converged on one person.
+    """
+    order = np.argsort(-score, kind="stable")
+    keep: list[int] = []
+    while order.size:
+        i = int(order[0])
+        keep.append(i)
+        rest = order[1:]
+        d = np.hypot(*(centre[rest] - centre[i]).T)
+        order = rest[d >= frac * np.minimum(radius[rest], radius[i])]
+    return np.asarray(keep, dtype=np.int64)
+
+
 def to_rgb(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """BGR (H, W, 3), BGRA (H, W, 4) or grey (H, W) / (H, W, 1) uint8 → RGB (H, W, 3)."""
     if image.ndim == 2 or image.shape[2] == 1:
@@ -159,25 +214,45 @@ class PersonDetector:
     """The BlazePose person detector on one image at a time."""
 
     def __init__(self, model_path: Path | None = None, threads: int = 1,
-                 threshold: float = DETECTION_THRESHOLD, nms_iou: float = NMS_IOU) -> None:
+                 threshold: float = DETECTION_THRESHOLD, nms_iou: float = NMS_IOU,
+                 windows: bool = True) -> None:
         self.session: ort.InferenceSession = make_session(model_path or MODELS_DIR / DETECTOR_FILE, threads)
         self.input_name = self.session.get_inputs()[0].name
         self.anchors = ssd_anchors()
         self.threshold = threshold
         self.nms_iou = nms_iou
+        self.windows = windows
 
     def detect(self, rgb: NDArray[np.uint8]) -> Detections:
-        """Persons in an RGB image (H, W, 3) uint8; results in image pixels."""
+        """Persons in an RGB image (H, W, 3) uint8; results in image pixels.
+
+        With `windows`, the model runs on the `square_windows` of the image in one batch, else on
+        the whole image letterboxed; detections of one person from overlapping windows are merged
+        by `suppress_same_person`.
+        """
         h, w = rgb.shape[:2]
-        A = letterbox_affine(w, h)
-        x = cv2.warpAffine(rgb, A, (DETECTOR_SIZE, DETECTOR_SIZE), flags=cv2.INTER_LINEAR)
-        inp = (x.astype(np.float32) / 127.5 - 1.0)[None]
-        raw = self.session.run(None, {self.input_name: inp})[0][0].astype(np.float64)
-        score, box, kp = decode(raw, self.anchors, self.threshold, self.nms_iou)
-        # MediaPipe's outputs are corner-origin pixels of the input; ours are centre-origin.
-        box, kp = box - 0.5, kp - 0.5
-        s, t = A[0, 0], A[:, 2]
-        return Detections(score=score, face_box=(box - np.tile(t, 2)) / s, keypoints=(kp - t) / s)
+        wins = square_windows(w, h) if self.windows else np.zeros((0, 3))
+        affines = [window_affine(*win) for win in wins] or [letterbox_affine(w, h)]
+        inp = np.empty((len(affines), DETECTOR_SIZE, DETECTOR_SIZE, 3), np.float32)
+        for k, A in enumerate(affines):
+            x = cv2.warpAffine(rgb, A, (DETECTOR_SIZE, DETECTOR_SIZE), flags=cv2.INTER_LINEAR)
+            np.multiply(x, 1.0 / 127.5, out=inp[k], casting="unsafe")
+        inp -= 1.0
+        raw = self.session.run(None, {self.input_name: inp})[0].astype(np.float64)
+        scores, boxes, kps = [], [], []
+        for k, A in enumerate(affines):
+            score, box, kp = decode(raw[k], self.anchors, self.threshold, self.nms_iou)
+            # MediaPipe's outputs are corner-origin pixels of the input; ours are centre-origin.
+            box, kp = box - 0.5, kp - 0.5
+            s, t = A[0, 0], A[:, 2]
+            scores.append(score)
+            boxes.append((box - np.tile(t, 2)) / s)
+            kps.append((kp - t) / s)
+        score, box, kp = np.concatenate(scores), np.concatenate(boxes), np.concatenate(kps)
+        if len(affines) > 1:
+            keep = suppress_same_person(kp[:, 0], np.hypot(*(kp[:, 1] - kp[:, 0]).T), score)[:MAX_PERSONS]
+            score, box, kp = score[keep], box[keep], kp[keep]
+        return Detections(score=score, face_box=box, keypoints=kp)
 
     def rois(self, det: Detections) -> Roi:
         """The pose crops of detections (hips centre → body scale point)."""

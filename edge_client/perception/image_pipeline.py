@@ -23,7 +23,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.messages import Feedback, PersonPercept
-from edge_client.perception.detector import Detections, PersonDetector, Roi, nms, roi_from_alignment, to_rgb
+from edge_client.perception.detector import (
+    ROI_SCALE,
+    Detections,
+    PersonDetector,
+    Roi,
+    roi_from_alignment,
+    suppress_same_person,
+    to_rgb,
+)
 from edge_client.perception.feedback_fusion import (
     JOINT_CONF_THRESHOLD,
     FeedbackSettings,
@@ -59,8 +67,11 @@ from edge_client.perception.pose_model import (
 from edge_client.sources.base import SourceFrame
 
 DETECTOR_PERIOD_S: Final = 1.0  # reference parameters, "detector rate: once per second"
-PRESENCE_THRESHOLD: Final = 0.5  # BlazePose pose flag below this: the crop lost its person
-TRACK_NMS_IOU: Final = 0.40  # two crops on one person (tracker + new detection) → keep the better
+PRESENCE_THRESHOLD: Final = 0.5  # BlazePose pose flag below this: a new detection is no person
+# A tracked crop is kept down to this pose flag (hysteresis, like MediaPipe's separate detection
+# and tracking confidences): on a still 3-person bench frame the flag of a tracked person wanders
+# 0.38–1.0 from frame to frame, and one dip under 0.5 lost the person until the next detector run.
+TRACK_PRESENCE_THRESHOLD: Final = 0.25
 MIN_BOX_JOINTS: Final = 2
 COCO_IDX: Final = np.asarray(BLAZEPOSE_TO_COCO17)
 
@@ -70,11 +81,13 @@ F64 = NDArray[np.float64]
 @dataclass(frozen=True)
 class ImagePipelineSettings:
     """detector_period_s: seconds between detector runs (0 = every frame); conf_threshold: part
-    threshold (0.30); threads: onnxruntime intra-op threads; model paths default to models/."""
+    threshold (0.30); presence_threshold / track_presence_threshold: pose flag a fresh detection /
+    a tracked crop needs; threads: onnxruntime intra-op threads; model paths default to models/."""
 
     detector_period_s: float = DETECTOR_PERIOD_S
     conf_threshold: float = JOINT_CONF_THRESHOLD
     presence_threshold: float = PRESENCE_THRESHOLD
+    track_presence_threshold: float = TRACK_PRESENCE_THRESHOLD
     threads: int = 1
     feedback: FeedbackSettings = field(default_factory=FeedbackSettings)
     pose_model: Path | None = None
@@ -156,9 +169,10 @@ class ImagePerception:
         times = StageTimes()
         due = capture_time_s - self.last_detect_s >= self.settings.detector_period_s
         rois = self.tracks
+        tracked = np.ones(0 if rois is None else rois.n, dtype=bool)
         if force_detect or due or rois is None or rois.n == 0:
             det = self.detector.detect(rgb)
-            rois = self._merge(self.detector.rois(det), det, self.tracks)
+            rois, tracked = self._merge(self.detector.rois(det), det, self.tracks)
             self.last_detect_s = capture_time_s
             times.detected = True
         t1 = time.perf_counter()
@@ -167,7 +181,8 @@ class ImagePerception:
         t2 = time.perf_counter()
         out = self.pose.run(crops)
         t3 = time.perf_counter()
-        persons, next_rois = self._keypoints(out, A_img_crop, rgb.shape[:2], capture_time_s, feedback)
+        persons, next_rois = self._keypoints(out, A_img_crop, tracked, rgb.shape[:2], capture_time_s,
+                                             feedback)
         self.tracks = next_rois
         t4 = time.perf_counter()
         times.detect, times.crop = (t1 - t0) * 1e3, (t2 - t1) * 1e3
@@ -175,21 +190,24 @@ class ImagePerception:
         self.times = times
         return persons
 
-    def _merge(self, new: Roi, det: Detections, old: Roi | None) -> Roi:
-        """Detections plus the tracked crops no detection overlaps (persons the detector missed)."""
+    def _merge(self, new: Roi, det: Detections, old: Roi | None) -> tuple[Roi, NDArray[np.bool_]]:
+        """Detections plus the tracked crops no detection duplicates (persons the detector missed);
+        returns the crops and which of them are tracked ones."""
         if old is None or old.n == 0:
-            return new
+            return new, np.zeros(new.n, dtype=bool)
         cat = Roi(np.concatenate([new.centre, old.centre]), np.concatenate([new.side, old.side]),
                   np.concatenate([new.angle, old.angle]))
         # Fresh detections win ties: tracked crops rank below any detection.
         score = np.concatenate([det.score + 1.0, np.full(old.n, 0.5)])
-        keep = np.sort(nms(cat.box(), score, TRACK_NMS_IOU))
-        return Roi(cat.centre[keep], cat.side[keep], cat.angle[keep])
+        keep = np.sort(_dedupe(cat, score))
+        return Roi(cat.centre[keep], cat.side[keep], cat.angle[keep]), keep >= new.n
 
-    def _keypoints(self, out: PoseOutput, A_img_crop: F64, image_hw: tuple[int, int],
-                   capture_time_s: float, feedback: Feedback | None) -> tuple[Persons, Roi]:
+    def _keypoints(self, out: PoseOutput, A_img_crop: F64, tracked: NDArray[np.bool_],
+                   image_hw: tuple[int, int], capture_time_s: float,
+                   feedback: Feedback | None) -> tuple[Persons, Roi]:
         s = self.settings
-        keep = np.flatnonzero(out.presence >= s.presence_threshold)
+        need = np.where(tracked, s.track_presence_threshold, s.presence_threshold)
+        keep = np.flatnonzero(out.presence >= need)
         A_img_crop = A_img_crop[keep]
         A_img_hm = heatmap_affines(A_img_crop, STRIDE)
         H = out.heatmaps[keep][:, COCO_IDX].astype(np.float64)  # (P, 17, 64, 64)
@@ -218,7 +236,7 @@ class ImagePerception:
         lm_img = apply_affine(A_img_crop, out.landmarks_crop[keep])
         nxt = roi_from_alignment(lm_img[:, ALIGN_CENTRE], lm_img[:, ALIGN_SCALE])
         # Two crops that converged on one person: keep the more confident.
-        order = np.sort(nms(nxt.box(), score + conf.mean(axis=1), TRACK_NMS_IOU))
+        order = np.sort(_dedupe(nxt, score + conf.mean(axis=1)))
         persons = Persons(box[order], score[order], uv[order], conf[order], cov[order], H[order],
                           A_img_hm[order], fed_back)
         return persons, Roi(nxt.centre[order], nxt.side[order], nxt.angle[order])
@@ -263,6 +281,12 @@ class ImagePerception:
         extra = [feedback_person_percept(fb, p, fs, self.settings.conf_threshold)
                  for p in range(fb.n) if p not in matched]
         return [e for e in extra if e is not None]
+
+
+def _dedupe(rois: Roi, score: F64) -> NDArray[np.int64]:
+    """Indices of `rois` left after merging crops on one person (hips-centre distance, see
+    `suppress_same_person`; the body radius is side / (2 · ROI_SCALE))."""
+    return suppress_same_person(rois.centre, rois.side / (2.0 * ROI_SCALE), score)
 
 
 def _roi_params(A_img_crop: F64) -> tuple[F64, F64, F64]:

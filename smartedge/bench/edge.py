@@ -1,7 +1,7 @@
 """`smartedge bench edge`: per-stage latency and frames/s of the image perception on this CPU.
 
 Frames are JPEG-encoded 1280×720 scenes with 1, 3 or 6 copies of a real photo (tests/data
-astronaut.jpg); each is decoded, then runs the real pipeline with the detector once per second of
+astronaut.jpg, see `scene`); each is decoded, then runs the real pipeline with the detector once per second of
 simulated 30 Hz capture time (reference parameters, "detector rate"). One onnxruntime thread by
 default (one core, like a sensor). Prints a table and a last line of JSON with `pose_ms_per_crop`,
 `detector_ms`, `fps` ({"1", "3", "6"}) and `bytes_per_person_frame` (msgpack Percepts on the wire).
@@ -26,6 +26,7 @@ from edge_client.sources.base import SourceFrame
 PHOTO = Path(__file__).resolve().parents[2] / "tests" / "data" / "astronaut.jpg"
 FRAME_W, FRAME_H = 1280, 720
 RATE_HZ = 30.0
+CELL_FILL = 0.9
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,17 +35,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print only the JSON summary")
 
 
-def scene(n_persons: int) -> NDArray[np.uint8]:
-    """A 1280×720 BGR frame with n copies of the photo side by side (up to 3 per row)."""
+def scene(n_persons: int, fill: float = CELL_FILL) -> NDArray[np.uint8]:
+    """A 1280×720 BGR frame with n copies of the photo on a grid of up to 3 per row.
+
+    Each copy is centred in its grid cell at `fill` of the cell's shorter side, so neighbours are
+    separated by background as people in a room are. (Copies butted edge to edge put one
+    portrait's torso straight into the next row's head, which a full-body detector reads as one
+    upside-down person: measured, 2 of 6 found.)
+    """
     photo = cv2.imread(str(PHOTO))
     cols = min(n_persons, 3)
     rows = -(-n_persons // 3)
-    side = min(FRAME_W // cols, FRAME_H // rows)
+    cw, ch = FRAME_W // cols, FRAME_H // rows
+    side = int(min(cw, ch) * fill)
     tile = cv2.resize(photo, (side, side), interpolation=cv2.INTER_AREA)
     frame = np.full((FRAME_H, FRAME_W, 3), 90, np.uint8)
     for k in range(n_persons):
         r, c = divmod(k, 3)
-        frame[r * side : (r + 1) * side, c * side : (c + 1) * side] = tile
+        x0, y0 = c * cw + (cw - side) // 2, r * ch + (ch - side) // 2
+        frame[y0 : y0 + side, x0 : x0 + side] = tile
     return frame
 
 

@@ -14,8 +14,11 @@ from edge_client.perception.detector import (
     letterbox_affine,
     nms,
     roi_from_alignment,
+    square_windows,
     ssd_anchors,
+    suppress_same_person,
     to_rgb,
+    window_affine,
 )
 
 DATA = Path(__file__).resolve().parents[2] / "data"
@@ -63,3 +66,33 @@ def test_detects_the_astronaut_face(detector: PersonDetector) -> None:
 
 def test_empty_image_has_nobody(detector: PersonDetector) -> None:
     assert detector.detect(np.full((360, 640, 3), 128, np.uint8)).n == 0
+
+
+def test_square_windows_cover_wide_frames_and_leave_squarish_ones_whole() -> None:
+    w = square_windows(1280, 720)
+    np.testing.assert_allclose(w, [[0, 0, 720], [560, 0, 720]])
+    assert square_windows(720, 1920)[:, 1].tolist() == [0.0, 600.0, 1200.0]
+    assert square_windows(640, 480).shape == (0, 3) and square_windows(512, 600).shape == (0, 3)
+
+
+def test_window_affine_maps_the_window_onto_the_input() -> None:
+    A = window_affine(560.0, 0.0, 720.0)
+    corners = np.array([[559.5, -0.5], [1279.5, 719.5]]) @ A[:, :2].T + A[:, 2]
+    np.testing.assert_allclose(corners, [[-0.5, -0.5], [223.5, 223.5]], atol=1e-9)
+
+
+def test_same_person_suppression_keeps_neighbours_and_merges_duplicates() -> None:
+    # Two people 400 px apart with radius 350 (their crops overlap a lot) and a duplicate of the
+    # first 60 px off.
+    centre = np.array([[100.0, 500.0], [500.0, 500.0], [160.0, 500.0]])
+    keep = suppress_same_person(centre, np.full(3, 350.0), np.array([0.8, 0.7, 0.9]))
+    assert keep.tolist() == [2, 1]
+
+
+def test_finds_every_person_of_a_wide_three_person_frame(detector: PersonDetector) -> None:
+    from smartedge.bench.edge import scene
+
+    det = detector.detect(to_rgb(scene(3)))
+    hips_x = np.sort(det.keypoints[:, 0, 0])
+    # One detection per copy (cells 0–426, 426–853, 853–1280 px), none twice.
+    assert [int(np.sum((hips_x >= a) & (hips_x < a + 426))) for a in (0, 426, 853)] == [1, 1, 1]

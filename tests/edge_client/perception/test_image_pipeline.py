@@ -129,3 +129,17 @@ def test_percepts_carry_no_pixels_and_are_small(perception: ImagePerception) -> 
     assert isinstance(wire, bytes)
     assert len(wire) < 600  # an image would be ≥ 100 kB
     assert img.tobytes()[:64] not in wire
+
+
+@pytest.mark.parametrize("n", [3, 6])
+def test_multi_person_bench_scenes_keep_their_persons_while_tracking(perception: ImagePerception,
+                                                                    n: int) -> None:
+    from smartedge.bench.edge import scene
+
+    perception.reset()
+    img = scene(n)
+    counts = [perception.process(img, i / 30.0).n for i in range(20)]  # 1 detector frame, 19 tracked
+    # 6: the lower-left copy is detected upside down (its box spans the copy above), pose flag 0.42.
+    assert min(counts) >= n - (1 if n == 6 else 0), counts
+    noses = perception.process(img, 20 / 30.0).uv_px[:, 0]
+    assert len({(round(u / 100), round(v / 100)) for u, v in noses}) == len(noses)  # distinct people
