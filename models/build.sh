@@ -47,11 +47,27 @@ for node in model["modelTopology"]["node"]:
 json.dump(model, open(path, "w"))
 PY
 
+# Fix 3 (speed): onnxruntime runs every node of a graph whatever outputs are requested, and the
+# landmark model's 256×256 segmentation decoder (plus world_3d) is ~60 % of its time. Keep only the
+# outputs the sensor reads; the kept outputs are bit-identical (checked) and lite drops from ~14
+# to ~5 ms per crop on one core.
+cat > "$WORK/prune.py" <<'PY'
+import sys
+import onnx
+from onnx import utils
+m = onnx.load(sys.argv[1])
+sub = utils.Extractor(m).extract_model([i.name for i in m.graph.input],
+                                       ["activation_heatmap", "ld_3d", "output_poseflag"])
+onnx.save(sub, sys.argv[2])
+PY
+
 mkdir -p "$OUT"
 for f in blazepose-lite blazepose-detector; do
   "$WORK/venv/bin/python" "$WORK/fix_json.py" "$M/$f.json"
   "$WORK/venv/bin/python" "$WORK/shim.py" --tfjs "$M/$f.json" --output "$OUT/$f.onnx" --opset 13
 done
+mv "$OUT/blazepose-lite.onnx" "$WORK/blazepose-lite.full-graph.onnx"
+"$WORK/venv/bin/python" "$WORK/prune.py" "$WORK/blazepose-lite.full-graph.onnx" "$OUT/blazepose-lite.onnx"
 cp "$M/../LICENSE" "$OUT/LICENSE.human-models" 2>/dev/null || true
 (cd "$OUT" && sha256sum blazepose-lite.onnx blazepose-detector.onnx)
 echo "expected:"; cat "$HERE/SHA256SUMS"

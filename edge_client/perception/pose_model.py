@@ -2,7 +2,9 @@
 
 Input `input_1` (N, 256, 256, 3) RGB in [0, 1]; outputs `activation_heatmap` (N, 64, 64, 39)
 (after the sigmoid; stride 4), `ld_3d` (N, 195) = 39 × (x, y, z, visibility, presence) in crop
-pixels, `output_poseflag` (N, 1) (a person is in the crop). Landmarks 0–32 are MediaPipe's body
+pixels, `output_poseflag` (N, 1) (a person is in the crop). The shipped graph is pruned to these
+three outputs (models/build.sh): onnxruntime runs every node whatever outputs are requested, and
+the segmentation decoder was ~60 % of the time. Landmarks 0–32 are MediaPipe's body
 landmarks, 33/34 its alignment points (hips centre, body scale point) that the tracker uses for
 the next frame's crop. COCO-17 takes BlazePose landmarks [0, 2, 5, 7, 8, 11, 12, 13, 14, 15, 16,
 23, 24, 25, 26, 27, 28] (models/README.md).

@@ -53,3 +53,15 @@ def test_crop_samples_the_rotated_roi() -> None:
     # Crop centre lands on the ROI centre.
     c = A[0, :, :2] @ np.full(2, (CROP_SIZE - 1) / 2) + A[0, :, 2]
     np.testing.assert_allclose(c, [320.0, 240.0])
+
+
+def test_shipped_graph_is_pruned_to_the_outputs_we_read(model: PoseModel) -> None:
+    import hashlib
+
+    from edge_client.perception.pose_model import MODELS_DIR, POSE_FILE
+
+    # onnxruntime runs every node whatever outputs are asked for: the segmentation decoder must
+    # not be in the graph (models/build.sh, fix 3), and the file is the one SHA256SUMS names.
+    assert sorted(o.name for o in model.session.get_outputs()) == sorted(model.outputs)
+    sums = dict(line.split()[::-1] for line in (MODELS_DIR / "SHA256SUMS").read_text().splitlines())
+    assert hashlib.sha256((MODELS_DIR / POSE_FILE).read_bytes()).hexdigest() == sums[POSE_FILE]
