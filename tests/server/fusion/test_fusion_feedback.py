@@ -74,3 +74,20 @@ def test_multi_camera_projection_equals_per_camera() -> None:
         np.testing.assert_allclose(multi.uv_px[s], one.uv_px)
         np.testing.assert_allclose(multi.cov_px2[s], one.cov_px2)
         np.testing.assert_allclose(multi.uv_px[s], cam.project(X), atol=0.5)
+
+
+def test_huge_covariances_are_scaled_down_and_stay_positive_definite() -> None:
+    from server.fusion.feedback import MAX_COV_PX2
+
+    cam = ring_cameras(3)["cam00"]
+    X = scene_bodies(walkers(1), 0.0)[:, :17]
+    A = np.array([[1.3, 0.9, 0.0], [0.0, 0.9, 0.0], [0.0, 0.0, 0.3]])  # metres: a long-lost track
+    cov = np.tile(A @ A.T, (1, 17, 1, 1))
+    fb = build_feedback("cam00", cam, [1], X, cov, np.full((1, 17), 0.5), frameset_id=0, capture_time_s=0.0,
+                        source_capture_time_s=0.0, now_s=0.0)
+    c = np.array(Feedback.model_validate(fb.model_dump()).persons[0].cov_px2)
+    vis = np.array(fb.persons[0].confidence) > 0
+    assert vis.any() and np.max(np.array(fb.persons[0].cov_px2)[vis][:, [0, 2]]) > 0.99 * MAX_COV_PX2
+    xx, xy, yy = c[vis].T
+    assert np.all(np.maximum(xx, yy) <= MAX_COV_PX2 * (1 + 1e-9))
+    assert np.all(xx * yy - xy * xy > 0)
