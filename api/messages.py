@@ -13,13 +13,19 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from api.camera import Extrinsics, Intrinsics
 from api.joints import N_COCO
+from api.semantics import N_CLASSES, TOP_K_CLASSES
 from api.version import PROTOCOL_VERSION, SOFTWARE_VERSION
 
 MAX_PERSONS_PER_MESSAGE = 64
+# Points per SemanticCloud message: 12 B each in binary (3 × int16 + 3 class ids + 3 probabilities),
+# so a full message is ≈ 49 kB binary and ≈ 150 kB JSON, both under the default 256 kB frame bound.
+# A sensor splits a larger cloud into several messages.
+MAX_CLOUD_POINTS = 4096
 SENSOR_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 
 
@@ -209,6 +215,45 @@ class Feedback(_Msg):
     persons: Annotated[list[FeedbackPerson], Field(max_length=MAX_PERSONS_PER_MESSAGE)]
 
 
+class SemanticCloud(_Msg):
+    """Part of one RGB-D frame's semantic point cloud, in the sensor's camera frame (OpenCV: +Z
+    forward, +Y down), voxel-filtered on the sensor. 12 bytes per point in binary.
+
+    Per point the `TOP_K_CLASSES` most likely classes of api.semantics.INDOOR_CLASSES with their
+    probabilities quantised to 1/255; the remaining mass belongs evenly to the other classes.
+    """
+
+    type: Literal["semantic_cloud"] = "semantic_cloud"
+    frame_index: Annotated[int, Field(ge=0, lt=2**53)]
+    capture_time_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    quantum_m: Annotated[float, Field(gt=0, le=0.05, description="coordinate step of xyz_q, m")] = 0.001
+    xyz_q: Annotated[list[list[int]], Packed("<i2", 3), Field(
+        max_length=MAX_CLOUD_POINTS,
+        description="shape (N, 3): camera-frame point = xyz_q · quantum_m, metres")]
+    class_ids: Annotated[list[list[int]], Packed("|u1", TOP_K_CLASSES), Field(
+        max_length=MAX_CLOUD_POINTS, description="shape (N, K): most likely class ids, best first")]
+    class_prob_q: Annotated[list[list[int]], Packed("|u1", TOP_K_CLASSES), Field(
+        max_length=MAX_CLOUD_POINTS, description="shape (N, K): their probabilities × 255")]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> SemanticCloud:
+        n = len(self.xyz_q)
+        for name, cols, hi in (("xyz_q", 3, 32767), ("class_ids", TOP_K_CLASSES, N_CLASSES - 1),
+                               ("class_prob_q", TOP_K_CLASSES, 255)):
+            rows = getattr(self, name)
+            if len(rows) != n:
+                raise ValueError(f"{name} has {len(rows)} rows, xyz_q has {n}")
+            arr = np.asarray(rows, dtype=np.int64) if n else np.zeros((0, cols), np.int64)
+            if arr.ndim != 2 or arr.shape[1] != cols:
+                raise ValueError(f"{name} must be N×{cols}")
+            lo = -32768 if name == "xyz_q" else 0
+            if arr.size and (arr.min() < lo or arr.max() > hi):
+                raise ValueError(f"{name} values must lie in [{lo}, {hi}]")
+            if name == "class_prob_q" and n and arr.sum(axis=1).max() > 255 + TOP_K_CLASSES:
+                raise ValueError("class_prob_q of a point must sum to at most 255")
+        return self
+
+
 class SensorStatus(_Msg):
     """Periodic health of a sensor (about 1 Hz)."""
 
@@ -246,11 +291,13 @@ class Bye(_Msg):
     reason: str = Field(default="", max_length=256)
 
 
-SensorToServer = Annotated[Hello | Percepts | SensorStatus | Bye, Field(discriminator="type")]
+SensorToServer = Annotated[Hello | Percepts | SemanticCloud | SensorStatus | Bye, Field(discriminator="type")]
 ServerToSensor = Annotated[HelloAck | Feedback | Error | Notice | Bye, Field(discriminator="type")]
 Message = Annotated[
-    Hello | HelloAck | Percepts | Feedback | SensorStatus | Error | Notice | Bye, Field(discriminator="type")
+    Hello | HelloAck | Percepts | SemanticCloud | Feedback | SensorStatus | Error | Notice | Bye,
+    Field(discriminator="type"),
 ]
 
-ALL_MESSAGES: tuple[type[_Msg], ...] = (Hello, HelloAck, Percepts, Feedback, SensorStatus, Error, Notice, Bye)
+ALL_MESSAGES: tuple[type[_Msg], ...] = (
+    Hello, HelloAck, Percepts, SemanticCloud, Feedback, SensorStatus, Error, Notice, Bye)
 MESSAGE_BY_TYPE: dict[str, type[_Msg]] = {m.model_fields["type"].default: m for m in ALL_MESSAGES}

@@ -23,6 +23,7 @@ from api.messages import (
     Notice,
     Percepts,
     PersonPercept,
+    SemanticCloud,
     SensorStatus,
 )
 
@@ -68,6 +69,11 @@ def examples() -> list:
         Percepts(frame_index=0, capture_time_s=1.0, persons=[]),
         Feedback(frameset_id=9, capture_time_s=1000.3, source_capture_time_s=1000.25, server_time_s=1000.27,
                  persons=[_fb_person()]),
+        SemanticCloud(frame_index=30, capture_time_s=1000.0,
+                      xyz_q=RNG.integers(-3000, 12000, (50, 3)).tolist(),
+                      class_ids=np.tile([0, 4, 11], (50, 1)).tolist(),
+                      class_prob_q=np.tile([200, 30, 10], (50, 1)).tolist()),
+        SemanticCloud(frame_index=31, capture_time_s=1001.0, xyz_q=[], class_ids=[], class_prob_q=[]),
         SensorStatus(fps=29.5, latency_ms=3.2, dropped_frames=1, buffered=0, feedback_delay_s=0.04),
         Error(code=ErrorCode.invalid, detail="bad", field="persons.0.uv_px", message_type="percepts"),
         Notice(text="calibration 3 active", calibration_version=3),
@@ -99,6 +105,18 @@ def test_round_trip(message, encoding: Encoding) -> None:
     # float16 fields (confidence, covariance, depth) keep ~3 significant digits in binary.
     rtol = 0.0 if encoding is Encoding.json else 1e-3
     assert _close(back.model_dump(), message.model_dump(), rtol)
+
+
+def test_semantic_cloud_is_12_bytes_per_point_and_checked() -> None:
+    n = 4096
+    msg = SemanticCloud(frame_index=1, capture_time_s=1.0, xyz_q=np.zeros((n, 3), int).tolist(),
+                        class_ids=np.zeros((n, 3), int).tolist(), class_prob_q=np.zeros((n, 3), int).tolist())
+    assert len(encode(msg, Encoding.msgpack)) <= 12 * n + 64
+    with pytest.raises(ValidationError, match="class_ids"):
+        SemanticCloud(frame_index=1, capture_time_s=1.0, xyz_q=[[0, 0, 0]], class_ids=[[0, 99, 1]],
+                      class_prob_q=[[1, 1, 1]])
+    with pytest.raises(ValidationError, match="rows"):
+        SemanticCloud(frame_index=1, capture_time_s=1.0, xyz_q=[[0, 0, 0]], class_ids=[], class_prob_q=[])
 
 
 def test_binary_is_compact() -> None:

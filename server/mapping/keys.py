@@ -1,0 +1,142 @@
+"""Voxel indices ↔ packed int64 keys, and the open-addressing hash table that maps keys to rows.
+
+A voxel (ix, iy, iz) = floor(xyz_world_m / voxel_m) packs into one int64 with 21 bits per axis
+(offset 2²⁰), so the map spans ±2²⁰ voxels (±104 km at 10 cm) on each axis.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+AXIS_BITS: Final = 21
+AXIS_OFFSET: Final = 1 << (AXIS_BITS - 1)
+AXIS_MASK: Final = (1 << AXIS_BITS) - 1
+EMPTY: Final = -1  # table slot holds no row
+MAX_LOAD: Final = 0.5  # rehash above this fill (linear probing stays short)
+
+
+def pack(ijk: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Voxel indices (..., 3) -> keys (...,)."""
+    v = ijk.astype(np.int64) + AXIS_OFFSET
+    return (v[..., 0] << (2 * AXIS_BITS)) | (v[..., 1] << AXIS_BITS) | v[..., 2]
+
+
+def unpack(keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Keys (...,) -> voxel indices (..., 3)."""
+    k = np.asarray(keys, dtype=np.int64)
+    return np.stack([(k >> (2 * AXIS_BITS)) & AXIS_MASK, (k >> AXIS_BITS) & AXIS_MASK, k & AXIS_MASK],
+                    axis=-1) - AXIS_OFFSET
+
+
+def voxel_of(xyz_m: NDArray[np.float64], voxel_m: float) -> NDArray[np.int64]:
+    """Voxel indices (..., 3) of points xyz_m (..., 3)."""
+    return np.floor(xyz_m / voxel_m).astype(np.int64)
+
+
+@numba.njit(cache=True, inline="always")
+def _hash(key: np.int64, mask: np.int64) -> np.int64:
+    # splitmix64 finaliser: spreads neighbouring voxel keys over the table.
+    z = np.uint64(key)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return np.int64(z & np.uint64(mask))
+
+
+@numba.njit(cache=True)
+def table_find(table: NDArray[np.int64], row_keys: NDArray[np.int64], key: np.int64) -> np.int64:
+    """Row of `key`, or EMPTY."""
+    mask = np.int64(table.size - 1)
+    h = _hash(key, mask)
+    while True:
+        r = table[h]
+        if r == EMPTY:
+            return np.int64(EMPTY)
+        if row_keys[r] == key:
+            return r
+        h = (h + 1) & mask
+
+
+@numba.njit(cache=True)
+def _find_many(table: NDArray[np.int64], row_keys: NDArray[np.int64],
+               keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    out = np.empty(keys.size, np.int64)
+    for i in range(keys.size):
+        out[i] = table_find(table, row_keys, keys[i])
+    return out
+
+
+@numba.njit(cache=True)
+def _insert_many(table: NDArray[np.int64], row_keys: NDArray[np.int64], n_rows: np.int64,
+                 keys: NDArray[np.int64], rows_out: NDArray[np.int64]) -> np.int64:
+    """Rows of `keys`, appending absent ones at n_rows…; returns the new row count."""
+    mask = np.int64(table.size - 1)
+    for i in range(keys.size):
+        key = keys[i]
+        h = _hash(key, mask)
+        while True:
+            r = table[h]
+            if r == EMPTY:
+                table[h] = n_rows
+                row_keys[n_rows] = key
+                rows_out[i] = n_rows
+                n_rows += 1
+                break
+            if row_keys[r] == key:
+                rows_out[i] = r
+                break
+            h = (h + 1) & mask
+    return n_rows
+
+
+@numba.njit(cache=True)
+def _rebuild(row_keys: NDArray[np.int64], n_rows: np.int64, size: np.int64) -> NDArray[np.int64]:
+    table = np.full(size, EMPTY, np.int64)
+    mask = np.int64(size - 1)
+    for r in range(n_rows):
+        h = _hash(row_keys[r], mask)
+        while table[h] != EMPTY:
+            h = (h + 1) & mask
+        table[h] = r
+    return table
+
+
+class KeyTable:
+    """Sparse key → row index, rows numbered 0… in insertion order (the map's arrays are by row)."""
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        size = 1 << max(4, int(np.ceil(np.log2(capacity / MAX_LOAD))))
+        self.table: NDArray[np.int64] = np.full(size, EMPTY, np.int64)
+        self.row_keys: NDArray[np.int64] = np.empty(capacity, np.int64)
+        self.n_rows = 0
+
+    def find(self, keys: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Rows (N,) of keys (N,), EMPTY where absent."""
+        return _find_many(self.table, self.row_keys, np.ascontiguousarray(keys, dtype=np.int64))
+
+    def insert(self, keys: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Rows (N,) of keys (N,), adding the absent ones."""
+        keys = np.ascontiguousarray(keys, dtype=np.int64)
+        self.reserve(self.n_rows + keys.size)
+        rows = np.empty(keys.size, np.int64)
+        self.n_rows = int(_insert_many(self.table, self.row_keys, np.int64(self.n_rows), keys, rows))
+        return rows
+
+    def reserve(self, n_rows: int) -> None:
+        if n_rows > self.row_keys.size:
+            grown = np.empty(max(n_rows, 2 * self.row_keys.size), np.int64)
+            grown[: self.n_rows] = self.row_keys[: self.n_rows]
+            self.row_keys = grown
+        if n_rows > MAX_LOAD * self.table.size:
+            size = self.table.size
+            while n_rows > MAX_LOAD * size:
+                size *= 2
+            self.table = _rebuild(self.row_keys, np.int64(self.n_rows), np.int64(size))
+
+    @property
+    def keys(self) -> NDArray[np.int64]:
+        return self.row_keys[: self.n_rows]

@@ -1,0 +1,192 @@
+"""3D DDA ray traversal (Amanatides & Woo 1987) over a voxel grid, compiled with numba.
+
+A ray from `origin` to `end` visits every voxel its segment passes through, in order, starting
+with the origin's voxel; the end voxel (the measurement itself) is never part of the traversal.
+Three kernels share the stepping: `traverse` lists visited voxel keys (tests, benchmarks),
+`carve_rows` returns each existing map row met by any ray of a scan once (free-space updates),
+and `count_occupied` counts occupied voxels along camera → joint rays (occlusion).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from server.mapping.keys import AXIS_BITS, AXIS_OFFSET, EMPTY, table_find
+
+
+@numba.njit(cache=True, inline="always")
+def _setup(o: NDArray[np.float64], e: NDArray[np.float64], inv_vs: float, i: NDArray[np.int64],
+           step: NDArray[np.int64], t_max: NDArray[np.float64], t_delta: NDArray[np.float64]) -> int:
+    """Fill the DDA state of one ray; returns the number of voxel steps to the end voxel."""
+    n = 0
+    for a in range(3):
+        p0 = o[a] * inv_vs
+        p1 = e[a] * inv_vs
+        i0 = np.int64(np.floor(p0))
+        i1 = np.int64(np.floor(p1))
+        i[a] = i0
+        d = p1 - p0
+        if i1 > i0:
+            step[a] = 1
+            t_delta[a] = 1.0 / d
+            t_max[a] = (i0 + 1 - p0) / d
+        elif i1 < i0:
+            step[a] = -1
+            t_delta[a] = -1.0 / d
+            t_max[a] = (i0 - p0) / d
+        else:
+            step[a] = 0
+            t_delta[a] = np.inf
+            t_max[a] = np.inf
+        n += abs(i1 - i0)
+    return n
+
+
+@numba.njit(cache=True, inline="always")
+def _advance(i: NDArray[np.int64], step: NDArray[np.int64], t_max: NDArray[np.float64],
+             t_delta: NDArray[np.float64]) -> float:
+    """Step into the next voxel; returns the ray parameter t ∈ [0, 1] at which it is entered."""
+    a = 0
+    if t_max[1] < t_max[a]:
+        a = 1
+    if t_max[2] < t_max[a]:
+        a = 2
+    t = t_max[a]
+    i[a] += step[a]
+    t_max[a] += t_delta[a]
+    return t
+
+
+@numba.njit(cache=True, inline="always")
+def _key(i: NDArray[np.int64]) -> np.int64:
+    return (((i[0] + AXIS_OFFSET) << (2 * AXIS_BITS)) | ((i[1] + AXIS_OFFSET) << AXIS_BITS)
+            | (i[2] + AXIS_OFFSET))
+
+
+@numba.njit(cache=True)
+def _count_steps(origins: NDArray[np.float64], ends: NDArray[np.float64], inv_vs: float) -> NDArray[np.int64]:
+    i = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    t_max = np.empty(3)
+    t_delta = np.empty(3)
+    out = np.empty(ends.shape[0], np.int64)
+    for r in range(ends.shape[0]):
+        out[r] = _setup(origins[r], ends[r], inv_vs, i, step, t_max, t_delta)
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _traverse(origins: NDArray[np.float64], ends: NDArray[np.float64], inv_vs: float,
+              offsets: NDArray[np.int64], keys: NDArray[np.int64], rays: NDArray[np.int64]) -> None:
+    for r in numba.prange(ends.shape[0]):
+        i = np.empty(3, np.int64)
+        step = np.empty(3, np.int64)
+        t_max = np.empty(3)
+        t_delta = np.empty(3)
+        n = _setup(origins[r], ends[r], inv_vs, i, step, t_max, t_delta)
+        k = offsets[r]
+        for _ in range(n):
+            keys[k] = _key(i)
+            rays[k] = r
+            k += 1
+            _advance(i, step, t_max, t_delta)
+
+
+def _per_ray(origin_m: NDArray[np.float64], end_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    o = np.asarray(origin_m, dtype=np.float64)
+    return np.ascontiguousarray(np.broadcast_to(o, end_m.shape) if o.ndim == 1 else o)
+
+
+def traverse(origin_m: NDArray[np.float64], end_m: NDArray[np.float64],
+             voxel_m: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Voxels visited by rays origin_m (3,) or (N, 3) → end_m (N, 3), world metres.
+
+    Returns packed keys (M,) in ray order, each ray from its origin's voxel up to but excluding
+    its end voxel, and the ray index (M,) of each.
+    """
+    end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
+    org = _per_ray(origin_m, end)
+    n = _count_steps(org, end, 1.0 / voxel_m)
+    offsets = np.concatenate([[0], np.cumsum(n)]).astype(np.int64)
+    keys = np.empty(int(offsets[-1]), np.int64)
+    rays = np.empty(int(offsets[-1]), np.int64)
+    _traverse(org, end, 1.0 / voxel_m, offsets, keys, rays)
+    return keys, rays
+
+
+@numba.njit(cache=True)
+def _carve(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: NDArray[np.float64],
+           ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
+           stamp: NDArray[np.int64], scan_id: np.int64, out: NDArray[np.int64]) -> np.int64:
+    i = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    t_max = np.empty(3)
+    t_delta = np.empty(3)
+    m = 0
+    for r in range(ends.shape[0]):
+        n = _setup(origins[r], ends[r], inv_vs, i, step, t_max, t_delta)
+        t_in = 0.0
+        for _ in range(n):
+            if t_in >= t_stop[r]:
+                break
+            row = table_find(table, row_keys, _key(i))
+            if row != EMPTY and stamp[row] != scan_id:
+                stamp[row] = scan_id
+                out[m] = row
+                m += 1
+            t_in = _advance(i, step, t_max, t_delta)
+    return m
+
+
+def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: NDArray[np.float64],
+               end_m: NDArray[np.float64], t_stop: NDArray[np.float64], voxel_m: float,
+               stamp: NDArray[np.int64], scan_id: int) -> NDArray[np.int64]:
+    """Existing map rows passed through by the rays of one scan, each once, not already stamped
+    with `scan_id` (rows stamped before the call — this scan's measured voxels — are never freed).
+
+    end_m (N, 3); t_stop (N,): a ray frees only voxels it enters before t_stop ∈ [0, 1] of its
+    length. `stamp` (rows,) is updated in place.
+    """
+    end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
+    org = _per_ray(origin_m, end)
+    out = np.empty(stamp.size, np.int64)  # each row is returned at most once
+    m = int(_carve(table, row_keys, org, end, np.ascontiguousarray(t_stop, dtype=np.float64),
+                   1.0 / voxel_m, stamp, np.int64(scan_id), out))
+    return out[:m].copy()
+
+
+@numba.njit(cache=True, parallel=True)
+def _count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], occupied: NDArray[np.bool_],
+                    origins: NDArray[np.float64], ends: NDArray[np.float64], inv_vs: float,
+                    skip_first: int, stop_at: int) -> NDArray[np.int64]:
+    out = np.zeros(ends.shape[0], np.int64)
+    for r in numba.prange(ends.shape[0]):
+        i = np.empty(3, np.int64)
+        step = np.empty(3, np.int64)
+        t_max = np.empty(3)
+        t_delta = np.empty(3)
+        n = _setup(origins[r], ends[r], inv_vs, i, step, t_max, t_delta)
+        c = 0
+        for k in range(n):
+            if k >= skip_first:
+                row = table_find(table, row_keys, _key(i))
+                if row != EMPTY and occupied[row]:
+                    c += 1
+                    if c >= stop_at:
+                        break
+            _advance(i, step, t_max, t_delta)
+        out[r] = c
+    return out
+
+
+def count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], occupied: NDArray[np.bool_],
+                   origin_m: NDArray[np.float64], end_m: NDArray[np.float64], voxel_m: float,
+                   skip_first: int, stop_at: int) -> NDArray[np.int64]:
+    """Occupied voxels (capped at `stop_at`) on each ray origin_m → end_m (N, 3), not counting the
+    first `skip_first` voxels from the origin nor the end voxel. occupied: (rows,) per map row."""
+    end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
+    org = _per_ray(origin_m, end)
+    return _count_occupied(table, row_keys, np.ascontiguousarray(occupied), org, end, 1.0 / voxel_m,
+                           int(skip_first), int(stop_at))
