@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.messages import Feedback, PersonPercept
+from edge_client.perception.depth import joint_depths
 from edge_client.perception.detector import (
     ROI_SCALE,
     Detections,
@@ -156,9 +157,17 @@ class ImagePerception:
         self.tracks, self.last_detect_s = None, -np.inf
 
     def perceive(self, frame: SourceFrame, feedback: Feedback | None) -> list[PersonPercept]:
+        """Percepts of one frame; an RGB-D source's aligned depth (`frame.extra["depth_mm"]`, (H, W)
+        mm) adds per-joint depth and σ (edge_client/perception/depth.py)."""
         persons = self.process(np.asarray(frame.payload), frame.capture_time_s, feedback)
         out = [make_percept(persons.box_px[i], float(persons.score[i]), persons.uv_px[i],
                             persons.conf[i], cov_to_xxxyyy(persons.cov_px2[i])) for i in range(persons.n)]
+        depth_mm = frame.extra.get("depth_mm")
+        if depth_mm is not None and persons.n:
+            z, sz = joint_depths(depth_mm, persons.uv_px, persons.conf)
+            z, sz = np.clip(z, 0.0, 100.0), np.clip(sz, 0.0, 100.0)
+            out = [p.model_copy(update={"depth_m": z[i].tolist(), "depth_sigma_m": sz[i].tolist()})
+                   for i, p in enumerate(out)]
         return out + self._unmatched_feedback(persons.fed_back, frame.capture_time_s, feedback)
 
     def process(self, image: NDArray[np.uint8], capture_time_s: float, feedback: Feedback | None = None,

@@ -4,6 +4,7 @@
     replay:<path>[?loop=1&realtime=1]                   a percept recording (edge_client/recording.py)
     shelf:<dir>:<cam>                                   a Shelf benchmark camera (bottom-up detections)
     video:<file|folder|device index|rtsp://…>           images through OpenCV → on-sensor pose nets
+    rgbd:<folder>                                       colour + aligned depth (edge_client/sources/rgbd.py)
 
 The modules behind each scheme are imported only when used (the simulator and the perception
 stages are heavy, and a replaying sensor needs neither).
@@ -18,7 +19,7 @@ from urllib.parse import parse_qsl
 
 from edge_client.sources.base import Perception, Source
 
-SCHEMES = ("sim", "replay", "shelf", "video")
+SCHEMES = ("sim", "replay", "shelf", "video", "rgbd")
 _SIM_KEYS = {"persons": int, "seed": int, "cameras": int, "camera": str}
 _REPLAY_KEYS = {"loop": bool, "realtime": bool}
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off"}
@@ -57,9 +58,9 @@ def parse_source(spec: str, options: SourceOptions | None = None) -> tuple[Sourc
         raise SourceSpecError(
             f"--source {spec!r}: unknown source; use one of "
             "sim:<scene>[?persons=6&seed=1&cameras=N&camera=ID], replay:<path>, shelf:<dir>:<cam>, "
-            "video:<file|folder|device|url>")
+            "video:<file|folder|device|url>, rgbd:<folder>")
     builders: dict[str, Callable[[str, str, SourceOptions], tuple[Source, Perception]]] = {
-        "sim": _sim, "replay": _replay, "shelf": _shelf, "video": _video,
+        "sim": _sim, "replay": _replay, "shelf": _shelf, "video": _video, "rgbd": _rgbd,
     }
     return builders[scheme](spec, rest, opts)
 
@@ -166,6 +167,21 @@ def _video(spec: str, rest: str, opts: SourceOptions) -> tuple[Source, Perceptio
 
     try:
         source = VideoSource(rest, camera_file=opts.camera_file)
+    except ValueError as e:
+        raise SourceSpecError(f"--source {spec!r}: {e}") from None
+    fb = FeedbackSettings(max_age_s=opts.feedback_max_age_s, enabled=opts.feedback_enabled)
+    return source, ImagePerception(ImagePipelineSettings(feedback=fb))
+
+
+def _rgbd(spec: str, rest: str, opts: SourceOptions) -> tuple[Source, Perception]:
+    if not rest or not Path(rest).is_dir():
+        raise SourceSpecError(f"--source {spec!r}: give an RGB-D recording folder (color/, depth/)")
+    from edge_client.perception.feedback_fusion import FeedbackSettings  # noqa: PLC0415
+    from edge_client.perception.image_pipeline import ImagePerception, ImagePipelineSettings  # noqa: PLC0415
+    from edge_client.sources.rgbd import RGBDSource  # noqa: PLC0415
+
+    try:
+        source = RGBDSource(rest, camera_file=opts.camera_file, rate_hz=opts.rate_hz)
     except ValueError as e:
         raise SourceSpecError(f"--source {spec!r}: {e}") from None
     fb = FeedbackSettings(max_age_s=opts.feedback_max_age_s, enabled=opts.feedback_enabled)
