@@ -6,6 +6,7 @@ Subcommands import their modules lazily so `smartedge --help` stays instant.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -21,6 +22,9 @@ def _server(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pipeline", choices=["fusion", "passthrough"], default=None,
                    help="fusion: 3D pose fusion with feedback; passthrough: the trivial loop (benchmarks)")
     p.add_argument("--dashboard-port", type=int, default=None, help="viser 3D view port (0 = off)")
+    p.add_argument("--publish-after", type=int, default=None, metavar="N",
+                   help="report a new track after N observations (default 11, the published system's; "
+                        "benchmarks scored per frame use 1)")
     p.set_defaults(func=lambda a: __import__("smartedge.commands", fromlist=["x"]).run_server(a))
 
 
@@ -126,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # BLAS threads fight over 2 cores on tiny matrices (fusion p95 12.3 → 8.6 ms with one thread);
+    # set before numpy loads. The caller's own setting wins.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

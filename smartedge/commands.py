@@ -7,14 +7,17 @@ from pathlib import Path
 from typing import Any
 
 
-def make_pipeline(name: str) -> Any:
+def make_pipeline(name: str, publish_after: int | None = None) -> Any:
     if name == "passthrough":
         from server.fusion.passthrough import PassThroughPipeline
 
         return PassThroughPipeline()
     from server.fusion.pipeline import FusionPipeline, FusionSettings
 
-    return FusionPipeline(FusionSettings())
+    settings = FusionSettings()
+    if publish_after is not None:
+        settings.min_hits_to_publish = publish_after
+    return FusionPipeline(settings)
 
 
 def run_server(args: argparse.Namespace) -> int:
@@ -29,5 +32,6 @@ def run_server(args: argparse.Namespace) -> int:
     if args.dashboard_port is not None:
         overrides["dashboard_port"] = args.dashboard_port
     settings = Settings(**overrides)
-    run(host=args.host, port=args.port, settings=settings, pipeline=make_pipeline(args.pipeline or "fusion"))
+    pipeline = make_pipeline(args.pipeline or "fusion", args.publish_after)
+    run(host=args.host, port=args.port, settings=settings, pipeline=pipeline)
     return 0

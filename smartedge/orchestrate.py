@@ -112,11 +112,13 @@ def wait_healthy(base_url: str, timeout_s: float = 30.0, proc: subprocess.Popen[
 
 
 def start_server(group: ProcessGroup, *, port: int, data_dir: Path, admin_token: str,
-                 pipeline: str = "fusion", dashboard_port: int = 0,
+                 pipeline: str = "fusion", dashboard_port: int = 0, publish_after: int | None = None,
                  extra_env: dict[str, str] | None = None) -> str:
     """Start `smartedge server` as a child; returns its base URL once healthy."""
     cmd = smartedge_command("server", "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir),
                             "--pipeline", pipeline, "--dashboard-port", str(dashboard_port))
+    if publish_after is not None:
+        cmd += ["--publish-after", str(publish_after)]
     proc = group.start("server", cmd, env={"SMARTEDGE_ADMIN_TOKEN": admin_token, **(extra_env or {})})
     base_url = f"http://127.0.0.1:{port}"
     try:

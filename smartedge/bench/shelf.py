@@ -76,7 +76,9 @@ def run_live(data: Path, work: Path, feedback: bool) -> tuple[Path, list[Path]]:
     scene_log.unlink(missing_ok=True)
     with ProcessGroup(work / "logs") as group:
         base_url = start_server(group, port=free_port(), data_dir=work / "server", admin_token=admin,
-                                pipeline="fusion", extra_env={"SMARTEDGE_SCENE_LOG_PATH": str(scene_log)})
+                                # PCP is scored per frame: a birth delay only loses frames.
+                                pipeline="fusion", publish_after=1,
+                                extra_env={"SMARTEDGE_SCENE_LOG_PATH": str(scene_log)})
         t0 = time.time() + START_DELAY_S
         fb_logs = []
         for cam in range(N_CAMERAS):
