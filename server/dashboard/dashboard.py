@@ -17,6 +17,7 @@ from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
 import viser
 
 from api.camera import CameraModel
@@ -24,6 +25,7 @@ from api.messages import Feedback, Percepts
 from api.rest import SceneState
 from server.dashboard.camera_layer import CameraLayer
 from server.dashboard.controls import Controls, ControlsPanel
+from server.dashboard.geometry import initial_view
 from server.dashboard.palette import SENSOR_STATUSES
 from server.dashboard.panel import Panel
 from server.dashboard.person_layer import PersonLayer
@@ -36,6 +38,10 @@ from server.scene_log import SceneLog
 log = logging.getLogger(__name__)
 
 FLOOR_SIZE_M = 20.0
+# Where a browser's view starts before any camera is known (world frame, z up); once cameras are
+# drawn, new browsers start from a view framing them all (geometry.initial_view).
+INITIAL_CAMERA_POSITION_M = (5.5, -5.5, 4.0)
+INITIAL_LOOK_AT_M = (0.0, 0.0, 1.0)
 
 
 class _Drawing:
@@ -45,8 +51,8 @@ class _Drawing:
                  record_dir: Path | None) -> None:
         self.server = server
         server.scene.set_up_direction("+z")
-        server.initial_camera.position = (5.5, -5.5, 4.0)
-        server.initial_camera.look_at = (0.0, 0.0, 1.0)
+        server.initial_camera.position = INITIAL_CAMERA_POSITION_M
+        server.initial_camera.look_at = INITIAL_LOOK_AT_M
         server.scene.add_grid(
             "/floor", width=FLOOR_SIZE_M, height=FLOOR_SIZE_M, plane="xy", cell_size=0.5, section_size=1.0
         )
@@ -67,6 +73,18 @@ class _Drawing:
         self.record_dir = record_dir
         self.recording: SceneLog | None = None
         self.last_frameset_id: int | None = None
+        self.framed_ids: frozenset[str] = frozenset()
+
+    def frame_cameras(self, cameras: Mapping[str, CameraModel]) -> None:
+        """Point new browsers' initial view at the cameras whenever the set of cameras changes."""
+        ids = frozenset(cameras)
+        if ids == self.framed_ids or not ids:
+            return
+        centres = np.array([cameras[sid].T_world_camera[:3, 3] for sid in sorted(ids)])
+        position, look_at = initial_view(centres)
+        self.server.initial_camera.position = position
+        self.server.initial_camera.look_at = look_at
+        self.framed_ids = ids
 
     def follow_record_toggle(self) -> None:
         """Open or close the recording to match the checkbox (called on the drawing thread)."""
@@ -191,6 +209,7 @@ class Dashboard:
             if drawing.controls.paused:
                 return
             drawing.follow_record_toggle()
+            drawing.frame_cameras(cameras)
             time_s = scene.capture_time_s if scene.capture_time_s is not None else time.monotonic()
             new_frame = scene.frameset_id != drawing.last_frameset_id
             # One atomic batch per update, so a browser never shows half a frame.

@@ -91,3 +91,26 @@ def polyline_segments(points_world_m: NDArray[np.float64]) -> NDArray[np.float32
     """A polyline (M, 3) as consecutive segments (M-1, 2, 3) (empty when M < 2)."""
     p = np.asarray(points_world_m, dtype=np.float32).reshape(-1, 3)
     return np.stack([p[:-1], p[1:]], axis=1)
+
+
+# Viewing direction of the initial view (from the scene towards the eye), and viser's default
+# vertical field of view, which a new browser starts with.
+VIEW_DIRECTION: Final = np.array([1.0, -1.0, 0.8]) / np.linalg.norm([1.0, -1.0, 0.8])
+VIEWER_FOV_RAD: Final = np.deg2rad(75.0)
+LOOK_AT_HEIGHT_M: Final = 1.0
+
+
+def initial_view(
+    centres_world_m: NDArray[np.float64],
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """(eye position, look-at point) framing every camera centre (N, 3): the eye looks down at the
+    centres' middle from far enough that a sphere around them fits the field of view with margin."""
+    c = np.atleast_2d(np.asarray(centres_world_m, dtype=np.float64))
+    look_at = c.mean(axis=0)
+    look_at[2] = LOOK_AT_HEIGHT_M
+    radius_m = max(1.0, float(np.linalg.norm(c - look_at, axis=1).max()))
+    distance_m = 1.15 * radius_m / np.sin(VIEWER_FOV_RAD / 2)
+    eye = look_at + distance_m * VIEW_DIRECTION
+    ex, ey, ez = (float(v) for v in eye)
+    lx, ly, lz = (float(v) for v in look_at)
+    return (ex, ey, ez), (lx, ly, lz)

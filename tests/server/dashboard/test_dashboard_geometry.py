@@ -133,3 +133,16 @@ def test_track_colours_are_stable_and_statuses_are_checked() -> None:
     assert status_rgb("live") != status_rgb("stale") != status_rgb("error") != status_rgb("offline")
     with pytest.raises(ValueError, match="'dead'"):
         status_rgb("dead")
+
+
+def test_initial_view_frames_every_camera() -> None:
+    from server.dashboard.geometry import VIEWER_FOV_RAD, initial_view
+
+    centres = np.array([[0.15, 0.15, 2.5], [5.85, 7.85, 2.5], [5.85, 0.15, 2.5], [0.15, 7.85, 2.5]])
+    eye, look_at = initial_view(centres)
+    np.testing.assert_allclose(look_at, (3.0, 4.0, 1.0))
+    forward = np.subtract(look_at, eye) / np.linalg.norm(np.subtract(look_at, eye))
+    rays = centres - eye
+    angles = np.arccos(rays @ forward / np.linalg.norm(rays, axis=1))
+    assert np.all(angles < VIEWER_FOV_RAD / 2)  # inside the vertical half-angle, hence on screen
+    assert eye[2] > look_at[2]
