@@ -3,6 +3,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh test
+tests/e2e/setup.sh  # chromium + playwright-core for the browser tests
 .venv/bin/ruff check .
 set +e
 .venv/bin/python -m pytest "$@"

@@ -1,0 +1,96 @@
+// Drives Debian's /usr/bin/chromium with playwright-core for the e2e tests; prints one JSON line.
+//   node browser.mjs console-sensors     '{"url": "...", "token": "...", "sensors": ["cam_0", ...], "shot": "..."}'
+//   node browser.mjs console-calibration '{"url": "...", "token": "...", "shot": "..."}'
+//   node browser.mjs viewer              '{"url": "...", "shot": "...", "settle_ms": 8000}'
+//   node browser.mjs hold                '{"url": "...", "hold_ms": 20000}'   (keeps a viewer tab open)
+// Exit code 0 with {"ok": true, ...} or 1 with {"ok": false, "error": "..."}; the Python tests assert.
+import { chromium } from "playwright-core";
+
+const CHROMIUM = process.env.CHROMIUM || "/usr/bin/chromium";
+const ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+  "--disable-component-update", "--disable-sync", "--no-first-run", "--use-gl=swiftshader",
+  "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"];
+const VIEWPORT = { width: 1280, height: 800 };
+
+async function login(page, url, token) {
+  await page.goto(url);
+  // Before logging in, only the login form may be visible.
+  const before = { loginVisible: await page.isVisible("#login"), sensorsVisible: await page.isVisible("#sensors"),
+    rowsBefore: await page.locator("#sensors-table tbody tr").count() };
+  await page.fill("#token", token);
+  await page.click("#login-form button[type=submit]");
+  await page.waitForSelector("#sensors", { state: "visible", timeout: 10000 });
+  return before;
+}
+
+async function consoleSensors(page, { url, token, sensors, shot }) {
+  const wrong = await (async () => {
+    await page.goto(url);
+    await page.fill("#token", "not-the-admin-token-0000");
+    await page.click("#login-form button[type=submit]");
+    await page.waitForFunction(() => document.querySelector("#login-error").textContent !== "", null, { timeout: 10000 });
+    return { error: await page.textContent("#login-error"), sensorsVisible: await page.isVisible("#sensors") };
+  })();
+  const before = await login(page, url, token);
+  // Wait until every expected sensor has a row with a live (non-zero) received fps.
+  await page.waitForFunction((ids) => ids.every((id) => {
+    const row = document.querySelector(`#sensors-table tr[data-sensor-id="${id}"]`);
+    return row && parseFloat(row.querySelector("td.fps").textContent) > 0;
+  }), sensors, { timeout: 30000, polling: 250 });
+  const rows = await page.$$eval("#sensors-table tbody tr", (trs) => trs.map((tr) => ({
+    id: tr.dataset.sensorId, cells: [...tr.cells].map((td) => td.textContent) })));
+  const viewerHref = await page.getAttribute("#viewer-link", "href");
+  await page.screenshot({ path: shot, fullPage: true });
+  return { wrong, before, rows, viewerHref };
+}
+
+async function consoleCalibration(page, { url, token, shot }) {
+  await login(page, url, token);
+  await page.click('a[href="#calibration"]');
+  await page.waitForSelector("#run-form", { state: "visible" });
+  await page.click("#run-start");
+  await page.waitForSelector("#run-current", { state: "visible", timeout: 15000 });
+  const first = { cycles: await page.textContent("#run-cycles"), state: await page.textContent("#run-state") };
+  // Progress: the cycle count must move while the run works on the live streams.
+  await page.waitForFunction((c0) => document.querySelector("#run-cycles").textContent !== c0, first.cycles,
+    { timeout: 60000, polling: 500 });
+  const later = { cycles: await page.textContent("#run-cycles"), state: await page.textContent("#run-state"),
+    plotPoints: await page.getAttribute("#run-plot", "data-points") };
+  await page.screenshot({ path: shot, fullPage: true });
+  await page.click("#run-stop");
+  return { first, later };
+}
+
+async function viewer(page, { url, shot, settle_ms }) {
+  await page.goto(url);
+  await page.waitForSelector("canvas", { timeout: 20000 });
+  await page.waitForTimeout(settle_ms ?? 8000);  // software WebGL: let the scene load and fade in
+  await page.screenshot({ path: shot });
+  return {};
+}
+
+async function hold(page, { url, hold_ms }) {
+  await page.goto(url);
+  await page.waitForSelector("canvas", { timeout: 20000 });
+  await page.waitForTimeout(hold_ms);
+  return {};
+}
+
+const SCENARIOS = { "console-sensors": consoleSensors, "console-calibration": consoleCalibration, viewer, hold };
+
+const [name, json] = process.argv.slice(2);
+const browser = await chromium.launch({ executablePath: CHROMIUM, args: ARGS });
+let code = 0;
+try {
+  const page = await browser.newPage({ viewport: VIEWPORT });
+  const consoleErrors = [];
+  page.on("pageerror", (e) => consoleErrors.push(String(e)));
+  const result = await SCENARIOS[name](page, JSON.parse(json));
+  console.log(JSON.stringify({ ok: true, ...result, pageErrors: consoleErrors }));
+} catch (e) {
+  console.log(JSON.stringify({ ok: false, error: String(e) }));
+  code = 1;
+} finally {
+  await browser.close();
+}
+process.exit(code);
