@@ -31,8 +31,8 @@ MEASURE_S = 15.0
 def test_screenshot_shows_cameras_and_skeletons_where_the_scene_has_them(demo: Demo, artifacts: Path) -> None:
     shot = artifacts / "viewer.png"
     cameras = demo.get("/api/v1/cameras").json()
-    before = demo.get("/api/v1/scene").json()
     result = run_browser("viewer", {"url": demo.viewer_url, "shot": str(shot), "settle_ms": 8000})
+    # Read right after the screenshot (the browser waits seconds before it), so persons moved little.
     after = demo.get("/api/v1/scene").json()
     assert result["ok"], result.get("error")
     image = cv2.imread(str(shot))
@@ -49,11 +49,9 @@ def test_screenshot_shows_cameras_and_skeletons_where_the_scene_has_them(demo: D
         assert pixels_in_box(mask, uv[None], CAMERA_PAD_PX) >= MIN_CAMERA_PIXELS, f"no camera drawn at {uv}"
 
     checked = 0
-    tracks = {p["track_id"] for p in before["persons"]} & {p["track_id"] for p in after["persons"]}
-    for track_id in tracks:
-        joints = [joints_array(p["joints_xyz_m"]) for s in (before, after) for p in s["persons"]
-                  if p["track_id"] == track_id]
-        uv = project_px(np.concatenate(joints), eye, look_at, WIDTH_PX, HEIGHT_PX)
+    for person in after["persons"]:
+        track_id = person["track_id"]
+        uv = project_px(joints_array(person["joints_xyz_m"]), eye, look_at, WIDTH_PX, HEIGHT_PX)
         finite = uv[np.all(np.isfinite(uv), axis=1)]
         if not len(finite) or not all(visible(p, WIDTH_PX, HEIGHT_PX, margin_px=5) for p in finite):
             continue
