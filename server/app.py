@@ -12,6 +12,7 @@ from server.fusion.passthrough import PassThroughPipeline
 from server.fusion.types import Pipeline
 from server.hub import Hub
 from server.routes import calibrations, cameras, console, health, metrics, scene, sensors, stream
+from server.routes import map as map_routes
 from server.settings import Settings
 from server.store.db import make_engine, make_session_factory
 from server.store.migrate import upgrade_to_head
@@ -37,7 +38,7 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
 
     app = FastAPI(title="smartedge backend", version=SOFTWARE_VERSION, lifespan=lifespan)
     app.state.settings = settings
-    for module in (health, sensors, stream, cameras, scene, calibrations):
+    for module in (health, sensors, stream, cameras, scene, map_routes, calibrations):
         app.include_router(module.router, prefix=API_PREFIX)
     # Outside /api/v1: the console's pages at / and Prometheus's conventional /metrics.
     for module in (console, metrics):

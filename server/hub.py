@@ -17,13 +17,24 @@ from typing import Any, Protocol
 from sqlalchemy.orm import Session, sessionmaker
 
 from api.camera import CameraModel
-from api.messages import Capability, Encoding, Feedback, Notice, Percepts, SensorKind, SensorStatus, _Msg
+from api.messages import (
+    Capability,
+    Encoding,
+    Feedback,
+    Notice,
+    Percepts,
+    SemanticCloud,
+    SensorKind,
+    SensorStatus,
+    _Msg,
+)
 from api.rest import SceneState, SensorInfo
 from server.auth import SensorTokenCache
 from server.fusion.types import Frameset, FusionOutput, Pipeline, View
 from server.ingest.framesets import FrameSync
 from server.ingest.stats import SensorStats
 from server.logs import kv
+from server.mapping.service import MappingService
 from server.metrics import HubMetrics
 from server.scene_log import SceneLog
 from server.settings import Settings
@@ -71,6 +82,11 @@ class Hub:
         self._dashboard: Any = None
         self._feeder: Any = None
         self._frameset_listeners: list[FramesetListener] = []
+        self.mapping = MappingService(session_factory=session_factory, queue_len=settings.map_queue_len,
+                                      autosave_s=settings.map_autosave_s, cameras=lambda: self.cameras)
+        # Pipelines with an occlusion hook (server.fusion.feedback.OcclusionTest) test against the map.
+        if getattr(pipeline, "occlusion", False) is None:
+            pipeline.occlusion = self.mapping.occlusion  # type: ignore[attr-defined]
         self.metrics = HubMetrics()
         # Switchable at run time (3D view control); starts from the setting.
         self.feedback_enabled = settings.feedback_enabled
@@ -82,6 +98,7 @@ class Hub:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self.reload_cameras()
+        await asyncio.to_thread(self.mapping.start)
         self._worker.start()
         self._ticker = asyncio.create_task(self._tick(), name="frameset-ticker")
         if self.settings.dashboard_port:
@@ -97,6 +114,7 @@ class Hub:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._ticker
         await asyncio.to_thread(self._worker.stop)
+        await asyncio.to_thread(self.mapping.stop)
         if self._feeder is not None:
             await asyncio.to_thread(self._feeder.stop)
             self._dashboard.stop()
@@ -148,6 +166,15 @@ class Hub:
             self.stats(sensor_id).dropped_total += 1
         self._submit(added.emitted)
         return added.frameset_id
+
+    def on_cloud(self, sensor_id: str, cloud: SemanticCloud) -> bool:
+        """Hand a semantic cloud to the mapper (its own thread); False when the sensor has no pose."""
+        camera = self.cameras.get(sensor_id)
+        if camera is None:
+            self.stats(sensor_id).dropped_total += 1
+            return False
+        self.mapping.submit(cloud, camera.T_world_camera)
+        return True
 
     def on_status(self, sensor_id: str, status: SensorStatus) -> None:
         stats = self.stats(sensor_id)

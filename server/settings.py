@@ -39,6 +39,9 @@ class Settings(BaseSettings):
     scene_log_path: Path | None = Field(
         default=None, description="append every fused scene as a JSON line (benchmarks, recordings)")
 
+    map_autosave_s: float = Field(default=300.0, ge=0, description="map snapshot interval, s; 0 = only at shutdown")
+    map_queue_len: int = Field(default=16, gt=0, description="semantic clouds waiting for the mapper")
+
     @model_validator(mode="after")
     def _resolve(self) -> Settings:
         self.data_dir.mkdir(parents=True, exist_ok=True)

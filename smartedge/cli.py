@@ -90,6 +90,13 @@ def _bench(sub: argparse._SubParsersAction) -> None:
     edge_bench.add_arguments(edge)
     edge.set_defaults(func=edge_bench.main)
 
+    map_p = bsub.add_parser("map", help="semantic voxel map: points/s, rays/s, IoU vs truth, carving, "
+                            "occlusion-aware 2D error")
+    from smartedge.bench import map as map_bench
+
+    map_bench.add_arguments(map_p)
+    map_p.set_defaults(func=map_bench.main)
+
     sim = bsub.add_parser("sim", help="simulated world: MPJPE, ID switches, framesets/s, 2D error")
     sim.add_argument("--cameras", type=int, default=16)
     sim.add_argument("--persons", type=int, default=6)

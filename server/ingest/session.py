@@ -28,6 +28,7 @@ from api.messages import (
     Hello,
     HelloAck,
     Percepts,
+    SemanticCloud,
     SensorStatus,
     _Msg,
 )
@@ -247,6 +248,8 @@ class SensorSession:
         message = decode_or_error(payload, self.hub.settings.max_message_bytes)
         if isinstance(message, Percepts):
             self.hub.on_percepts(self.sensor_id, message, payload_bytes(payload), now_s)
+        elif isinstance(message, SemanticCloud):
+            self.hub.on_cloud(self.sensor_id, message)
         elif isinstance(message, SensorStatus):
             self.hub.on_status(self.sensor_id, message)
         elif isinstance(message, Bye):

@@ -1,0 +1,221 @@
+"""`smartedge bench map`: the semantic voxel map on the simulated, furnished lab, against truth.
+
+1. Throughput on this machine: endpoint integration (points/s: hash, occupancy ring, log-space
+   class fusion) and ray traversal (rays/s: 3D DDA over the real lab rays), on clouds rendered
+   from the lab's RGB-D cameras.
+2. Accuracy: the RGB-D cameras (cam_0–cam_3, as in the real lab) send semantic clouds at 1 Hz
+   (simulated depth, segmentation and furniture boxes, through the real edge stage and the
+   12 B/point message); the map is compared with the true geometry voxelised from noise-free
+   renders of the same cameras (what they can see): occupancy IoU, per-class IoU, mIoU.
+3. Carving: a chair is carried away at 20 s; seconds until 90 % of its old voxels are not occupied.
+4. Occlusion feedback: 2D reprojection error of the sensors' keypoints (px) on the lab with
+   furniture, without feedback, with feedback, and with feedback + occlusion flags from the map.
+Last line JSON: points_per_s, rays_per_s, miou, occupancy_iou, carve_s, reproj_px.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from api.messages import Feedback, Percepts
+from api.semantics import CHAIR, INDOOR_CLASSES, N_CLASSES, PERSON, SHELF, TABLE
+from edge_client.perception.cloud import Detection2D, semantic_cloud, to_messages
+from edge_client.perception.feedback_fusion import FeedbackSettings
+from edge_client.perception.topdown import TopDownPerception, TopDownSettings
+from edge_client.sim.depth import DepthNoise, box_detections, render_depth
+from edge_client.sim.furniture import LAB_CHAIR_MOVE, FurnishedLab
+from edge_client.sources.base import SourceFrame
+from server.fusion.pipeline import FusionPipeline, FusionSettings
+from server.fusion.types import Frameset, View
+from server.mapping.prior import floor_map_voxels, load_floor_map
+from server.mapping.raytrace import carve_rows
+from server.mapping.service import cloud_points
+from server.mapping.voxels import SemanticVoxelMap
+from smartedge.bench.report import print_summary, print_table
+from smartedge.bench.sim import RunStats, _score_2d
+
+DEPTH_CAMERAS = ("cam_0", "cam_1", "cam_2", "cam_3")
+CARVED_SHARE = 0.9
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=40.0, help="simulated seconds of 1 Hz clouds (chair moves at 20 s)")
+    p.add_argument("--persons", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=90, help="30 Hz framesets per reprojection run")
+    p.add_argument("--pose-cameras", type=int, default=8, help="lab cameras in the reprojection runs")
+
+
+def _clouds(world: FurnishedLab, t_s: float, k: int) -> list[tuple[NDArray[np.float64], NDArray[np.float64],
+                                                                   NDArray[np.float64]]]:
+    """Per depth camera: sensor origin (3,), world points (N, 3), class log-probabilities (N, C),
+    through the edge stage and the wire format."""
+    boxes, classes = world.static_boxes_at(t_s)
+    out = []
+    for cid in DEPTH_CAMERAS:
+        cam = world.cameras[cid]
+        f = render_depth(cam, boxes, classes, world.joints_world_m(t_s), world.scene.height_m, world.seed, k)
+        dets = [Detection2D(*d) for d in box_detections(cam, boxes, classes, (CHAIR, TABLE, SHELF))]
+        pts = semantic_cloud(f.depth_m, f.rays_z1, f.seg_prob, f.uv_px, dets, seed=k)
+        T = cam.T_world_camera
+        xyz, lp = [], []
+        for msg in to_messages(pts, k, t_s):
+            x, p = cloud_points(msg)
+            xyz.append(x @ T[:3, :3].T + T[:3, 3])
+            lp.append(p)
+        out.append((T[:3, 3], np.concatenate(xyz), np.concatenate(lp)))
+    return out
+
+
+def _truth(world: FurnishedLab, vmap: SemanticVoxelMap, t_s: float) -> dict[int, int]:
+    """True voxel → class of what the depth cameras can see at t_s (noise-free, people removed)."""
+    boxes, classes = world.static_boxes_at(t_s)
+    clean = DepthNoise(sigma_a_m=0.0, sigma_b_per_m=0.0, missing_p=0.0, label_flip_p=0.0, stride_px=2)
+    keys, cls = [], []
+    for cid in DEPTH_CAMERAS:
+        cam = world.cameras[cid]
+        f = render_depth(cam, boxes, classes, np.zeros((0, 3)), world.scene.height_m, 0, 0, clean)
+        ok = (f.depth_m > 0) & (f.true_class >= 0) & (f.true_class != PERSON)
+        xyz = f.rays_z1[ok] * f.depth_m[ok, None]
+        keys.append(vmap.keys_of(xyz @ cam.T_world_camera[:3, :3].T + cam.T_world_camera[:3, 3]))
+        cls.append(f.true_class[ok].astype(np.int64))
+    k, c = np.concatenate(keys), np.concatenate(cls)
+    # A voxel's true class: the class of most of its surface samples.
+    pair, counts = np.unique(np.stack([k, c], 1), axis=0, return_counts=True)
+    order = np.lexsort((-counts, pair[:, 0]))
+    pair = pair[order]
+    first = np.concatenate([[True], pair[1:, 0] != pair[:-1, 0]])
+    return dict(zip(pair[first, 0].tolist(), pair[first, 1].tolist(), strict=True))
+
+
+def _ious(vmap: SemanticVoxelMap, truth: dict[int, int]) -> tuple[float, dict[str, float]]:
+    # Prior walls the cameras never observed are not part of what they can be scored on.
+    n = vmap.n_voxels
+    occ = vmap.occupied() & ((vmap.seen[:n] != 0) | ~vmap.prior[:n])
+    m_keys = vmap.keys()[occ]
+    m_cls = vmap.class_ids()[occ]
+    t_keys = np.fromiter(truth.keys(), np.int64, len(truth))
+    t_cls = np.fromiter(truth.values(), np.int64, len(truth))
+    inter = np.intersect1d(m_keys, t_keys).size
+    occ_iou = inter / max(1, np.union1d(m_keys, t_keys).size)
+    per_class = {}
+    for c in np.unique(t_cls):
+        a, b = m_keys[m_cls == c], t_keys[t_cls == c]
+        per_class[INDOOR_CLASSES[c]] = np.intersect1d(a, b).size / max(1, np.union1d(a, b).size)
+    return occ_iou, per_class
+
+
+def _throughput(world: FurnishedLab) -> tuple[float, float, float]:
+    clouds = _clouds(world, 1.0, 0) * 8
+    vmap = SemanticVoxelMap()
+    origins = np.concatenate([np.broadcast_to(o, x.shape) for o, x, _ in clouds])
+    xyz = np.concatenate([x for _, x, _ in clouds])
+    lp = np.concatenate([p for _, _, p in clouds])
+    vmap.integrate(origins[0], xyz[:100], lp[:100])  # compile
+    t0 = time.perf_counter()
+    for o, x, p in clouds:
+        vmap.integrate(o, x, p, carve=False)
+    pts_s = len(xyz) / (time.perf_counter() - t0)
+    # Carving rays: DDA from the sensor to each point with a hash lookup per voxel passed.
+    ones = np.ones(len(xyz))
+    carve_rows(vmap.index.table, vmap.index.row_keys, vmap.grid_m(origins[0]), vmap.grid_m(xyz[:10]), ones[:10],
+               vmap.voxel_m, vmap.stamp, -5)
+    t0 = time.perf_counter()
+    for i, (o, x, _) in enumerate(clouds):
+        carve_rows(vmap.index.table, vmap.index.row_keys, vmap.grid_m(o), vmap.grid_m(x), ones[: len(x)],
+                   vmap.voxel_m, vmap.stamp, -10 - i)
+    rays_s = len(xyz) / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for o, x, p in clouds:
+        vmap.integrate(o, x, p)
+    full_s = len(xyz) / (time.perf_counter() - t0)
+    return pts_s, rays_s, full_s
+
+
+def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
+            vmap: SemanticVoxelMap | None) -> RunStats:
+    ids = sorted(world.cameras, key=lambda c: int(c.split("_")[-1]))[: args.pose_cameras]
+    cameras = {cid: world.cameras[cid].model for cid in ids}
+    perception = {cid: TopDownPerception(TopDownSettings(feedback=FeedbackSettings(enabled=feedback)))
+                  for cid in ids}
+    occlusion = None
+    if vmap is not None:
+        from server.mapping.occlusion import occluded  # noqa: PLC0415
+
+        def occlusion(sid: str, xyz: NDArray[np.float64]) -> NDArray[np.bool_]:
+            return occluded(vmap, cameras[sid].center_world_m, xyz)
+
+    pipeline = FusionPipeline(FusionSettings(min_hits_to_publish=3, floor_z_m=0.0), occlusion=occlusion)
+    period = 1.0 / 30.0
+    delays = dict.fromkeys(ids, period)
+    last: dict[str, Feedback] = {}
+    stats = RunStats()
+    t_start = args.seconds  # after the chair moved: the map matches the furniture
+    for k in range(args.frames):
+        t = t_start + k * period
+        views = {}
+        for cid in ids:
+            obs = world.observe(cid, t, k)
+            persons = perception[cid].perceive(SourceFrame(k, t, obs.candidates), last.get(cid) if feedback else None)
+            _score_2d(persons, obs.gt_uv_px, obs.gt_in_image, stats)
+            views[cid] = View(cid, Percepts(frame_index=k, capture_time_s=t, persons=persons), t)
+        last = pipeline.process(Frameset(k, t, views), cameras, delays, t).feedback
+    return stats
+
+
+def main(args: argparse.Namespace) -> int:
+    world = FurnishedLab(args.persons, args.seed)
+    pts_s, rays_s, full_s = _throughput(world)
+
+    vmap = SemanticVoxelMap()
+    fm = load_floor_map(world.data_dir / "bonn_lab" / "map.yaml")
+    prior_keys, prior_cls = floor_map_voxels(fm, vmap, world.scene.height_m, world.building.T_world_map,
+                                             with_floor=False)
+    vmap.add_prior(prior_keys, prior_cls)
+    chair_old = world.furniture.boxes_at(0.0)[LAB_CHAIR_MOVE.index]
+    probe = vmap.keys_of(np.stack(np.meshgrid(*[np.arange(chair_old[a] + 0.05, chair_old[a + 3], 0.1)
+                                                for a in range(3)], indexing="ij"), -1).reshape(-1, 3))
+    carve_s = None
+    k = 0
+    t = 0.0
+    while t <= args.seconds:
+        for o, x, p in _clouds(world, t, k):
+            vmap.integrate(o, x, p)
+        rows = vmap.index.find(probe)
+        was = rows >= 0
+        if t >= LAB_CHAIR_MOVE.t_s and carve_s is None and was.any():
+            gone = ~vmap.occupied()[rows[was]]
+            print(f"t={t:.0f} s: {gone.mean():.0%} of the moved chair's old voxels carved", flush=True)
+            if gone.mean() >= CARVED_SHARE:
+                carve_s = t - LAB_CHAIR_MOVE.t_s
+        k += 1
+        t += 1.0
+    truth = _truth(world, vmap, args.seconds)
+    occ_iou, per_class = _ious(vmap, truth)
+    miou = float(np.mean(list(per_class.values())))
+
+    runs = {"no_feedback": _reproj(world, args, False, None), "feedback": _reproj(world, args, True, None),
+            "feedback_occlusion": _reproj(world, args, True, vmap)}
+    reproj = {k: round(float(np.mean(s.err2d_px)), 3) if s.err2d_px else None for k, s in runs.items()}
+
+    print_table([
+        ("points/s (endpoint integration)", f"{pts_s:,.0f}"),
+        ("rays/s (3D DDA carving: traversal + lookup)", f"{rays_s:,.0f}"),
+        ("points/s (integration + carving)", f"{full_s:,.0f}"),
+        ("occupancy IoU", f"{occ_iou:.3f}"),
+        ("mIoU", f"{miou:.3f}"),
+        *[(f"IoU {name}", f"{v:.3f}") for name, v in per_class.items()],
+        ("moved chair carved after", "never" if carve_s is None else f"{carve_s:.0f} s"),
+        ("voxels / occupied / prior", f"{vmap.n_voxels} / {int(vmap.occupied().sum())} / "
+                                      f"{int(vmap.prior[: vmap.n_voxels].sum())}"),
+        *[(f"2D error px, {name}", f"{v}") for name, v in reproj.items()],
+    ], "semantic voxel map, simulated lab")
+    print_summary({"points_per_s": round(pts_s), "rays_per_s": round(rays_s), "points_per_s_with_carving":
+                   round(full_s), "miou": round(miou, 4), "occupancy_iou": round(occ_iou, 4),
+                   "class_iou": {k: round(v, 4) for k, v in per_class.items()}, "carve_s": carve_s,
+                   "reproj_px": reproj, "n_classes": N_CLASSES})
+    return 0
