@@ -91,7 +91,7 @@ async def import_floor_map(body: FloorMapPrior, hub: HubDep, _: AdminDep) -> Pri
     fm = await run_in_threadpool(load_floor_map, path)
     T = None if body.T_world_map is None else np.asarray(body.T_world_map, dtype=np.float64)
     if T is not None and T.shape != (3, 3):
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, "T_world_map must be 3×3")
+        raise HTTPException(422, "T_world_map must be 3×3")
     with hub.mapping.lock:
         keys, classes = floor_map_voxels(fm, hub.mapping.map, body.wall_height_m, T, body.with_floor)
         hub.mapping.map.add_prior(keys, classes)
@@ -107,5 +107,5 @@ async def import_ply(request: Request, hub: HubDep, _: AdminDep) -> PriorImporte
             keys, classes = ply_voxels(data, hub.mapping.map)
             hub.mapping.map.add_prior(keys, classes)
     except PlyError as e:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, str(e)) from None
+        raise HTTPException(422, str(e)) from None
     return PriorImported(voxels=int(keys.size))
