@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -116,6 +116,99 @@ class CalibrationVersionInfo(_Body):
 
 class ApiError(_Body):
     detail: str
+
+
+class MapInfo(_Body):
+    """The semantic voxel map at a glance."""
+
+    voxel_m: float
+    voxels: int = Field(description="voxels stored (occupied, free and undecided)")
+    occupied: int
+    prior: int = Field(description="voxels of the imported building (always occupied)")
+    bounds_min_m: list[float] | None = Field(default=None, description="world frame, occupied voxels")
+    bounds_max_m: list[float] | None = None
+    classes: dict[str, int] = Field(default_factory=dict, description="occupied voxels per most likely class")
+    class_names: list[str] = Field(default_factory=list, description="the class set, in id order")
+    clouds_integrated: int = 0
+    points_integrated: int = 0
+    clouds_dropped: int = 0
+
+
+class MapSnapshotCreate(_Body):
+    name: str = Field(default="manual", min_length=1, max_length=128)
+
+
+class MapSnapshotInfo(_Body):
+    id: int
+    name: str
+    created_at: str
+    meta: dict[str, object] = Field(default_factory=dict)
+
+
+class FloorMapPrior(_Body):
+    """Import the empty building from a 2D floor map (ROS map_server YAML + image on the server)."""
+
+    map_yaml_path: str = Field(max_length=1024)
+    wall_height_m: float = Field(default=3.2, gt=0, le=20)
+    T_world_map: list[list[float]] | None = Field(
+        default=None, description="3×3 2D rigid transform map → world xy; identity when omitted")
+    with_floor: bool = True
+
+
+class PriorImported(_Body):
+    voxels: int
+
+
+class CalibrationRunCreate(_Body):
+    """Start a calibration run on the live streams (admin)."""
+
+    height_min_m: Annotated[float, Field(gt=0.5, le=2.5)] = Field(
+        default=1.70, description="expected person height range, lower end, m")
+    height_max_m: Annotated[float, Field(gt=0.5, le=2.5)] = Field(default=2.00, description="upper end, m")
+    duration_s: Annotated[float | None, Field(gt=0, le=86400)] = Field(
+        default=None, description="stop after this much capture time, s; null: until stopped or converged")
+    auto_stop: bool = Field(default=True, description="stop by itself once converged")
+    reference_camera: SensorId | None = Field(
+        default=None, description="camera kept fixed (the gauge); default: at the first cycle, the camera in most "
+                    "person hypotheses")
+    initial_extrinsics: dict[str, Extrinsics] | None = Field(
+        default=None, description="initial guess per camera; default the active calibration (else the guesses)")
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+class CameraCalibrationState(_Body):
+    """One camera's current estimate in a run."""
+
+    sensor_id: SensorId
+    extrinsics: Extrinsics
+    sigma_position_m: float = Field(description="σ of the largest position axis, m")
+    sigma_rotation_deg: float = Field(description="σ of the largest rotation axis, degrees")
+    observations: int = Field(description="keypoint observations in optimised graphs, all cycles")
+    constrained: bool
+    reason: str | None = Field(default=None, description="why the camera is not constrained")
+
+
+class CalibrationRunState(_Body):
+    """State and progress of a calibration run (GET, and each message of the progress WebSocket)."""
+
+    run_id: int
+    status: Literal["running", "converged", "finished", "stopped", "failed", "applied"]
+    reference_camera: str
+    elapsed_s: float = Field(description="capture time covered so far, s")
+    framesets_seen: int
+    framesets_used: int
+    hypotheses_total: int = Field(description="person hypotheses made")
+    hypotheses_queued: int
+    hypotheses_used: int = Field(description="hypotheses in optimised graphs, summed over cycles")
+    cycles: int
+    cycle_s: float | None = Field(default=None, description="mean wall time of a cycle, s")
+    reprojection_px: float | None = Field(default=None, description="mean keypoint reprojection error, last cycle")
+    converged: bool
+    converged_after_s: float | None = None
+    cameras: list[CameraCalibrationState]
+    unconstrained: dict[str, str] = Field(default_factory=dict, description="camera → reason")
+    applied_version: int | None = None
+    error: str | None = None
 
 
 class MapInfo(_Body):

@@ -11,7 +11,17 @@ from api.version import SOFTWARE_VERSION
 from server.fusion.passthrough import PassThroughPipeline
 from server.fusion.types import Pipeline
 from server.hub import Hub
-from server.routes import calibrations, cameras, console, health, metrics, scene, sensors, stream
+from server.routes import (
+    calibration_runs,
+    calibrations,
+    cameras,
+    console,
+    health,
+    metrics,
+    scene,
+    sensors,
+    stream,
+)
 from server.routes import map as map_routes
 from server.settings import Settings
 from server.store.db import make_engine, make_session_factory
@@ -38,7 +48,7 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
 
     app = FastAPI(title="smartedge backend", version=SOFTWARE_VERSION, lifespan=lifespan)
     app.state.settings = settings
-    for module in (health, sensors, stream, cameras, scene, map_routes, calibrations):
+    for module in (health, sensors, stream, cameras, scene, map_routes, calibrations, calibration_runs):
         app.include_router(module.router, prefix=API_PREFIX)
     # Outside /api/v1: the console's pages at / and Prometheus's conventional /metrics.
     for module in (console, metrics):

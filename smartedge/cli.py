@@ -90,6 +90,12 @@ def _bench(sub: argparse._SubParsersAction) -> None:
     edge_bench.add_arguments(edge)
     edge.set_defaults(func=edge_bench.main)
 
+    calib = bsub.add_parser("calib", help="online extrinsic calibration on the simulated lab: pose errors")
+    from smartedge.bench import calib as calib_bench
+
+    calib_bench.add_arguments(calib)
+    calib.set_defaults(func=calib_bench.main)
+
     map_p = bsub.add_parser("map", help="semantic voxel map: points/s, rays/s, IoU vs truth, carving, "
                             "occlusion-aware 2D error")
     from smartedge.bench import map as map_bench
@@ -121,6 +127,21 @@ def _detect(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _calibrate(sub: argparse._SubParsersAction) -> None:
+    from smartedge.calibrate_cli import add_calibrate_arguments
+
+    p = sub.add_parser("calibrate", help="refine every camera pose from the people walking through (live)",
+                       description="Start an online calibration run on a backend, show its progress, apply it.")
+    add_calibrate_arguments(p)
+
+    def run(a: argparse.Namespace) -> int:
+        from smartedge.calibrate_cli import run_calibrate
+
+        return run_calibrate(a)
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="smartedge",
@@ -133,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     _demo(sub)
     _bench(sub)
     _detect(sub)
+    _calibrate(sub)
     return parser
 
 

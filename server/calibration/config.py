@@ -1,0 +1,49 @@
+"""Settings of a calibration run. Defaults: reference parameters, "Calibration"."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from server.calibration.refine import INITIAL_SIGMA_DEG, INITIAL_SIGMA_M
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """Every knob of a run.
+
+    Frameset filter: timestamp span and std (s), keypoint confidence, boxes closer than
+    `crowd_gap_px` dropped, at most `max_persons_per_camera`.
+    Association: person height range (m), torso-ray segment distance gate (m).
+    Optimisation: a cycle every `cycle_period_s` of capture time once `min_queued` hypotheses
+    wait, `hypotheses_per_cycle` per graph spaced ≥ `min_spacing_m`;
+    `robust_k` the narrowest Geman–McClure width, whitened units.
+    Stop: after `duration_s` of capture time (None: until stopped), or on convergence when
+    `auto_stop` (no camera moved more than `converged_m` / `converged_deg` over the last
+    `converged_cycles` cycles).
+    """
+
+    max_span_s: float = 0.05
+    max_std_s: float = 0.025
+    min_confidence: float = 0.6
+    crowd_gap_px: float = 100.0
+    max_persons_per_camera: int = 10
+    height_min_m: float = 1.70
+    height_max_m: float = 2.00
+    max_segment_distance_m: float = 1.0
+    cycle_period_s: float = 0.5
+    hypotheses_per_cycle: int = 50
+    min_queued: int = 100
+    queue_len: int = 2000
+    min_spacing_m: float = 0.2
+    newer_bias: float = 3.0  # weight of the newest vs the oldest hypothesis when sampling
+    robust_k: float = 2.0
+    initial_sigma_m: float = INITIAL_SIGMA_M
+    initial_sigma_deg: float = INITIAL_SIGMA_DEG
+    max_iterations: int = 20
+    duration_s: float | None = None
+    auto_stop: bool = False
+    converged_m: float = 0.005
+    converged_deg: float = 0.1
+    converged_cycles: int = 20
+    min_cycles: int = 30
+    seed: int = 0

@@ -1,0 +1,199 @@
+"""The calibration pipeline composed: framesets in, refined camera poses out (synchronous, pure).
+
+    engine = CalibrationEngine(cameras, T_initial, settings, reference_camera="cam_0")
+    for frameset in framesets:
+        engine.add_frameset(frameset)   # filter → associate → queue; a cycle every 0.5 s of capture time
+    engine.T_world_camera               # (C, 4, 4) current estimate, engine.camera_ids order
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from api.camera import CameraModel
+from server.calibration.associate import associate
+from server.calibration.checks import unconstrained_cameras
+from server.calibration.config import CalibrationSettings
+from server.calibration.filter import filter_frameset
+from server.calibration.hypotheses import HypothesisQueue, biased_permutation, make_hypotheses, select_spaced
+from server.calibration.lie import angle_deg, invert
+from server.calibration.optimise import solve_cycle
+from server.calibration.refine import (
+    PROCESS_SIGMA_DEG,
+    PROCESS_SIGMA_M,
+    data_covariance,
+    kalman_update,
+    match_initial_scale,
+    pose_covariance,
+)
+from server.fusion.types import Frameset
+
+
+@dataclass(frozen=True)
+class CycleStats:
+    """One optimisation cycle: capture time (s), wall seconds, hypotheses and landmarks in the
+    graph, mean reprojection error before/after (px), the largest camera update (m, deg) and the
+    Umeyama scale applied."""
+
+    index: int
+    time_s: float
+    wall_s: float
+    hypotheses: int
+    landmarks: int
+    reproj_px_before: float
+    reproj_px_after: float
+    max_step_m: float
+    max_step_deg: float
+    scale: float
+
+
+class CalibrationEngine:
+    """The state of one calibration: the queue, the per-camera filters and the run's statistics."""
+
+    def __init__(
+        self, cameras: Mapping[str, CameraModel], T_initial: Mapping[str, NDArray[np.float64]],
+        settings: CalibrationSettings | None = None, reference_camera: str | None = None,
+    ) -> None:
+        self.settings = settings or CalibrationSettings()
+        self.camera_ids: tuple[str, ...] = tuple(sorted(cameras))
+        if len(self.camera_ids) < 2:
+            raise ValueError(f"calibration needs at least 2 cameras with intrinsics, got {len(self.camera_ids)}")
+        missing = [c for c in self.camera_ids if c not in T_initial]
+        if missing:
+            raise ValueError(f"no initial pose for {missing}")
+        # Without a choice, the reference is picked at the first cycle: the camera in most hypotheses
+        # (a reference that sees nobody would leave the whole graph floating on its priors).
+        self._auto_reference = reference_camera is None
+        ref = reference_camera or self.camera_ids[0]
+        if ref not in cameras:
+            raise ValueError(f"reference camera {ref!r} is not one of {list(self.camera_ids)}")
+        self.reference_camera = ref
+        self.ref_index = self.camera_ids.index(ref)
+        self.index = {sid: i for i, sid in enumerate(self.camera_ids)}
+        self.cameras = {sid: cameras[sid] for sid in self.camera_ids}
+        self.focal_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in self.cameras.values()])
+        self.T_initial = np.stack([np.asarray(T_initial[s], dtype=np.float64) for s in self.camera_ids])
+        self.T_world_camera = self.T_initial.copy()
+        C = len(self.camera_ids)
+        P0 = pose_covariance(self.settings.initial_sigma_m, self.settings.initial_sigma_deg)
+        self.P = np.broadcast_to(P0, (C, 6, 6)).copy()
+        self.P[self.ref_index] = pose_covariance(1e-6, 1e-6)
+        self.Q = pose_covariance(PROCESS_SIGMA_M, PROCESS_SIGMA_DEG)
+        self.queue = HypothesisQueue(self.settings.queue_len)
+        self.rng = np.random.default_rng(self.settings.seed)
+        self.cycles: list[CycleStats] = []
+        self.framesets_seen = 0
+        self.framesets_used = 0
+        self.hypotheses_used = 0
+        self.detections = np.zeros(C, dtype=np.int64)
+        self.observations = np.zeros(C, dtype=np.int64)
+        self.co_observed = np.zeros((C, C), dtype=bool)
+        self.start_time_s: float | None = None
+        self.last_time_s: float | None = None
+        self._last_cycle_s: float | None = None
+        self._history: list[NDArray[np.float64]] = []
+        self.converged_at_s: float | None = None
+
+    # feeding -----------------------------------------------------------------------------------
+    def add_frameset(self, frameset: Frameset) -> CycleStats | None:
+        """Take one frameset; returns the stats of the cycle it triggered, if any."""
+        self.framesets_seen += 1
+        t = frameset.capture_time_s
+        if self.start_time_s is None:
+            self.start_time_s = t
+        self.last_time_s = t
+        det = filter_frameset(frameset, self.cameras, self.index, self.settings)
+        if det is not None:
+            self.framesets_used += 1
+            self.detections += np.bincount(det.camera, minlength=len(self.camera_ids))
+            groups = associate(det, self.T_world_camera, self.settings)
+            self.queue.extend(make_hypotheses(det, groups, self.T_world_camera))
+        due = self._last_cycle_s is None or t - self._last_cycle_s >= self.settings.cycle_period_s
+        if due and len(self.queue) >= self.settings.min_queued:
+            self._last_cycle_s = t
+            return self.cycle(t)
+        return None
+
+    # optimisation ------------------------------------------------------------------------------
+    def cycle(self, time_s: float) -> CycleStats:
+        s = self.settings
+        t0 = time.perf_counter()
+        items = self.queue.items()
+        if self._auto_reference and not self.cycles:
+            counts = np.bincount(np.concatenate([h.camera for h in items]), minlength=len(self.camera_ids))
+            self._set_reference(int(np.argmax(counts)))
+        centres = np.stack([h.centre_world_m for h in items])
+        order = biased_permutation(len(items), s.newer_bias, self.rng)
+        hyps = [items[i] for i in select_spaced(centres, order, s.hypotheses_per_cycle, s.min_spacing_m)]
+        P_prior = self.P + self.Q
+        P_prior[self.ref_index] = self.P[self.ref_index]
+        P_graph = P_prior
+        res = solve_cycle(hyps, self.T_world_camera, P_graph, self.ref_index, self.focal_px, s.robust_k,
+                          s.max_iterations)
+        upd = res.n_obs > 0
+        upd[self.ref_index] = False
+        T_new, P_new = self.T_world_camera.copy(), P_prior.copy()
+        P_new[self.ref_index] = self.P[self.ref_index]
+        if np.any(upd):
+            R = data_covariance(res.cov[upd], P_graph[upd])
+            T_new[upd], P_new[upd], _ = kalman_update(self.T_world_camera[upd], self.P[upd],
+                                                      res.T_world_camera[upd], R, self.Q)
+        T_new, scale = match_initial_scale(T_new, self.T_initial, self.ref_index)
+        step = invert(self.T_world_camera) @ T_new
+        self.T_world_camera, self.P = T_new, P_new
+        self.hypotheses_used += len(hyps)
+        self.observations += res.n_obs
+        self.co_observed |= res.co_observed
+        stats = CycleStats(
+            index=len(self.cycles), time_s=time_s, wall_s=time.perf_counter() - t0, hypotheses=len(hyps),
+            landmarks=res.n_landmarks, reproj_px_before=res.reproj_px_before,
+            reproj_px_after=res.reproj_px_after, max_step_m=float(np.max(np.linalg.norm(step[:, :3, 3], axis=-1))),
+            max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), scale=scale,
+        )
+        self.cycles.append(stats)
+        self._history.append(self.T_world_camera.copy())
+        if self.converged_at_s is None and self._settled():
+            self.converged_at_s = time_s - (self.start_time_s or time_s)
+        return stats
+
+    def _set_reference(self, index: int) -> None:
+        P0 = pose_covariance(self.settings.initial_sigma_m, self.settings.initial_sigma_deg)
+        self.P[self.ref_index] = P0
+        self.ref_index = index
+        self.reference_camera = self.camera_ids[index]
+        self.P[index] = pose_covariance(1e-6, 1e-6)
+
+    def _settled(self) -> bool:
+        """No camera moved more than converged_m / converged_deg over the last converged_cycles."""
+        s = self.settings
+        n = s.converged_cycles
+        if len(self._history) < max(s.min_cycles, n + 1):
+            return False
+        d = invert(self._history[-n - 1]) @ self._history[-1]
+        return bool(np.max(np.linalg.norm(d[:, :3, 3], axis=-1)) < s.converged_m
+                    and np.max(angle_deg(d[:, :3, :3])) < s.converged_deg)
+
+    # results -----------------------------------------------------------------------------------
+    @property
+    def elapsed_s(self) -> float:
+        if self.start_time_s is None or self.last_time_s is None:
+            return 0.0
+        return self.last_time_s - self.start_time_s
+
+    def sigma(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Per-camera σ (C,) of position (m, largest axis) and orientation (deg, largest axis)."""
+        ev_rot = np.linalg.eigvalsh(self.P[:, :3, :3])[:, -1]
+        ev_pos = np.linalg.eigvalsh(self.P[:, 3:, 3:])[:, -1]
+        return np.sqrt(np.maximum(ev_pos, 0)), np.degrees(np.sqrt(np.maximum(ev_rot, 0)))
+
+    def unconstrained(self) -> dict[str, str]:
+        return unconstrained_cameras(self.camera_ids, self.ref_index, self.detections, self.observations,
+                                     self.co_observed)
+
+    def poses(self) -> dict[str, NDArray[np.float64]]:
+        return {sid: self.T_world_camera[i].copy() for i, sid in enumerate(self.camera_ids)}

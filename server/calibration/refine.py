@@ -1,0 +1,113 @@
+"""Stage 5: per-camera Kalman filter on SE(3) and the scale that matches the initial guess.
+
+The filter state of camera c is (T̂_world_camera[c], P[c]) with P the 6×6 covariance of the right
+tangent perturbation xi = [ω, v] (lie.py). Each optimisation cycle is a measurement: the cycle's
+pose and its GTSAM marginal covariance. Constants: reference parameters, "Calibration / filter".
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.calibration.lie import se3_exp, se3_log
+
+# Reference parameters, "Calibration / filter": initial σ 0.025 m / 1.0°, process noise 0.00125 m /
+# 0.05° per cycle.
+INITIAL_SIGMA_M: Final = 0.025
+INITIAL_SIGMA_DEG: Final = 1.0
+PROCESS_SIGMA_M: Final = 0.00125
+PROCESS_SIGMA_DEG: Final = 0.05
+
+
+def pose_covariance(sigma_m: float, sigma_deg: float) -> NDArray[np.float64]:
+    """Diagonal 6×6 covariance in [ω, v] order from isotropic σ (m, degrees)."""
+    return np.diag([np.radians(sigma_deg) ** 2] * 3 + [sigma_m**2] * 3)
+
+
+def kalman_update(
+    T_est: NDArray[np.float64], P_est: NDArray[np.float64],
+    T_meas: NDArray[np.float64], R_meas: NDArray[np.float64], Q: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One predict + update of C camera filters in the tangent space.
+
+    T_est, T_meas: (C, 4, 4) T_world_camera; P_est, R_meas: (C, 6, 6); Q: (6, 6) process noise.
+    Returns the new (T (C, 4, 4), P (C, 6, 6)) and the applied correction dx (C, 6).
+    """
+    P_pred = P_est + Q
+    T_inv = np.linalg.inv(T_est)
+    nu = se3_log(T_inv @ T_meas)  # (C, 6) innovation in T̂'s tangent space
+    S = P_pred + R_meas
+    K = np.swapaxes(np.linalg.solve(np.swapaxes(S, -1, -2), np.swapaxes(P_pred, -1, -2)), -1, -2)
+    dx = (K @ nu[..., None])[..., 0]
+    T_new = T_est @ se3_exp(dx)
+    P_new = (np.eye(6) - K) @ P_pred
+    return T_new, 0.5 * (P_new + np.swapaxes(P_new, -1, -2)), dx
+
+
+def umeyama(
+    src: NDArray[np.float64], dst: NDArray[np.float64], with_scale: bool = True
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """Similarity (s, R, t) minimising Σ‖dst − (s R src + t)‖² for points (N, 3) (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    var_s = float((xs**2).sum() / len(src))
+    s = float(np.trace(np.diag(D) @ S) / var_s) if with_scale and var_s > 0 else 1.0
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def match_initial_scale(
+    T_world_camera: NDArray[np.float64], T_initial: NDArray[np.float64], ref_index: int
+) -> tuple[NDArray[np.float64], float]:
+    """Rescale the camera centres about the reference camera's by the Umeyama scale that maps the
+    current centres onto the initial guess's: projections cannot observe scale, the guess can.
+
+    T_world_camera, T_initial: (C, 4, 4). Returns the rescaled poses and the scale applied.
+    """
+    c_now, c_init = T_world_camera[:, :3, 3], T_initial[:, :3, 3]
+    s, _, _ = umeyama(c_now, c_init, with_scale=True)
+    out = T_world_camera.copy()
+    c_ref = c_now[ref_index]
+    out[:, :3, 3] = c_ref + s * (c_now - c_ref)
+    return out, s
+
+
+def rigid_alignment_errors(
+    T_est: NDArray[np.float64], T_true: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-camera position error (m) and orientation error (deg) after the rigid (no scale) alignment
+    of the estimated centres onto the true ones. T_est, T_true: (C, 4, 4) T_world_camera."""
+    _, R, t = umeyama(T_est[:, :3, 3], T_true[:, :3, 3], with_scale=False)
+    c = T_est[:, :3, 3] @ R.T + t
+    pos = np.linalg.norm(c - T_true[:, :3, 3], axis=-1)
+    R_aligned = R @ T_est[:, :3, :3]
+    dR = np.swapaxes(T_true[:, :3, :3], -1, -2) @ R_aligned
+    cos = np.clip((np.trace(dR, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    return pos, np.degrees(np.arccos(cos))
+
+
+def data_covariance(
+    cov_posterior: NDArray[np.float64], cov_prior: NDArray[np.float64], floor: float = 1e-12
+) -> NDArray[np.float64]:
+    """Covariance (C, 6, 6) of what a cycle's measurements alone say: the GTSAM marginal minus the
+    prior the graph was given, in information form (Λ_data = Λ_marginal − Λ_prior).
+
+    The graph's marginal already contains the filter's prior; fusing it with that prior again
+    would count the prior twice and shrink the filter's covariance every cycle, however little
+    the cycle saw. Eigenvalues of Λ_data are clamped at `floor` (a camera the cycle did not see
+    gets a near-infinite measurement covariance: no update).
+    """
+    lam = np.linalg.inv(cov_posterior) - np.linalg.inv(cov_prior)
+    lam = 0.5 * (lam + np.swapaxes(lam, -1, -2))
+    w, U = np.linalg.eigh(lam)
+    w = np.maximum(w, floor)
+    return (U / w[..., None, :]) @ np.swapaxes(U, -1, -2)

@@ -1,0 +1,101 @@
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from server.calibration.associate import depth_interval, segment_distance
+from server.calibration.checks import components, unconstrained_cameras
+from server.calibration.lie import se3_exp, se3_log, so3_exp
+from server.calibration.refine import (
+    data_covariance,
+    kalman_update,
+    match_initial_scale,
+    pose_covariance,
+    rigid_alignment_errors,
+    umeyama,
+)
+
+RNG = np.random.default_rng(7)
+
+
+def test_se3_exp_log_match_gtsam_and_round_trip() -> None:
+    xi = RNG.normal(scale=0.5, size=(20, 6))
+    T = se3_exp(xi)
+    for k in range(20):
+        np.testing.assert_allclose(T[k], gtsam.Pose3.Expmap(xi[k]).matrix(), atol=1e-12)
+    np.testing.assert_allclose(se3_log(T), xi, atol=1e-9)
+    np.testing.assert_allclose(se3_log(se3_exp(np.zeros((1, 6)))), 0.0, atol=1e-15)
+
+
+def test_kalman_update_moves_by_the_gain_in_the_tangent_space() -> None:
+    T0 = se3_exp(RNG.normal(size=(3, 6)))
+    dx = np.array([[0.01, 0, 0, 0.1, 0, 0]] * 3)
+    T_meas = T0 @ se3_exp(dx)
+    P = np.broadcast_to(np.eye(6), (3, 6, 6)).copy()
+    R = np.broadcast_to(3 * np.eye(6), (3, 6, 6)).copy()
+    T1, P1, applied = kalman_update(T0, P, T_meas, R, np.zeros((6, 6)))
+    np.testing.assert_allclose(applied, 0.25 * dx, atol=1e-9)  # K = 1 / (1 + 3)
+    np.testing.assert_allclose(P1, 0.75 * P, atol=1e-12)
+    np.testing.assert_allclose(T1, T0 @ se3_exp(0.25 * dx), atol=1e-12)
+
+
+def test_data_covariance_removes_the_prior() -> None:
+    prior = pose_covariance(0.025, 1.0)[None]
+    data = pose_covariance(0.01, 0.3)[None]
+    posterior = np.linalg.inv(np.linalg.inv(prior) + np.linalg.inv(data))
+    np.testing.assert_allclose(data_covariance(posterior, prior), data, rtol=1e-6)
+    assert data_covariance(prior, prior)[0, 0, 0] > 1e9  # nothing seen: no update
+
+
+def test_umeyama_recovers_a_similarity_and_scale_matching_keeps_the_reference() -> None:
+    src = RNG.normal(size=(10, 3))
+    R = so3_exp(np.array([0.3, -0.2, 0.5]))
+    dst = 1.7 * src @ R.T + [1.0, 2.0, 3.0]
+    s, R_est, t = umeyama(src, dst)
+    assert s == pytest.approx(1.7)
+    np.testing.assert_allclose(R_est, R, atol=1e-12)
+    T = np.broadcast_to(np.eye(4), (10, 4, 4)).copy()
+    T[:, :3, 3] = src
+    T_big = T.copy()
+    T_big[:, :3, 3] = src[3] + 1.2 * (src - src[3])
+    T_fixed, scale = match_initial_scale(T_big, T, ref_index=3)
+    assert scale == pytest.approx(1 / 1.2)
+    np.testing.assert_allclose(T_fixed, T, atol=1e-12)
+
+
+def test_rigid_alignment_errors_ignore_a_global_motion() -> None:
+    T = se3_exp(RNG.normal(size=(6, 6)))
+    G = se3_exp(np.array([[0.2, 0.1, -0.3, 1.0, 2.0, 3.0]]))[0]
+    pos, rot = rigid_alignment_errors(G @ T, T)
+    assert pos.max() < 1e-9 and rot.max() < 1e-5
+
+
+def test_segment_distance_closed_form_cases() -> None:
+    p0, p1 = np.array([0.0, 0, 0]), np.array([1.0, 0, 0])
+    assert segment_distance(p0, p1, np.array([0.5, 1.0, -1]), np.array([0.5, 1.0, 1])) == pytest.approx(1.0)
+    assert segment_distance(p0, p1, np.array([2.0, 0, 0]), np.array([3.0, 0, 0])) == pytest.approx(1.0)
+    assert segment_distance(p0, p1, np.array([0.5, 0.0, 0]), np.array([0.5, 0.0, 0])) == pytest.approx(0.0)
+    assert segment_distance(p0, p1, np.array([-1.0, 2, 0]), np.array([-1.0, 3, 0])) == pytest.approx(np.sqrt(5))
+
+
+def test_depth_interval_brackets_an_upright_person() -> None:
+    xn = np.zeros((1, 17, 2))
+    h_m, z_m = 1.8, 5.0  # a 1.80 m person at 5 m, seen front-on
+    xn[0, 5], xn[0, 6] = [0.1753 * h_m / 2 / z_m, 0], [-0.1753 * h_m / 2 / z_m, 0]
+    xn[0, 11], xn[0, 12] = [0.1526 * h_m / 2 / z_m, 0.2924 * h_m / z_m], [-0.1526 * h_m / 2 / z_m, 0.2924 * h_m / z_m]
+    near, far = depth_interval(xn, 1.70, 2.00)[0]
+    assert near < z_m < far
+    assert far - near < 0.5 * z_m
+
+
+def test_disconnected_camera_graph_names_the_cameras_and_why() -> None:
+    ids = ("a", "b", "c", "d", "e")
+    co = np.zeros((5, 5), dtype=bool)
+    co[0, 1] = co[1, 0] = True  # a–b overlap, c–d overlap, e sees nobody
+    co[2, 3] = co[3, 2] = True
+    assert components(co | np.eye(5, dtype=bool)).tolist() == [0, 0, 2, 2, 4]
+    bad = unconstrained_cameras(ids, 0, np.array([50, 50, 50, 50, 0]), np.array([100, 100, 100, 100, 0]), co)
+    assert set(bad) == {"c", "d", "e"}
+    assert "disconnected" in bad["c"] and "'a'" not in bad["c"] and "reference camera a" in bad["c"]
+    assert bad["e"].startswith("no person seen")

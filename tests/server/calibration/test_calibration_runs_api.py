@@ -1,0 +1,100 @@
+"""End to end: a real server, percepts over REST, a run over REST and its WebSocket, apply, rollback,
+restart."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import httpx
+import numpy as np
+import websockets
+from synthetic import perfect_percepts
+
+from api.camera import Extrinsics
+from api.codec import encode
+from api.messages import Encoding
+from edge_client.sim import World
+from server.main import LiveServer
+from server.settings import Settings
+from smartedge.bench.calib import perturb
+
+RATE_HZ = 10.0
+# The lab cameras that see the simulated people most (fewer sockets, same geometry).
+CAMERAS = ("cam_8", "cam_19", "cam_15", "cam_3", "cam_13", "cam_9", "cam_14", "cam_11")
+T0_S = 1000.0
+
+
+def _admin(settings: Settings) -> dict[str, str]:
+    return {"Authorization": f"Bearer {settings.admin_token}"}
+
+
+def test_run_lifecycle_apply_rollback_and_restart(server_settings: Settings) -> None:
+    # Views of one frame arrive one POST after another: let a frameset wait for all of them.
+    server_settings = server_settings.model_copy(update={"frameset_max_wait_s": 2.0, "frameset_window_s": 0.05})
+    world = World("lab", 2, 3)
+    ids = list(CAMERAS)
+    T_guess = perturb({c: world.cameras[c].T_world_camera for c in ids}, ids[0], 0.05, 2.0,
+                      np.random.default_rng(0))
+    admin = _admin(server_settings)
+    with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
+        tokens = {}
+        for sid in ids:
+            tokens[sid] = c.post("/sensors", json={"sensor_id": sid}, headers=admin).json()["token"]
+            body = {"intrinsics": world.cameras[sid].intrinsics.model_dump(),
+                    "extrinsics": Extrinsics.from_matrix(T_guess[sid]).model_dump()}
+            assert c.put(f"/cameras/{sid}", json=body, headers=admin).status_code == 200
+        guess_version = c.get("/calibrations").json()[-1]["version"]
+        assert c.post("/calibration/runs", json={}, headers={}).status_code == 401
+        r = c.post("/calibration/runs", json={"duration_s": 600, "auto_stop": False}, headers=admin)
+        assert r.status_code == 201, r.text
+        run_id = r.json()["run_id"]
+        assert c.post("/calibration/runs", json={}, headers=admin).status_code == 409  # one at a time
+        assert c.post(f"/calibration/runs/{run_id}/apply", headers=admin).status_code == 409  # no cycle yet
+
+        async def first_progress() -> dict:
+            async with websockets.connect(f"{server.ws_url}/api/v1/calibration/runs/{run_id}/progress") as ws:
+                return json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+
+        assert asyncio.run(first_progress())["run_id"] == run_id
+        state: dict = {}
+        for f in range(80):
+            t = T0_S + f / RATE_HZ
+            for sid in ids:
+                c.post(f"/sensors/{sid}/percepts", content=encode(perfect_percepts(world, sid, t, f), Encoding.json),
+                       headers={"Authorization": f"Bearer {tokens[sid]}", "Content-Type": "application/json"})
+            if f % 10 == 9:
+                state = c.get(f"/calibration/runs/{run_id}").json()
+                if state["cycles"] >= 3:
+                    break
+        deadline = time.monotonic() + 20
+        while state["cycles"] < 3 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            state = c.get(f"/calibration/runs/{run_id}").json()
+        assert state["cycles"] >= 3, {k: v for k, v in state.items() if k != "cameras"}
+        assert state["framesets_used"] > 0 and state["hypotheses_used"] > 0
+        assert state["status"] == "running"
+        applied = c.post(f"/calibration/runs/{run_id}/apply", headers=admin)
+        assert applied.status_code == 200, applied.text
+        version = applied.json()["version"]
+        assert version > guess_version and applied.json()["source"] == "calibration_run"
+        assert c.get(f"/calibration/runs/{run_id}").json()["status"] == "applied"
+        active = [v for v in c.get("/calibrations").json() if v["active"]]
+        assert [v["version"] for v in active] == [version]
+        constrained = [cam["sensor_id"] for cam in state["cameras"]
+                       if cam["constrained"] and cam["sensor_id"] != state["reference_camera"]]
+        assert constrained
+        moved = constrained[-1]
+        cam_now = c.get(f"/cameras/{moved}").json()
+        assert cam_now["calibration_version"] == version
+        assert not np.allclose(cam_now["extrinsics"]["T_world_camera"], T_guess[moved], atol=1e-6)
+        hub_T = server._server.config.app.state.hub.cameras[moved].T_world_camera  # fusion uses it
+        np.testing.assert_allclose(hub_T, cam_now["extrinsics"]["T_world_camera"], atol=1e-9)
+        # rollback to the guess version
+        assert c.post(f"/calibrations/{guess_version}/activate", headers=admin).status_code == 200
+        np.testing.assert_allclose(server._server.config.app.state.hub.cameras[moved].T_world_camera,
+                                   T_guess[moved], atol=1e-9)
+        assert c.post(f"/calibrations/{version}/activate", headers=admin).status_code == 200
+    with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
+        assert c.get(f"/cameras/{moved}").json()["calibration_version"] == version  # survives a restart
