@@ -35,6 +35,7 @@ from api.rest import Person3D, SceneState
 from server.fusion import sanity
 from server.fusion.associate import associate
 from server.fusion.detections import stack_detections
+from server.fusion.echo import EchoFilter
 from server.fusion.feedback import OcclusionTest, build_feedback_batch
 from server.fusion.skeleton import SkeletonInput, SkeletonSolver, body_from_coco, default_bones, refine
 from server.fusion.track import DEATH_S, GATE_M, GATE_SIGMA_V_MPS, KF_ACCEL_PSD, Track, Tracker, VelocityModel
@@ -74,6 +75,9 @@ class FusionSettings:
     publish_unseen_s: float = 0.3  # a confirmed track missed this long is not reported (still alive)
     default_pipeline_delay_s: float = 0.10  # reference: 0.10 s initial pipeline delay
     feedback: bool = True
+    # 2D joints equal to feedback sent to their sensor are the backend's own prediction coming
+    # back, not measurements: ignored (echo.py has the measurement).
+    ignore_echo: bool = True
 
 
 class FusionPipeline:
@@ -84,6 +88,7 @@ class FusionPipeline:
     ) -> None:
         self.settings = settings or FusionSettings()
         self.occlusion = occlusion
+        self.echo = EchoFilter()
         s = self.settings
         self.tracker = Tracker(
             velocity_model=s.velocity_model, accel_psd=s.accel_psd, death_s=s.death_s,
@@ -101,6 +106,8 @@ class FusionPipeline:
         s = self.settings
         t = frameset.capture_time_s
         det = stack_detections(frameset, cameras)
+        if s.ignore_echo:
+            det = self.echo.drop(det)
 
         # 1. association, seeded by the tracks' predictions
         pred, pred_cov = self.tracker.predict(t)
@@ -149,6 +156,8 @@ class FusionPipeline:
                 det.sensor_ids, det.cameras, [tr.track_id for tr in published], x_fb[:, :, :N_COCO],
                 c_fb[:, :, :N_COCO], conf, frameset_id=frameset.frameset_id, capture_time_s=t_fb.tolist(),
                 source_capture_time_s=view_t.tolist(), now_s=now_s, occlusion=self.occlusion)
+            if s.ignore_echo:
+                self.echo.record(feedback)
         fusion_ms = (time.perf_counter() - t_start) * 1e3
         scene.fusion_ms = fusion_ms
         return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms)
