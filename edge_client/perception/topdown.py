@@ -1,10 +1,13 @@
 """Top-down perception: person boxes with K candidates per COCO joint → PersonPercepts.
 
 Per detected person: match feedback persons by box IoU (Hungarian, min IoU), re-score the
-candidates with the fusion formula, add the feedback peak as a candidate, take the best per joint,
-threshold at 0.30, and give each joint an isotropic covariance from its (fused) confidence
-(`candidate_fusion` documents both models). Occluded joints take the feedback; unmatched feedback
+candidates with the fusion formula, add the feedback peak as a candidate for joints the detector
+has no candidate ≥ 0.30 for, take the best per joint, threshold at 0.30. A detected joint gets an
+isotropic covariance from its own (unfused) confidence (`candidate_fusion` documents both models), a
+recovered one the feedback's covariance. Occluded joints take the feedback; unmatched feedback
 persons are added. Without usable feedback the result is exactly the plain top-1 candidate.
+Recovered joints are the backend's own prediction: the backend recognises and ignores them
+(server/fusion/echo.py), they serve the sensor's own interpretation.
 
 Pixel scales: candidates are in image pixels, the feedback constants in heatmap pixels. A top-down
 keypoint net sees the box enlarged 1.25× in a 192×256 crop and outputs 48×64 heatmaps, so one
@@ -103,16 +106,27 @@ def topdown_joints(
         # fused heatmap would merge them): the detection keeps its own location, boosted. Without
         # this the prediction replaces every nearby detection and the loop only echoes itself.
         explained = fused.density.max(axis=1) >= EXPLAIN_DENSITY if K else np.zeros((N_COCO, 1), bool)
-        fb_score = np.where(explained, 0.0, fused.fb_score)
+        # The peak only recovers a joint the detector has no usable candidate for. Unexplained, it
+        # scores s·α (1.5 with the paper's gains) and would beat every detection that disagrees
+        # with the prediction. Measured on `bench sim` (16 cameras, 6 persons, 100 frames, the
+        # server ignoring echoed joints): MPJPE 45 → 62 → 70 mm over the run with it, 35 mm flat
+        # as without feedback with this rule.
+        detected = (conf >= settings.conf_threshold).any(axis=1) if K else np.zeros(N_COCO, bool)
+        fb_score = np.where(explained | detected[:, None], 0.0, fused.fb_score)
         scores = np.concatenate([fused.score, fb_score], axis=1)  # (17, K+1)
         uvs = np.concatenate([uv, fb.uv_px[p][:, None, :]], axis=1)
         best = np.argmax(scores, axis=1)
         score = scores[j, best]
         uv_best = uvs[j, best]
-        cov = cov_iso(model.sigma(np.minimum(score, 1.0)))
+        # Covariance says where the point came from: a detection keeps the spread of its own
+        # (unfused) confidence — feedback re-scored it but did not move it; a recovered joint
+        # carries the prediction's projected covariance, not that of a confident detection.
+        from_fb = best == K
+        c_own = np.concatenate([conf, np.zeros((N_COCO, 1))], axis=1)[j, best]
+        fb_cov = _cov_matrix_to_xxxyyy(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
+        cov = np.where(from_fb[:, None], fb_cov, cov_iso(model.sigma(c_own)))
         if fs.occlusion:
             occ = fb.occluded[p] & fb.valid[p]
-            fb_cov = _cov_matrix_to_xxxyyy(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
             uv_best = np.where(occ[:, None], fb.uv_px[p], uv_best)
             score = np.where(occ, fb.conf[p], score)
             cov = np.where(occ[:, None], fb_cov, cov)

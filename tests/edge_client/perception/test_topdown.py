@@ -102,3 +102,22 @@ def test_candidate_model_and_fusion_without_feedback_is_exact():
                         0.15, 0.75, 1.5, 10.0)
     np.testing.assert_allclose(f.score, c)
     assert f.fb_score[0] == 0.0
+
+
+def test_feedback_peak_recovers_only_undetected_joints_with_the_feedback_covariance():
+    rng = np.random.default_rng(5)
+    d = person(rng)
+    d.conf[:, 0], d.conf[:, 1], d.conf[:, 2] = 0.7, 0.0, 0.0
+    d.conf[9] = [0.1, 0.0, 0.0]  # left wrist: no usable candidate
+    uv_fb = d.uv_px[:, 0] + 80.0  # the prediction disagrees with every detection
+    out = TopDownPerception().perceive(frame([d]), fb_of(uv_fb))[0]
+    detected = np.arange(N_COCO) != 9
+    # A detected joint stays the detection with its own spread (σ from c = 0.7) …
+    np.testing.assert_allclose(np.array(out.uv_px)[detected], d.uv_px[detected, 0], atol=1e-3)
+    hm = heatmap_px(BOX)
+    sigma = CandidateSigmaModel(sigma1_px=2.0 * hm, sigma_max_px=10.0 * hm).sigma(0.7)
+    np.testing.assert_allclose(np.array(out.cov_px2)[detected, 0], sigma**2, rtol=1e-3)
+    # … the undetected one is recovered at the feedback with the feedback covariance (+ floor).
+    np.testing.assert_allclose(out.uv_px[9], uv_fb[9], atol=1e-3)
+    assert out.confidence[9] > 0.3
+    assert out.cov_px2[9][0] == pytest.approx(9.0 + 1.5 * hm**2, rel=1e-3)
