@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -47,6 +48,12 @@ class PipelineWorker:
         self.processed_total = 0
 
     def start(self) -> None:
+        # Everything alive now (modules, app, models) lives as long as the process: moved out of the
+        # collector's generations, a full collection scans only what the stream allocates. Measured
+        # in the live Shelf bench: full collections of the start-up heap stalled the server 100-200
+        # ms (twice per 12 s replay), each a frameset lost or late at every sensor.
+        gc.collect()
+        gc.freeze()
         self._thread.start()
 
     def submit(self, job: Job) -> None:

@@ -8,9 +8,9 @@ Measured on `bench sim` (16 cameras, 6 persons, 100 frames; sensors recovering j
 sensors' added persons too, 34.7 mm with echoes ignored (35.2 mm without feedback).
 
 Feedback travels as float32 pixels both ways (api/messages.py), so an echoed joint equals a sent
-feedback point to float32 precision; a detection landing within ECHO_TOL_PX of a prediction by
-chance is negligible. Feedback of the last `horizon_s` (the sensors' feedback max age) is kept,
-since a sensor may use an older message than the newest one.
+feedback point bit for bit at float32 precision (matched by integer keys); a detection equal to a
+prediction by chance is negligible. Feedback of the last `horizon_s` (the sensors' feedback max
+age) is kept, since a sensor may use an older message than the newest one.
 """
 
 from __future__ import annotations
@@ -27,22 +27,33 @@ from api.joints import N_COCO
 from api.messages import Feedback
 from server.fusion.detections import Detections
 
-ECHO_TOL_PX: Final = 1e-2
 # Reference parameters, "feedback max age" 1.0 s: a sensor ignores older feedback.
 ECHO_HORIZON_S: Final = 1.0
+_JOINT_MIX: Final = 0x9E3779B97F4A7C15  # odd 64-bit constant (golden ratio), spreads joint indices
 
 
-def echo_mask(
-    uv_px: NDArray[np.float64], sent_uv_px: NDArray[np.float64], tol_px: float = ECHO_TOL_PX
-) -> NDArray[np.bool_]:
-    """Joints of N detections (N, 17, 2) equal to the same joint of any of M sent feedback persons
-    (M, 17, 2) -> (N, 17) bool. Both are rounded to float32 first (the wire precision)."""
-    if sent_uv_px.shape[0] == 0 or uv_px.shape[0] == 0:
+def point_keys(uv_px: NDArray[np.float64]) -> NDArray[np.uint64]:
+    """One integer per joint of (..., 17, 2) pixels: the float32 bit patterns of u and v, mixed with
+    the joint index (so joint j matches only joint j)."""
+    bits = np.ascontiguousarray(uv_px, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    key = (bits[..., 0] << np.uint64(32)) | bits[..., 1]
+    joint = np.arange(uv_px.shape[-2], dtype=np.uint64) * np.uint64(_JOINT_MIX)
+    return key ^ joint
+
+
+def sent_keys(sent_uv_px: NDArray[np.float64]) -> NDArray[np.uint64]:
+    """Sorted unique keys of the sent feedback joints (M, 17, 2); NaN = joint not sent."""
+    return np.unique(point_keys(sent_uv_px)[np.all(np.isfinite(sent_uv_px), axis=-1)])
+
+
+def echo_mask(uv_px: NDArray[np.float64], sent: NDArray[np.uint64]) -> NDArray[np.bool_]:
+    """Joints of N detections (N, 17, 2) equal, at float32 (wire) precision, to the same joint of a
+    sent feedback person, given the sorted keys `sent` (`sent_keys`) -> (N, 17) bool."""
+    if sent.size == 0 or uv_px.shape[0] == 0:
         return np.zeros(uv_px.shape[:2], dtype=bool)
-    a = uv_px.astype(np.float32).astype(np.float64)
-    b = sent_uv_px.astype(np.float32).astype(np.float64)
-    d = np.abs(a[:, None] - b[None]).max(axis=-1)  # (N, M, 17)
-    return np.any(d <= tol_px, axis=1)
+    k = point_keys(uv_px)
+    i = np.minimum(np.searchsorted(sent, k), sent.size - 1)
+    return sent[i] == k
 
 
 @dataclass
@@ -50,33 +61,30 @@ class EchoFilter:
     """The feedback points recently sent to each sensor, and the mask of detections echoing them."""
 
     horizon_s: float = ECHO_HORIZON_S
-    tol_px: float = ECHO_TOL_PX
     _sent: dict[str, deque[tuple[float, NDArray[np.float64]]]] = field(default_factory=dict)
+    _keys: dict[str, NDArray[np.uint64]] = field(default_factory=dict)
 
     def record(self, feedback: Mapping[str, Feedback]) -> None:
         """Remember the points of each sensor's feedback (uv of joints with confidence > 0)."""
         for sid, fb in feedback.items():
-            if not fb.persons:
-                continue
-            uv = np.array([p.uv_px for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO, 2)
-            conf = np.array([p.confidence for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO)
-            # A joint not sent (confidence 0, uv 0) must not match a detection at the origin.
-            uv = np.where(conf[..., None] > 0, uv, np.nan)
             q = self._sent.setdefault(sid, deque())
-            q.append((fb.capture_time_s, uv))
+            if fb.persons:
+                uv = np.array([p.uv_px for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO, 2)
+                conf = np.array([p.confidence for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO)
+                # A joint not sent (confidence 0, uv 0) must not match a detection at the origin.
+                q.append((fb.capture_time_s, np.where(conf[..., None] > 0, uv, np.nan)))
             while q and q[0][0] < fb.capture_time_s - self.horizon_s:
                 q.popleft()
+            self._keys[sid] = sent_keys(np.concatenate([uv for _, uv in q]) if q else np.zeros((0, N_COCO, 2)))
 
     def mask(self, det: Detections) -> NDArray[np.bool_]:
         """(N, 17) True where a detection's joint is a feedback point sent to its sensor."""
         out = np.zeros(det.conf.shape, dtype=bool)
         for v, sid in enumerate(det.sensor_ids):
-            q = self._sent.get(sid)
+            sent = self._keys.get(sid)
             rows = det.view == v
-            if not q or not np.any(rows):
-                continue
-            sent = np.concatenate([uv for _, uv in q], axis=0)
-            out[rows] = echo_mask(det.uv_px[rows], sent, self.tol_px)
+            if sent is not None and sent.size and np.any(rows):
+                out[rows] = echo_mask(det.uv_px[rows], sent)
         return out
 
     def drop(self, det: Detections) -> Detections:

@@ -19,6 +19,8 @@ MERGE_MEAN_DIST_M: Final = 0.20
 def root_position(xyz_body: NDArray[np.float64]) -> NDArray[np.float64]:
     """Root (K, 3): the pelvis where known, else the median of the valid joints (NaN if none)."""
     pelvis = xyz_body[:, PELVIS]
+    if np.all(np.isfinite(pelvis)):  # the common case; nanmedian costs ~0.5 ms a frameset
+        return pelvis.copy()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN persons give NaN, as documented
         med = np.nanmedian(xyz_body, axis=1) if xyz_body.shape[0] else np.zeros((0, 3))

@@ -8,7 +8,7 @@ from fusion_synth import frameset_for, ring_cameras, scene_bodies, walkers
 from api.joints import N_COCO
 from api.messages import Feedback, Percepts, PersonPercept
 from server.fusion.detections import stack_detections
-from server.fusion.echo import echo_mask
+from server.fusion.echo import echo_mask, sent_keys
 from server.fusion.pipeline import FusionPipeline, FusionSettings
 from server.fusion.types import Frameset, View
 
@@ -19,12 +19,15 @@ def test_echo_mask_matches_float32_copies_joint_by_joint() -> None:
     det = np.stack([sent[1].astype(np.float32).astype(np.float64), sent[0] + 0.5])
     det[0, 3] = sent[0, 3]  # joint 3 of person 0: still a feedback point, but not of joint 3 of 1
     det[0, 4] = sent[0, 5]  # a feedback point of another joint is not an echo of this one
-    m = echo_mask(det, sent)
+    m = echo_mask(det, sent_keys(sent))
     expected = np.ones(N_COCO, bool)
     expected[4] = False
     np.testing.assert_array_equal(m[0], expected)
     assert not m[1].any()
-    assert not echo_mask(det, np.zeros((0, N_COCO, 2))).any()
+    assert not echo_mask(det, sent_keys(np.zeros((0, N_COCO, 2)))).any()
+    unsent = sent.copy()
+    unsent[1, 2] = np.nan  # a joint not sent matches nothing
+    assert not echo_mask(det, sent_keys(unsent))[0, 2]
 
 
 def _echo_frameset(feedback: dict[str, Feedback], frame: int, t: float) -> Frameset:
