@@ -9,7 +9,15 @@ when a sensor already in it delivers its next view. A view joins the open frames
 nearer to it than to its own sensor's or the others' next frame (half a capture period). Views
 captured at or before the last emitted frameset are late and dropped (counted), as are views of a
 sensor that the last frameset waited for in vain and that are closer to that frameset's time than
-to the sensor's next frame.
+to the sensor's next frame — unless `revise_late` is on: then the late views of the instant just
+emitted, while no newer frameset is open, are collected into a *revision* — a frameset of only
+those views at the same capture time (never earlier), emitted by the same rules. The pipeline
+folds them into its tracks as a second measurement of that instant (a Kalman update at Δt = 0),
+so nothing is counted twice and time never runs backwards.
+
+Why: the live Shelf bench (5 sensor processes + backend on 2 loaded cores) had sensors stall
+50–300 ms; the first view of an instant then timed out alone and the other four were dropped:
+14 of 149 scored frames fused from one view (PCP 3.6 on those, 100.0 on the 125 complete ones).
 """
 
 from __future__ import annotations
@@ -20,6 +28,8 @@ from server.fusion.types import Frameset, View
 
 # Smoothing of the per-sensor capture period estimate (exponential moving average weight).
 _PERIOD_EMA = 0.2
+# How long an announced sensor (hello, no view yet) is waited for.
+ANNOUNCED_TIMEOUT_S = 15.0
 
 
 @dataclass
@@ -27,6 +37,9 @@ class _Open:
     frameset_id: int
     first_arrival_s: float
     views: dict[str, View] = field(default_factory=dict)
+    # A revision: the sensors already fused at this instant, and the time it was fused at.
+    fused: frozenset[str] = frozenset()
+    fused_time_s: float | None = None
 
     def capture_times(self) -> list[float]:
         return [v.percepts.capture_time_s for v in self.views.values()]
@@ -48,25 +61,42 @@ class Added:
 
 
 class FrameSync:
-    def __init__(self, window_s: float, max_wait_s: float, active_timeout_s: float = 1.0) -> None:
+    def __init__(
+        self, window_s: float, max_wait_s: float, active_timeout_s: float = 1.0, revise_late: bool = True
+    ) -> None:
         self.window_s = window_s
         self.max_wait_s = max_wait_s
         self.active_timeout_s = active_timeout_s
+        self.revise_late = revise_late
         self.late_total = 0
+        self.revised_total = 0  # late views fused in a revision of their instant
         self.late_by_sensor: dict[str, int] = {}
         self._next_id = 0
         self._open: _Open | None = None
         self._tracks: dict[str, _SensorTrack] = {}
         self._last_emitted_s: float | None = None
         self._last_missing: frozenset[str] = frozenset()
+        self._last_fused: frozenset[str] = frozenset()  # sensors fused at the last emitted instant
+        self._last_times: list[float] = []  # their capture times
 
     def add(self, view: View, now_s: float) -> Added:
         sid, t = view.sensor_id, view.percepts.capture_time_s
         self._track(sid, t, now_s)
         emitted: list[Frameset] = []
         if self._is_late(sid, t):
-            self._count_late(sid)
-            return Added(emitted, None)
+            if not self._revises(sid, t):
+                self._count_late(sid)
+                return Added(emitted, None)
+            if self._open is None:
+                assert self._last_emitted_s is not None
+                self._open = _Open(self._new_id(), now_s, fused=self._last_fused,
+                                   fused_time_s=self._last_emitted_s)
+            self._open.views[sid] = view
+            self.revised_total += 1
+            frameset_id = self._open.frameset_id
+            if self._expected(now_s) <= self._open.views.keys() | self._open.fused:
+                emitted.append(self._emit(now_s))
+            return Added(emitted, frameset_id)
         if self._open is not None and not self._fits(self._open, sid, t):
             if t < min(self._open.capture_times()) - self.window_s:
                 self._count_late(sid)  # older than the frameset being built and out of its window
@@ -93,7 +123,7 @@ class FrameSync:
         if self._open is None:
             return []
         timed_out = now_s - self._open.first_arrival_s >= self.max_wait_s
-        if timed_out or self._expected(now_s) <= self._open.views.keys():
+        if timed_out or self._expected(now_s) <= self._open.views.keys() | self._open.fused:
             return [self._emit(now_s)]
         return []
 
@@ -106,7 +136,13 @@ class FrameSync:
         return self._expected(now_s)
 
     def _expected(self, now_s: float) -> set[str]:
-        return {sid for sid, tr in self._tracks.items() if now_s - tr.last_arrival_s <= self.active_timeout_s}
+        # A sensor that announced itself and has not streamed yet is about to: it stays expected
+        # for `ANNOUNCED_TIMEOUT_S`. (With `active_timeout_s` alone, replaying sensors that connect
+        # seconds before their first frame were not waited for: the live Shelf bench fused its
+        # first frame as five single-view framesets.)
+        return {sid for sid, tr in self._tracks.items()
+                if now_s - tr.last_arrival_s <= (
+                    ANNOUNCED_TIMEOUT_S if tr.last_capture_s == float("-inf") else self.active_timeout_s)}
 
     def _track(self, sid: str, t: float, now_s: float) -> None:
         tr = self._tracks.get(sid)
@@ -128,6 +164,18 @@ class FrameSync:
         period = self._tracks[sid].period_s or self.window_s
         return sid in self._last_missing and t - self._last_emitted_s < 0.5 * period
 
+    def _revises(self, sid: str, t: float) -> bool:
+        """A late view that belongs to the instant just emitted, which its sensor missed, while no
+        newer frameset is open."""
+        if not self.revise_late or sid in self._last_fused or sid not in self._tracks:
+            return False
+        if self._open is not None and self._open.fused_time_s != self._last_emitted_s:
+            return False  # a newer instant is being collected: too late for this one
+        times = self._last_times + (self._open.capture_times() if self._open is not None else [])
+        sensors = [*self._last_fused, *(self._open.views if self._open is not None else ()), sid]
+        return max(*times, t) - min(*times, t) <= self._tolerance_s(
+            [s for s in sensors if s in self._tracks])
+
     def _fits(self, open_: _Open, sid: str, t: float) -> bool:
         if sid in open_.views:
             return False
@@ -143,12 +191,18 @@ class FrameSync:
 
     def _emit(self, now_s: float) -> Frameset:
         assert self._open is not None
-        views = self._open.views
+        open_ = self._open
+        views = open_.views
         reference_s = max(v.percepts.capture_time_s for v in views.values())
-        missing = tuple(sorted(self._expected(now_s) - views.keys()))
-        frameset = Frameset(frameset_id=self._open.frameset_id, capture_time_s=reference_s,
+        if open_.fused_time_s is not None:  # a revision: never earlier than what was fused
+            reference_s = max(reference_s, open_.fused_time_s)
+        fused = open_.fused | views.keys()
+        missing = tuple(sorted(self._expected(now_s) - fused))
+        frameset = Frameset(frameset_id=open_.frameset_id, capture_time_s=reference_s,
                             views=dict(views), late_sensor_ids=missing)
         self._open = None
+        self._last_times = (self._last_times if open_.fused_time_s is not None else []) + open_.capture_times()
+        self._last_fused = frozenset(fused)
         self._last_emitted_s = reference_s
         self._last_missing = frozenset(missing)
         return frameset

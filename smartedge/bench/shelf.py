@@ -26,7 +26,10 @@ from smartedge.bench.report import percentiles, print_summary, print_table
 from smartedge.orchestrate import ProcessGroup, free_port, register_sensor, smartedge_command, start_server
 
 N_CAMERAS = 5
-START_DELAY_S = 4.0  # sensors connect (and the server learns their cameras) before frame 300 plays
+# Sensors connect (and the server learns their cameras) before frame 300 plays. Measured on the
+# loaded 2-core machine (load 3–4): a sensor process needs 4.6–5.4 s from launch to connected, so a
+# 4 s delay lost frames 300–335 (missing or single-view framesets, PCP 83 instead of 98).
+START_DELAY_S = 8.0
 GT_FILE = "gt_dev_frames_300_450.txt"
 ACTORS = ("actor1", "actor2", "actor3")
 

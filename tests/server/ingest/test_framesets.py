@@ -99,8 +99,9 @@ def test_missing_sensor_times_out_after_max_wait() -> None:
     assert fs.late_sensor_ids == ("b",)
 
 
-def test_late_view_is_dropped_and_counted() -> None:
+def test_late_view_is_dropped_and_counted_without_revisions() -> None:
     sync = make_sync()
+    sync.sync.revise_late = False
     streaming(sync, ["a", "b"], [0.0, 0.033])
     late_before = sync.late_total
     sync.add(view("a", 0.067, 0.068), 0.068)
@@ -113,6 +114,37 @@ def test_late_view_is_dropped_and_counted() -> None:
     added = sync.add(view("b", 0.100, 0.102), 0.102)
     assert sensors_of(added.emitted[-1]) == ["a", "b"]
     assert added.emitted[-1].frameset_id == fs.frameset_id + 1
+
+
+def test_late_views_of_the_instant_just_emitted_form_a_revision() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b", "c"], [0.0, 0.033])
+    late0, revised0 = sync.late_total, sync.sync.revised_total
+    sync.add(view("a", 0.067, 0.068), 0.068)
+    (fs,) = sync.poll(0.1)  # b and c stalled: a's view goes alone
+    assert sensors_of(fs) == ["a"] and fs.late_sensor_ids == ("b", "c")
+    first = sync.add(view("b", 0.066, 0.101), 0.101)
+    assert first.emitted == [] and first.frameset_id == fs.frameset_id + 1  # waits for c
+    second = sync.add(view("c", 0.067, 0.102), 0.102)
+    (rev,) = second.emitted
+    assert sensors_of(rev) == ["b", "c"] and rev.late_sensor_ids == ()
+    assert rev.capture_time_s == fs.capture_time_s  # same instant, never earlier (b's is 0.066)
+    assert sync.late_total == late0 and sync.sync.revised_total == revised0 + 2
+    # a's own view is never revised, and the next instant pairs as usual
+    assert sync.add(view("a", 0.067, 0.103), 0.103).frameset_id is None
+    streaming(sync, ["a", "b", "c"], [0.1])
+    added = sync.add(view("a", 0.133, 0.134), 0.134)
+    assert added.frameset_id == rev.frameset_id + 2
+
+
+def test_late_view_is_dropped_once_a_newer_instant_is_open() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [0.0, 0.033])
+    sync.add(view("a", 0.067, 0.068), 0.068)
+    sync.poll(0.1)
+    sync.add(view("a", 0.100, 0.101), 0.101)  # a's next instant is being collected
+    late = sync.add(view("b", 0.067, 0.102), 0.102)
+    assert late.frameset_id is None and sync.late_by_sensor["b"] == 1
 
 
 def test_view_older_than_last_frameset_is_late() -> None:
@@ -191,3 +223,18 @@ def test_announced_sensor_is_waited_for_before_its_first_view() -> None:
     (fs,) = sync.add(view("b", 0.5, 0.502), 0.502).emitted
     assert sensors_of(fs) == ["a", "b"]
     assert sync.late_total == 0
+
+
+def test_announced_sensor_is_waited_for_seconds_later_but_not_forever() -> None:
+    from server.ingest.framesets import ANNOUNCED_TIMEOUT_S
+
+    sync = make_sync()
+    for sid in ("a", "b"):
+        sync.expect(sid, 0.0)
+    # replay sensors connect long before their first frame plays
+    assert sync.add(view("a", 8.0, 8.001), 8.001).emitted == []
+    (fs,) = sync.add(view("b", 8.0, 8.002), 8.002).emitted
+    assert sensors_of(fs) == ["a", "b"]
+    sync.expect("c", 9.0)  # connects and never streams
+    assert sync.active_sensors(9.0 + ANNOUNCED_TIMEOUT_S - 0.1) >= {"c"}
+    assert "c" not in sync.active_sensors(9.0 + ANNOUNCED_TIMEOUT_S + 0.1)
