@@ -4,7 +4,8 @@ Each torso keypoint (shoulders, hips) is back-projected to a ray and cut to the 
 person of the expected height range can be at, given the torso's size in the image (reference
 parameters, "Calibration / person height range"): the segments of the same person seen from two
 cameras pass close to each other even when the poses are off by decimetres. Detections are
-matched greedily, nearest persons first (their segments are shortest, so the least ambiguous).
+merged greedily, closest pairs first, nearest persons first on ties (their segments are shortest,
+so the least ambiguous).
 """
 
 from __future__ import annotations
@@ -94,28 +95,45 @@ def pair_costs(segments: NDArray[np.float64], camera: NDArray[np.int64]) -> NDAr
 def greedy_groups(
     cost: NDArray[np.float64], camera: NDArray[np.int64], order: NDArray[np.int64], gate_m: float
 ) -> list[list[int]]:
-    """Groups of detection rows, at most one per camera: each unassigned detection in `order`
-    seeds a group, which then takes the detection of another camera with the lowest mean cost to
-    its members while that is below `gate_m`. Groups with ≥ 2 cameras are returned."""
-    free = np.ones(cost.shape[0], dtype=bool)
-    groups: list[list[int]] = []
-    for seed in order:
-        if not free[seed]:
+    """Groups of detection rows, at most one per camera, by iterative greedy merging: the two groups
+    with the lowest mean pairwise cost (average linkage) are merged while that cost is below
+    `gate_m` and they share no camera. Ties go to the group seeded by the detection earliest in
+    `order` (nearest persons first). Groups with ≥ 2 cameras are returned.
+
+    Merging the globally closest pair first matters when a person is missing in some camera: a
+    seed-and-grow pass would hand that camera's detection of the *other* person to the first group
+    it comes within the gate of.
+    """
+    n = cost.shape[0]
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    members: dict[int, list[int]] = {i: [i] for i in range(n)}
+    cams: dict[int, set[int]] = {i: {int(camera[i])} for i in range(n)}
+    link = np.where(np.isfinite(cost), cost, np.inf).astype(np.float64)
+    np.fill_diagonal(link, np.inf)
+    size = np.ones(n)
+    alive = np.ones(n, dtype=bool)
+    while True:
+        masked = np.where(alive[:, None] & alive[None, :], link, np.inf)
+        flat = int(np.argmin(masked + 1e-9 * rank[:, None]))
+        a, b = divmod(flat, n)
+        if not masked[a, b] < gate_m:
+            break
+        if cams[a] & cams[b]:
+            link[a, b] = link[b, a] = np.inf
             continue
-        members = [int(seed)]
-        free[seed] = False
-        while True:
-            taken = np.isin(camera, camera[members])
-            mean_cost = cost[members].mean(axis=0)
-            mean_cost = np.where(free & ~taken, mean_cost, np.inf)
-            best = int(np.argmin(mean_cost))
-            if not mean_cost[best] < gate_m:
-                break
-            members.append(best)
-            free[best] = False
-        if len(members) >= 2:
-            groups.append(members)
-    return groups
+        if rank[b] < rank[a]:
+            a, b = b, a
+        # average linkage: the merged group's cost to k is the size-weighted mean of both
+        merged = (size[a] * link[a] + size[b] * link[b]) / (size[a] + size[b])
+        blocked = np.isinf(link[a]) | np.isinf(link[b])
+        link[a] = link[:, a] = np.where(blocked, np.inf, merged)
+        link[a, a] = np.inf
+        size[a] += size[b]
+        alive[b] = False
+        members[a] += members.pop(b)
+        cams[a] |= cams.pop(b)
+    return [sorted(m, key=lambda r: rank[r]) for m in members.values() if len(m) >= 2]
 
 
 def associate(

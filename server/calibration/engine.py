@@ -17,17 +17,16 @@ from numpy.typing import NDArray
 
 from api.camera import CameraModel
 from server.calibration.associate import associate
-from server.calibration.checks import unconstrained_cameras
+from server.calibration.checks import components, unconstrained_cameras
 from server.calibration.config import CalibrationSettings
 from server.calibration.filter import filter_frameset
 from server.calibration.hypotheses import HypothesisQueue, biased_permutation, make_hypotheses, select_spaced
-from server.calibration.lie import angle_deg, invert
+from server.calibration.lie import angle_deg, invert, se3_log
 from server.calibration.optimise import solve_cycle
 from server.calibration.refine import (
     PROCESS_SIGMA_DEG,
     PROCESS_SIGMA_M,
-    data_covariance,
-    kalman_update,
+    information_update,
     match_initial_scale,
     pose_covariance,
 )
@@ -132,17 +131,19 @@ class CalibrationEngine:
         hyps = [items[i] for i in select_spaced(centres, order, s.hypotheses_per_cycle, s.min_spacing_m)]
         P_prior = self.P + self.Q
         P_prior[self.ref_index] = self.P[self.ref_index]
-        P_graph = P_prior
-        res = solve_cycle(hyps, self.T_world_camera, P_graph, self.ref_index, self.focal_px, s.robust_k,
+        res = solve_cycle(hyps, self.T_world_camera, P_prior, self.ref_index, self.focal_px, s.robust_k,
                           s.max_iterations)
-        upd = res.n_obs > 0
+        # Only cameras tied to the reference this cycle: a group that shares no person with it has a
+        # free gauge, and its drift along it must not be taken for a measurement.
+        label = components(res.co_observed | np.eye(len(self.camera_ids), dtype=bool))
+        upd = (res.n_obs > 0) & (label == label[self.ref_index])
         upd[self.ref_index] = False
         T_new, P_new = self.T_world_camera.copy(), P_prior.copy()
         P_new[self.ref_index] = self.P[self.ref_index]
         if np.any(upd):
-            R = data_covariance(res.cov[upd], P_graph[upd])
-            T_new[upd], P_new[upd], _ = kalman_update(self.T_world_camera[upd], self.P[upd],
-                                                      res.T_world_camera[upd], R, self.Q)
+            nu_post = se3_log(invert(self.T_world_camera[upd]) @ res.T_world_camera[upd])
+            T_new[upd], P_new[upd], _ = information_update(self.T_world_camera[upd], P_prior[upd], nu_post,
+                                                           res.cov[upd])
         T_new, scale = match_initial_scale(T_new, self.T_initial, self.ref_index)
         step = invert(self.T_world_camera) @ T_new
         self.T_world_camera, self.P = T_new, P_new

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.calibration.filter import TORSO, CalibrationDetections
-from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
+from server.calibration.landmarks import projection_matrices, triangulate
 
 
 @dataclass(frozen=True)
@@ -96,46 +96,3 @@ def select_spaced(
             break
     return chosen
 
-
-def loo_view_errors(
-    xn: NDArray[np.float64], conf: NDArray[np.float64], P: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Leave-one-out error (V,) of each view of one person: the median normalised distance between
-    its keypoints and the joints triangulated from the other views, reprojected into it.
-
-    xn: (V, J, 2); conf: (V, J); P: (V, 3, 4) the views' projection matrices. NaN where the other
-    views do not triangulate any joint the view sees.
-    """
-    V = xn.shape[0]
-    others = ~np.eye(V, dtype=bool)  # (V_left_out, V)
-    X = triangulate(np.broadcast_to(xn, (V, *xn.shape)), np.where(others[..., None], conf, 0.0), P)  # (V, J, 3)
-    err = reprojection_norm(X, xn[None], P)  # (V_left_out, V, J)
-    own = err[np.arange(V), np.arange(V)]  # (V, J): each view against the others' joints
-    own = np.where(conf > 0, own, np.nan)
-    with np.errstate(all="ignore"):
-        return np.array([np.nanmedian(r) if np.any(np.isfinite(r)) else np.nan for r in own])
-
-
-def prune_views(
-    xn: NDArray[np.float64], conf: NDArray[np.float64], P: NDArray[np.float64],
-    gate: float, relative: float,
-) -> NDArray[np.bool_]:
-    """Views (V,) to keep: the worst view is dropped while its leave-one-out error exceeds both
-    `gate` and `relative` × the median of the others (a wrongly associated view sits far off the
-    person the others agree on; a pose error shifts every view alike). At least 2 views stay."""
-    keep = np.ones(xn.shape[0], dtype=bool)
-    while keep.sum() > 2:
-        idx = np.nonzero(keep)[0]
-        e = loo_view_errors(xn[idx], conf[idx], P[idx])
-        e = np.where(np.isfinite(e), e, np.inf)
-        worst = int(np.argmax(e))
-        rest = np.delete(e, worst)
-        if not (e[worst] > gate and e[worst] > relative * np.median(rest)):
-            break
-        keep[idx[worst]] = False
-    if keep.sum() == 2:
-        idx = np.nonzero(keep)[0]
-        e = loo_view_errors(xn[idx], conf[idx], P[idx])
-        if not np.all(np.isfinite(e)) or np.max(e) > gate * 4:
-            keep[:] = False
-    return keep

@@ -19,13 +19,16 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from server.calibration.checks import components
 from server.calibration.hypotheses import Hypothesis
 from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
 
 # The reference camera's prior: tight enough to fix the gauge, loose enough to keep the
 # information matrix well conditioned (1e-6 rad / 1 µm).
 REFERENCE_SIGMA: Final = 1e-6
-ROBUST_MEDIAN_FACTOR: Final = 3.0
+ROBUST_MEDIAN_FACTOR: Final = 1.0
+SCALE_SIGMA_M: Final = 1e-4
+MIN_ANCHOR_OBSERVATIONS: Final = 30
 _UNIT_K: Final = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
 
 
@@ -84,6 +87,20 @@ def mean_reprojection_px(
     return float(np.nanmean(err)) if np.any(used & np.isfinite(err)) else float("nan")
 
 
+def scale_anchor(
+    T_est: NDArray[np.float64], co_observed: NDArray[np.bool_], n_obs: NDArray[np.int64], ref_index: int,
+) -> int | None:
+    """The camera whose distance to the reference fixes the graph's scale: the farthest one in the
+    reference's connected group with at least MIN_ANCHOR_OBSERVATIONS observations (None if none)."""
+    label = components(co_observed | np.eye(len(n_obs), dtype=bool))
+    ok = (label == label[ref_index]) & (n_obs >= MIN_ANCHOR_OBSERVATIONS)
+    ok[ref_index] = False
+    if not np.any(ok):
+        return None
+    d = np.linalg.norm(T_est[:, :3, 3] - T_est[ref_index, :3, 3], axis=-1)
+    return int(np.argmax(np.where(ok, d, -1.0)))
+
+
 def robust_width(
     err_norm: NDArray[np.float64], cov_n: NDArray[np.float64], used: NDArray[np.bool_], k_min: float
 ) -> float:
@@ -134,6 +151,16 @@ def solve_cycle(
         noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Covariance(obs.cov_n[h, c, j]))
         graph.add(gtsam.GenericProjectionFactorCal3_S2(obs.xn[h, c, j], noise, X(c), L(k), _UNIT_K))
 
+    seen = used.any(axis=2)  # (H, C)
+    co = (seen.T.astype(np.int64) @ seen.astype(np.int64)) > 0
+    anchor = scale_anchor(T_est, co, used.sum(axis=(0, 2)), ref_index)
+    if anchor is not None:
+        # Projections cannot see scale: pin the reference–anchor distance at its current value
+        # so the free scale does not leak into every camera's translation (refine.py then keeps
+        # the scale at the initial guess's).
+        d_m = float(np.linalg.norm(T_est[anchor, :3, 3] - T_est[ref_index, :3, 3]))
+        graph.add(gtsam.RangeFactorPose3(X(ref_index), X(anchor), d_m,
+                                         gtsam.noiseModel.Isotropic.Sigma(1, SCALE_SIGMA_M)))
     before = mean_reprojection_px(xyz0, obs, T_est, focal_px, used)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
@@ -150,7 +177,5 @@ def solve_cycle(
     except RuntimeError:  # indeterminant system: keep the priors' covariance
         pass
     n_obs = used.sum(axis=(0, 2)).astype(np.int64)
-    seen = used.any(axis=2)  # (H, C)
-    co = (seen.T.astype(np.int64) @ seen.astype(np.int64)) > 0
     return CycleResult(T_out, cov, n_obs, co, before, mean_reprojection_px(xyz, obs, T_out, focal_px, used),
                        int(np.unique(landmark).size))

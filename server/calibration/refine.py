@@ -27,24 +27,55 @@ def pose_covariance(sigma_m: float, sigma_deg: float) -> NDArray[np.float64]:
     return np.diag([np.radians(sigma_deg) ** 2] * 3 + [sigma_m**2] * 3)
 
 
+def kalman_correct(
+    T_pred: NDArray[np.float64], P_pred: NDArray[np.float64], nu: NDArray[np.float64], R: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Kalman update of C camera filters given the innovation in each estimate's tangent space.
+
+    T_pred: (C, 4, 4) T_world_camera; P_pred: (C, 6, 6) predicted covariance; nu: (C, 6) measured
+    pose ⊖ estimate; R: (C, 6, 6) measurement covariance. Returns (T (C, 4, 4), P (C, 6, 6), the
+    applied correction dx (C, 6)).
+    """
+    S = P_pred + R
+    K = np.swapaxes(np.linalg.solve(np.swapaxes(S, -1, -2), np.swapaxes(P_pred, -1, -2)), -1, -2)
+    dx = (K @ nu[..., None])[..., 0]
+    P_new = (np.eye(6) - K) @ P_pred
+    return T_pred @ se3_exp(dx), 0.5 * (P_new + np.swapaxes(P_new, -1, -2)), dx
+
+
 def kalman_update(
     T_est: NDArray[np.float64], P_est: NDArray[np.float64],
     T_meas: NDArray[np.float64], R_meas: NDArray[np.float64], Q: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """One predict + update of C camera filters in the tangent space.
+    """Predict (P + Q) and update with a pose measurement T_meas (C, 4, 4) of covariance R_meas."""
+    nu = se3_log(np.linalg.inv(T_est) @ T_meas)
+    return kalman_correct(T_est, P_est + Q, nu, R_meas)
 
-    T_est, T_meas: (C, 4, 4) T_world_camera; P_est, R_meas: (C, 6, 6); Q: (6, 6) process noise.
-    Returns the new (T (C, 4, 4), P (C, 6, 6)) and the applied correction dx (C, 6).
+
+def information_update(
+    T_pred: NDArray[np.float64], P_pred: NDArray[np.float64], nu_posterior: NDArray[np.float64],
+    cov_posterior: NDArray[np.float64], floor: float = 1e-12,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Kalman update (information form) of C camera filters with one optimisation cycle.
+
+    The cycle's graph was given the prediction (T_pred (C, 4, 4), P_pred (C, 6, 6)) as its prior, so
+    its solution (nu_posterior (C, 6) = solution ⊖ T_pred) and GTSAM marginal cov_posterior
+    (C, 6, 6) already contain that prior. The measurement is what the cycle's data add:
+    Λ_data = Λ_post − Λ_pred (eigenvalues clamped at `floor`, so a camera the cycle did not see gets
+    no update) and b_data = Λ_post · nu_posterior. Fusing the graph's result with the prior again, as
+    an independent measurement, would count the prior twice: every step shrunk twice, and the
+    covariance shrinking every cycle however little was seen.
+    Returns (T (C, 4, 4), P (C, 6, 6), the applied correction dx (C, 6)).
     """
-    P_pred = P_est + Q
-    T_inv = np.linalg.inv(T_est)
-    nu = se3_log(T_inv @ T_meas)  # (C, 6) innovation in T̂'s tangent space
-    S = P_pred + R_meas
-    K = np.swapaxes(np.linalg.solve(np.swapaxes(S, -1, -2), np.swapaxes(P_pred, -1, -2)), -1, -2)
-    dx = (K @ nu[..., None])[..., 0]
-    T_new = T_est @ se3_exp(dx)
-    P_new = (np.eye(6) - K) @ P_pred
-    return T_new, 0.5 * (P_new + np.swapaxes(P_new, -1, -2)), dx
+    lam_post = np.linalg.inv(cov_posterior)
+    lam_pred = np.linalg.inv(P_pred)
+    lam = lam_post - lam_pred
+    w, U = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, -1, -2)))
+    lam_data = (U * np.maximum(w, floor)[..., None, :]) @ np.swapaxes(U, -1, -2)
+    b_data = (lam_post @ nu_posterior[..., None])[..., 0]
+    P_new = np.linalg.inv(lam_pred + lam_data)
+    dx = (P_new @ b_data[..., None])[..., 0]
+    return T_pred @ se3_exp(dx), 0.5 * (P_new + np.swapaxes(P_new, -1, -2)), dx
 
 
 def umeyama(
@@ -94,20 +125,3 @@ def rigid_alignment_errors(
     cos = np.clip((np.trace(dR, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
     return pos, np.degrees(np.arccos(cos))
 
-
-def data_covariance(
-    cov_posterior: NDArray[np.float64], cov_prior: NDArray[np.float64], floor: float = 1e-12
-) -> NDArray[np.float64]:
-    """Covariance (C, 6, 6) of what a cycle's measurements alone say: the GTSAM marginal minus the
-    prior the graph was given, in information form (Λ_data = Λ_marginal − Λ_prior).
-
-    The graph's marginal already contains the filter's prior; fusing it with that prior again
-    would count the prior twice and shrink the filter's covariance every cycle, however little
-    the cycle saw. Eigenvalues of Λ_data are clamped at `floor` (a camera the cycle did not see
-    gets a near-infinite measurement covariance: no update).
-    """
-    lam = np.linalg.inv(cov_posterior) - np.linalg.inv(cov_prior)
-    lam = 0.5 * (lam + np.swapaxes(lam, -1, -2))
-    w, U = np.linalg.eigh(lam)
-    w = np.maximum(w, floor)
-    return (U / w[..., None, :]) @ np.swapaxes(U, -1, -2)

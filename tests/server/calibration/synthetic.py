@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 
+import httpx
 import numpy as np
 
 from api.messages import Percepts, PersonPercept
@@ -27,3 +29,12 @@ def perfect_percepts(world: World, camera_id: str, t_s: float, frame: int) -> Pe
 def perfect_frameset(world: World, camera_ids: Sequence[str], frame: int, rate_hz: float) -> Frameset:
     t = frame / rate_hz
     return Frameset(frame, t, {c: View(c, perfect_percepts(world, c, t, frame), t) for c in camera_ids})
+
+
+def put_camera(c: httpx.Client, sid: str, body: dict, timeout_s: float = 5.0) -> httpx.Response:
+    """PUT /cameras/{sid}, retrying a 404 briefly: the sensor row's commit can land just after
+    POST /sensors answers (the session is torn down after the response)."""
+    deadline = time.monotonic() + timeout_s
+    while (r := c.put(f"/cameras/{sid}", json=body)).status_code == 404 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return r

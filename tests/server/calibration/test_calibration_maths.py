@@ -8,7 +8,7 @@ from server.calibration.associate import depth_interval, segment_distance
 from server.calibration.checks import components, unconstrained_cameras
 from server.calibration.lie import se3_exp, se3_log, so3_exp
 from server.calibration.refine import (
-    data_covariance,
+    information_update,
     kalman_update,
     match_initial_scale,
     pose_covariance,
@@ -40,12 +40,18 @@ def test_kalman_update_moves_by_the_gain_in_the_tangent_space() -> None:
     np.testing.assert_allclose(T1, T0 @ se3_exp(0.25 * dx), atol=1e-12)
 
 
-def test_data_covariance_removes_the_prior() -> None:
-    prior = pose_covariance(0.025, 1.0)[None]
-    data = pose_covariance(0.01, 0.3)[None]
+def test_information_update_takes_the_graph_posterior_once() -> None:
+    T = se3_exp(RNG.normal(size=(2, 6)))
+    prior = np.broadcast_to(pose_covariance(0.025, 1.0), (2, 6, 6)).copy()
+    data = pose_covariance(0.01, 0.3)
     posterior = np.linalg.inv(np.linalg.inv(prior) + np.linalg.inv(data))
-    np.testing.assert_allclose(data_covariance(posterior, prior), data, rtol=1e-6)
-    assert data_covariance(prior, prior)[0, 0, 0] > 1e9  # nothing seen: no update
+    nu = np.array([[0.01, 0.0, -0.005, 0.02, 0.01, 0.0], [0.0] * 6])
+    posterior[1] = prior[1]  # the second camera saw nothing this cycle
+    T1, P1, dx = information_update(T, prior, nu, posterior)
+    np.testing.assert_allclose(dx, nu, atol=1e-12)  # the posterior itself, not shrunk again
+    np.testing.assert_allclose(P1[0], posterior[0], rtol=1e-9)
+    np.testing.assert_allclose(P1[1], prior[1], rtol=1e-6)  # no information: covariance unchanged
+    np.testing.assert_allclose(T1[1], T[1], atol=1e-12)
 
 
 def test_umeyama_recovers_a_similarity_and_scale_matching_keeps_the_reference() -> None:

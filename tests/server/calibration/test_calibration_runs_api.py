@@ -10,7 +10,7 @@ import time
 import httpx
 import numpy as np
 import websockets
-from synthetic import perfect_percepts
+from synthetic import perfect_percepts, put_camera
 
 from api.camera import Extrinsics
 from api.codec import encode
@@ -41,10 +41,13 @@ def test_run_lifecycle_apply_rollback_and_restart(server_settings: Settings) -> 
     with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
         tokens = {}
         for sid in ids:
-            tokens[sid] = c.post("/sensors", json={"sensor_id": sid}, headers=admin).json()["token"]
+            created = c.post("/sensors", json={"sensor_id": sid}, headers=admin)
+            assert created.status_code == 201
+            tokens[sid] = created.json()["token"]
             body = {"intrinsics": world.cameras[sid].intrinsics.model_dump(),
                     "extrinsics": Extrinsics.from_matrix(T_guess[sid]).model_dump()}
-            assert c.put(f"/cameras/{sid}", json=body, headers=admin).status_code == 200
+            with httpx.Client(base_url=server.base_url + "/api/v1", headers=admin) as ac:
+                assert put_camera(ac, sid, body).status_code == 200
         guess_version = c.get("/calibrations").json()[-1]["version"]
         assert c.post("/calibration/runs", json={}, headers={}).status_code == 401
         r = c.post("/calibration/runs", json={"duration_s": 600, "auto_stop": False}, headers=admin)
