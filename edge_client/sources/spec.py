@@ -2,7 +2,7 @@
 
     sim:<scene>[?persons=6&seed=1&cameras=N&camera=ID]   a camera of the simulated world
     replay:<path>[?loop=1&realtime=1]                   a percept recording (edge_client/recording.py)
-    shelf:<dir>:<cam>                                   a Shelf benchmark camera (bottom-up detections)
+    shelf:<dir>:<cam>[?start=300&end=600]               a Shelf benchmark camera (bottom-up detections)
     video:<file|folder|device index|rtsp://…>           images through OpenCV → on-sensor pose nets
     rgbd:<folder>                                       colour + aligned depth (edge_client/sources/rgbd.py)
 
@@ -22,6 +22,7 @@ from edge_client.sources.base import Perception, Source
 SCHEMES = ("sim", "replay", "shelf", "video", "rgbd")
 _SIM_KEYS = {"persons": int, "seed": int, "cameras": int, "camera": str}
 _REPLAY_KEYS = {"loop": bool, "realtime": bool}
+_SHELF_KEYS = {"start": int, "end": int}
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off"}
 
 
@@ -139,6 +140,10 @@ def _replay(spec: str, rest: str, opts: SourceOptions) -> tuple[Source, Percepti
 
 
 def _shelf(spec: str, rest: str, opts: SourceOptions) -> tuple[Source, Perception]:
+    query = ""
+    if "?" in rest and "=" in rest.rpartition("?")[2]:
+        rest, _, query = rest.rpartition("?")
+    frames = _query(spec, query, _SHELF_KEYS)  # start/end: the Shelf frame range (inclusive)
     folder, sep, camera = rest.rpartition(":")
     if not sep or not folder or not camera:
         raise SourceSpecError(f"--source {spec!r}: use shelf:<dir>:<cam>, e.g. shelf:../shared/data/shelf:0")
@@ -149,7 +154,8 @@ def _shelf(spec: str, rest: str, opts: SourceOptions) -> tuple[Source, Perceptio
     from edge_client.sources.shelf import from_spec  # noqa: PLC0415
 
     try:
-        source = from_spec(spec, t0=opts.start_time_s)
+        source = from_spec(f"shelf:{rest}", t0=opts.start_time_s,
+                           **{("start_frame" if k == "start" else "end_frame"): v for k, v in frames.items()})
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise SourceSpecError(f"--source {spec!r}: {e}") from None
     fb = FeedbackSettings(max_age_s=opts.feedback_max_age_s, enabled=opts.feedback_enabled)

@@ -31,6 +31,8 @@ N_CAMERAS = 5
 # 4 s delay lost frames 300–335 (missing or single-view framesets, PCP 83 instead of 98).
 START_DELAY_S = 8.0
 GT_FILE = "gt_dev_frames_300_450.txt"
+FIRST_FRAME, LAST_FRAME = 300, 600  # the standard test range
+SHELF_FPS = 25.0
 ACTORS = ("actor1", "actor2", "actor3")
 
 
@@ -72,8 +74,11 @@ def feedback_latencies_ms(logs: list[Path]) -> list[float]:
     return out
 
 
-def run_live(data: Path, work: Path, feedback: bool) -> tuple[Path, list[Path]]:
-    """Backend + five replaying sensors; returns the scene log and the sensors' feedback logs."""
+def run_live(
+    data: Path, work: Path, feedback: bool, first_frame: int = FIRST_FRAME, last_frame: int = LAST_FRAME
+) -> tuple[Path, list[Path]]:
+    """Backend + five sensors replaying frames first..last (inclusive); returns the scene log and
+    the sensors' feedback logs."""
     admin = secrets.token_urlsafe(32)
     scene_log = work / "scenes.jsonl"
     scene_log.unlink(missing_ok=True)
@@ -88,12 +93,13 @@ def run_live(data: Path, work: Path, feedback: bool) -> tuple[Path, list[Path]]:
             sid, token = f"shelf_{cam}", secrets.token_urlsafe(24)
             register_sensor(base_url, admin, sid, token)
             fb_logs.append(work / f"{sid}.fb.jsonl")
-            cmd = ["sensor", "--server", base_url, "--id", sid, "--source", f"shelf:{data}:{cam}",
+            source = f"shelf:{data}:{cam}?start={first_frame}&end={last_frame}"
+            cmd = ["sensor", "--server", base_url, "--id", sid, "--source", source,
                    "--t0", f"{t0:.6f}", "--feedback-log", str(fb_logs[-1])]
             group.start(f"sensor-{sid}", smartedge_command(*cmd, *([] if feedback else ["--no-feedback"])),
                         env={"SMARTEDGE_SENSOR_TOKEN": token})
         sensors = [n for n in group.procs if n.startswith("sensor-")]
-        deadline = time.monotonic() + START_DELAY_S + 301 / 25 + 60
+        deadline = time.monotonic() + START_DELAY_S + (last_frame - first_frame + 1) / SHELF_FPS + 60
         while any(group.procs[n].poll() is None for n in sensors):
             if time.monotonic() > deadline:
                 raise RuntimeError("Shelf sensors did not finish in time")
