@@ -44,6 +44,8 @@ class SensorInfo(_Body):
     bytes_down_per_s: float = 0.0
     feedback_delay_s: float | None = Field(default=None, description="as measured by the sensor")
     latency_ms: float | None = Field(default=None, description="capture → feedback arrival, server view")
+    sensor_latency_ms: float | None = Field(default=None, description="capture → sent, as the sensor reports")
+    sensor_dropped_frames: int = Field(default=0, description="frames the sensor could not process in time")
     percepts_total: int = 0
     errors_total: int = 0
     dropped_total: int = 0
@@ -209,44 +211,3 @@ class CalibrationRunState(_Body):
     unconstrained: dict[str, str] = Field(default_factory=dict, description="camera → reason")
     applied_version: int | None = None
     error: str | None = None
-
-
-class MapInfo(_Body):
-    """The semantic voxel map at a glance."""
-
-    voxel_m: float
-    voxels: int = Field(description="voxels stored (occupied, free and undecided)")
-    occupied: int
-    prior: int = Field(description="voxels of the imported building (always occupied)")
-    bounds_min_m: list[float] | None = Field(default=None, description="world frame, occupied voxels")
-    bounds_max_m: list[float] | None = None
-    classes: dict[str, int] = Field(default_factory=dict, description="occupied voxels per most likely class")
-    class_names: list[str] = Field(default_factory=list, description="the class set, in id order")
-    clouds_integrated: int = 0
-    points_integrated: int = 0
-    clouds_dropped: int = 0
-
-
-class MapSnapshotCreate(_Body):
-    name: str = Field(default="manual", min_length=1, max_length=128)
-
-
-class MapSnapshotInfo(_Body):
-    id: int
-    name: str
-    created_at: str
-    meta: dict[str, object] = Field(default_factory=dict)
-
-
-class FloorMapPrior(_Body):
-    """Import the empty building from a 2D floor map (ROS map_server YAML + image on the server)."""
-
-    map_yaml_path: str = Field(max_length=1024)
-    wall_height_m: float = Field(default=3.2, gt=0, le=20)
-    T_world_map: list[list[float]] | None = Field(
-        default=None, description="3×3 2D rigid transform map → world xy; identity when omitted")
-    with_floor: bool = True
-
-
-class PriorImported(_Body):
-    voxels: int

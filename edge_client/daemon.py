@@ -277,7 +277,9 @@ class Sensor:
             status = SensorStatus(
                 fps=(n - last_n) / max(now - last_t, 1e-6),
                 latency_ms=self.link.stats.send_latency_s * 1e3,
-                dropped_frames=self.summary.frames_dropped + self.link.stats.percepts_dropped,
+                # Frames a live source skipped itself (newest wins) count as dropped too.
+                dropped_frames=self.summary.frames_dropped + self.link.stats.percepts_dropped
+                + int(getattr(self.source, "dropped_frames", 0)),
                 buffered=self.link.buffered,
                 feedback_delay_s=self.feedback_delay.value,
             )

@@ -180,6 +180,8 @@ class Hub:
         stats = self.stats(sensor_id)
         stats.fps_reported = status.fps
         stats.feedback_delay_s = status.feedback_delay_s
+        stats.sensor_latency_ms = status.latency_ms
+        stats.sensor_dropped_frames = status.dropped_frames
         if status.feedback_delay_s > 0:
             self._delay_s[sensor_id] = status.feedback_delay_s
 

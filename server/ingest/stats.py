@@ -50,6 +50,8 @@ class SensorStats:
     fps_reported: float = 0.0
     feedback_delay_s: float | None = None
     latency_ms: float | None = None
+    sensor_latency_ms: float | None = None
+    sensor_dropped_frames: int = 0
     percepts_total: int = 0
     errors_total: int = 0
     dropped_total: int = 0
@@ -81,6 +83,7 @@ class SensorStats:
             fps_reported=self.fps_reported, last_capture_time_s=self.last_capture_time_s,
             bytes_up_per_s=self.bytes_up.rate(now_s), bytes_down_per_s=self.bytes_down.rate(now_s),
             feedback_delay_s=self.feedback_delay_s, latency_ms=self.latency_ms,
+            sensor_latency_ms=self.sensor_latency_ms, sensor_dropped_frames=self.sensor_dropped_frames,
             percepts_total=self.percepts_total, errors_total=self.errors_total,
             dropped_total=self.dropped_total, last_error=self.last_error,
         )
