@@ -58,33 +58,49 @@ def echo_mask(uv_px: NDArray[np.float64], sent: NDArray[np.uint64]) -> NDArray[n
 
 @dataclass
 class EchoFilter:
-    """The feedback points recently sent to each sensor, and the mask of detections echoing them."""
+    """The feedback points recently sent to each sensor, and the mask of detections echoing them.
+
+    Per sensor a multiset of point keys (key → how many kept messages hold it) and the messages'
+    keys in time order, so recording and expiring a message cost its own size only (re-sorting a
+    second of history every frameset cost 0.9 ms on Shelf).
+    """
 
     horizon_s: float = ECHO_HORIZON_S
-    _sent: dict[str, deque[tuple[float, NDArray[np.float64]]]] = field(default_factory=dict)
-    _keys: dict[str, NDArray[np.uint64]] = field(default_factory=dict)
+    _sent: dict[str, deque[tuple[float, list[int]]]] = field(default_factory=dict)
+    _count: dict[str, dict[int, int]] = field(default_factory=dict)
 
     def record(self, feedback: Mapping[str, Feedback]) -> None:
         """Remember the points of each sensor's feedback (uv of joints with confidence > 0)."""
         for sid, fb in feedback.items():
             q = self._sent.setdefault(sid, deque())
+            count = self._count.setdefault(sid, {})
             if fb.persons:
                 uv = np.array([p.uv_px for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO, 2)
                 conf = np.array([p.confidence for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO)
                 # A joint not sent (confidence 0, uv 0) must not match a detection at the origin.
-                q.append((fb.capture_time_s, np.where(conf[..., None] > 0, uv, np.nan)))
+                keys = point_keys(uv)[conf > 0].tolist()
+                q.append((fb.capture_time_s, keys))
+                for k in keys:
+                    count[k] = count.get(k, 0) + 1
             while q and q[0][0] < fb.capture_time_s - self.horizon_s:
-                q.popleft()
-            self._keys[sid] = sent_keys(np.concatenate([uv for _, uv in q]) if q else np.zeros((0, N_COCO, 2)))
+                for k in q.popleft()[1]:
+                    if (n := count[k]) > 1:
+                        count[k] = n - 1
+                    else:
+                        del count[k]
 
     def mask(self, det: Detections) -> NDArray[np.bool_]:
         """(N, 17) True where a detection's joint is a feedback point sent to its sensor."""
         out = np.zeros(det.conf.shape, dtype=bool)
+        if det.n == 0:
+            return out
+        keys = point_keys(det.uv_px)
         for v, sid in enumerate(det.sensor_ids):
-            sent = self._keys.get(sid)
-            rows = det.view == v
-            if sent is not None and sent.size and np.any(rows):
-                out[rows] = echo_mask(det.uv_px[rows], sent)
+            count = self._count.get(sid)
+            rows = np.flatnonzero(det.view == v)
+            if count and rows.size:
+                k = keys[rows].ravel().tolist()
+                out[rows] = np.fromiter((x in count for x in k), dtype=bool, count=len(k)).reshape(-1, N_COCO)
         return out
 
     def drop(self, det: Detections) -> Detections:
