@@ -159,7 +159,8 @@ class CalibrationEngine:
         self.cycles.append(stats)
         self._history.append(self.T_world_camera.copy())
         if self.converged_at_s is None and self._settled():
-            self.converged_at_s = time_s - (self.start_time_s or time_s)
+            start_s = self.start_time_s if self.start_time_s is not None else time_s
+            self.converged_at_s = time_s - start_s
         return stats
 
     def _set_reference(self, index: int) -> None:

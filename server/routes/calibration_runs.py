@@ -42,7 +42,8 @@ def _run(registry: RunRegistry, run_id: int) -> CalibrationRun:
 @router.post("", status_code=status.HTTP_201_CREATED,
              responses={409: {"description": "a run is already running"},
                         422: {"description": "too few cameras, unknown reference camera"}})
-def start_run(body: CalibrationRunCreate, hub: HubDep, registry: RegistryDep, _: AdminDep) -> CalibrationRunState:
+async def start_run(body: CalibrationRunCreate, hub: HubDep, registry: RegistryDep,
+                    _: AdminDep) -> CalibrationRunState:
     if body.height_min_m >= body.height_max_m:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "height_min_m must be below height_max_m")
     if (running := registry.running()) is not None:
@@ -59,7 +60,7 @@ def start_run(body: CalibrationRunCreate, hub: HubDep, registry: RegistryDep, _:
         run = registry.create(cameras, initial, settings, body.reference_camera)
     except ValueError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
-    hub.add_frameset_listener(run.on_frameset)
+    hub.add_frameset_listener(run.on_frameset)  # on the event loop, like the hub's own calls
     run.start()
     return run.state()
 
@@ -79,7 +80,7 @@ async def stop_run(run_id: int, hub: HubDep, registry: RegistryDep, _: AdminDep)
     run = _run(registry, run_id)
     hub.remove_frameset_listener(run.on_frameset)
     await asyncio.to_thread(run.stop)
-    return run.state()
+    return await asyncio.to_thread(run.state)
 
 
 @router.post("/{run_id}/apply", responses={404: {"description": "unknown run"},
@@ -99,7 +100,7 @@ async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: Reg
         raise HTTPException(status.HTTP_409_CONFLICT, f"no camera is constrained: {unconstrained}")
     hub.remove_frameset_listener(run.on_frameset)
     await asyncio.to_thread(run.stop)
-    state = run.state()
+    state = await asyncio.to_thread(run.state)
     _, current = active_extrinsics(session)
     note = f"run {run_id}: {state.cycles} cycles, {state.hypotheses_used} hypotheses"
     if unconstrained:
@@ -126,7 +127,8 @@ async def progress(websocket: WebSocket, run_id: int) -> None:
         while True:
             if run.revision != seen:
                 seen = run.revision
-                state = run.state()
+                # state() waits for a running cycle (up to ~0.5 s): off the event loop, which fusion shares
+                state = await asyncio.to_thread(run.state)
                 await websocket.send_text(state.model_dump_json())
                 if state.status in TERMINAL:
                     break

@@ -95,9 +95,14 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0}
 
 
-def _mean(rows: list[dict[str, float]], key: str) -> float:
+def _mean(rows: list[dict[str, float]], key: str) -> float | None:
+    """Mean over the runs where the figure exists (None if none: e.g. never converged)."""
     vals = [r[key] for r in rows if np.isfinite(r[key])]
-    return round(float(np.mean(vals)), 4) if vals else float("nan")
+    return round(float(np.mean(vals)), 4) if vals else None
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "—" if value is None else format(value, spec)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -111,10 +116,14 @@ def main(args: argparse.Namespace) -> int:
     rows = []
     for (n, pm, rd), rs in results.items():
         rows.append((f"{n} person(s), init {pm:.2f} m / {rd:.0f}°",
-                     f"pos {_mean(rs, 'pos_err_m'):.3f} m (from {_mean(rs, 'init_pos_m'):.3f}), "
-                     f"rot {_mean(rs, 'rot_err_deg'):.2f}° (from {_mean(rs, 'init_rot_deg'):.2f}), "
-                     f"converged {_mean(rs, 'converge_s')} s, cycle {_mean(rs, 'cycle_s'):.3f} s, "
-                     f"{_mean(rs, 'cycles'):.0f} cycles, {_mean(rs, 'unconstrained'):.1f} unconstrained"))
+                     f"pos {_fmt(_mean(rs, 'pos_err_m'), '.3f')} m "
+                     f"(from {_fmt(_mean(rs, 'init_pos_m'), '.3f')}), "
+                     f"rot {_fmt(_mean(rs, 'rot_err_deg'), '.2f')}° "
+                     f"(from {_fmt(_mean(rs, 'init_rot_deg'), '.2f')}), "
+                     f"converged {_fmt(_mean(rs, 'converge_s'), '.1f')} s, "
+                     f"cycle {_fmt(_mean(rs, 'cycle_s'), '.3f')} s, "
+                     f"{_fmt(_mean(rs, 'cycles'), '.0f')} cycles, "
+                     f"{_fmt(_mean(rs, 'unconstrained'), '.1f')} unconstrained"))
     print_table(rows, f"calibration, simulated 20-camera lab, {args.duration:.0f} s × {args.seeds} seed(s) "
                       "(paper: 0.052 m / 0.44° at 0.25 m / 10°, 2 persons)")
     main_rs = results.get((2, args.init_m, args.init_deg)) or next(iter(results.values()))

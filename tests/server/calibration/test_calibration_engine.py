@@ -56,3 +56,17 @@ def test_cameras_without_people_are_reported_not_calibrated(world: World) -> Non
     bad = engine.unconstrained()
     assert set(ids[3:]) <= set(bad)
     assert all(bad[c].startswith("no person seen") for c in ids[3:])
+
+
+def test_convergence_time_counts_from_the_first_frameset_at_time_zero(world: World) -> None:
+    ids = sorted(world.cameras)
+    settings = CalibrationSettings(min_queued=10, hypotheses_per_cycle=10, min_cycles=3, converged_cycles=2,
+                                   converged_m=1.0, converged_deg=90.0)
+    engine = CalibrationEngine({c: world.cameras[c].model for c in ids},
+                               {c: world.cameras[c].T_world_camera for c in ids}, settings)
+    for f in range(int(12 * RATE_HZ)):
+        engine.add_frameset(perfect_frameset(world, ids, f, RATE_HZ))  # frame 0 is at t = 0 s
+        if engine.converged_at_s is not None:
+            break
+    assert engine.converged_at_s is not None
+    assert engine.converged_at_s == pytest.approx(engine.cycles[-1].time_s) and engine.converged_at_s > 0
