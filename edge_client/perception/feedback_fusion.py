@@ -48,7 +48,10 @@ class FeedbackSettings:
     """How a sensor uses feedback.
 
     alpha, beta: fusion gains. Default: the paper's 0.15 / 0.75 (the reference code used
-        0.056 / 0.876); which is better on Shelf is still to be measured.
+        0.056 / 0.876). Measured, no difference: Shelf 300–450 (offline loop, feedback of the
+        previous frameset) PCP 98.67 with both; `bench sim` 16 cameras / 6 persons / 150 frames
+        MPJPE 33.5 mm and 2D error 3.74 px with both. Once feedback peaks only recover undetected
+        joints (topdown.py), the gains only rank candidates near a prediction, and both rank alike.
     max_age_s: feedback whose capture time differs from the frame's by more is ignored.
     min_iou: box IoU below which a feedback person does not match a detection.
     floor_hm_px2, sigma_cap_hm_px: feedback Gaussian floor (heatmap px²) and σ cap (heatmap px).

@@ -17,6 +17,11 @@ from tests/server/fusion/fusion_synth.py):
   MPJPE, Shelf 98.6 vs 98.7 — no clear gain, off by default.
 - birth delay: min_hits_to_publish = 11 (reference "> 10") costs Shelf PCP 98.7 → 90.0 (the first
   frames are lost); per-frame benchmarks must use 1.
+- feedback: 2D joints that echo the feedback sent to their sensor are ignored (echo.py); with
+  that, Shelf 300–450 with the sensors using feedback scores the same 98.67, and the simulated
+  16-camera loop no longer drifts (MPJPE 31.5 mm with / 31.0 mm without feedback, was 107 mm).
+- per-joint covariance in the DLT weights (w = c/(‖row‖·σ)): sim MPJPE 35.2 → 37.0 mm without
+  feedback, Shelf 98.67 → 98.54 — not used; the covariance only feeds the unscented transform.
 """
 
 from __future__ import annotations
