@@ -23,9 +23,11 @@ Pipeline per frame:
    two persons merged when a connection links them and their parts do not overlap, new persons
    started (not from the two redundant ear–shoulder limbs); persons with < 3 parts or a mean
    score < 0.4 dropped (OpenPose's minSubsetCnt / minSubsetScore).
-6. BODY25 → COCO-17, confidence threshold 0.30, isotropic covariance from confidence (σ model of
-   `candidate_fusion` with σ₁ = 7 px at OpenPose's 368 px net height: 7·776/368 ≈ 14.8 image px
-   on Shelf), box = extent of the valid keypoints. A person assembled only from feedback peaks is
+6. BODY25 → COCO-17, confidence threshold 0.30; a detected joint gets an isotropic covariance
+   from its own (unfused) confidence (σ model of `candidate_fusion` with σ₁ = 7 px at OpenPose's
+   368 px net height: 7·776/368 ≈ 14.8 image px on Shelf), a joint taken from a feedback peak the
+   feedback's covariance (the backend recognises such echoes and ignores them: server/fusion/
+   echo.py); box = extent of the valid keypoints. A person assembled only from feedback peaks is
    reported as the feedback person with scaled confidences (`feedback_person_percept`).
 """
 
@@ -179,30 +181,29 @@ def fuse_frame(
     drop = np.any((E >= settings.explain_threshold) & occ[:, None, :], axis=2)  # (T, N)
     add = f_valid[:T] & (~explained | occ)  # (T, P)
 
+    # Covariances for every (type, candidate) at once; the loop below only picks rows. A detection
+    # keeps the spread of its own confidence (feedback re-scores it, it does not move it); an added
+    # feedback peak carries the feedback's covariance (as in topdown.py).
+    R = regularised_cov(f_cov[:T], floor_px2, cap_px)  # (T, P, 2, 2)
+    cov_fb_all = np.stack([R[..., 0, 0], R[..., 0, 1], R[..., 1, 1]], axis=-1)  # (T, P, 3)
+    sc_fb_all = np.where(occ, f_conf[:T], fused.fb_score)  # (T, P)
+    cov_det_all = cov_iso(S)  # (T, N, 3)
     uv_out, sc_out, cov_out, fbp_out, mem_out, keep_idx = [], [], [], [], [], []
     for t in range(T):
         n = len(c_d[t])
-        keep = ~drop[t, :n]
+        keep = np.flatnonzero(~drop[t, :n])
         ps = np.flatnonzero(add[t])
-        keep_idx.append(np.flatnonzero(keep))
-        sc_fb = np.where(occ[t, ps], f_conf[t, ps], fused.fb_score[t, ps])
-        R = regularised_cov(f_cov[t, ps], floor_px2, cap_px).reshape(-1, 2, 2)
-        cov_fb = np.where(
-            occ[t, ps][:, None],
-            np.stack([R[:, 0, 0], R[:, 0, 1], R[:, 1, 1]], axis=-1),
-            cov_iso(model.sigma(np.minimum(sc_fb, 1.0))).reshape(-1, 3),
-        )
-        sc_det = fused.score[t, :n][keep]
+        keep_idx.append(keep)
         uv_out.append(np.concatenate([uv_d[t][keep], f_uv[t, ps]], axis=0))
-        sc_out.append(np.concatenate([sc_det, sc_fb]))
-        cov_out.append(np.concatenate([cov_iso(model.sigma(np.minimum(sc_det, 1.0))), cov_fb], axis=0))
-        fbp_out.append(np.concatenate([np.full(len(sc_det), -1), ps]).astype(np.int64))
-        mem_out.append(np.concatenate([E[t, :n][keep], np.eye(P)[ps]], axis=0))
+        sc_out.append(np.concatenate([fused.score[t, keep], sc_fb_all[t, ps]]))
+        cov_out.append(np.concatenate([cov_det_all[t, keep], cov_fb_all[t, ps]], axis=0))
+        fbp_out.append(np.concatenate([np.full(keep.size, -1), ps]).astype(np.int64))
+        mem_out.append(np.concatenate([E[t, keep], np.eye(P)[ps]], axis=0))
     aff_out = []
     for l, (a, b) in enumerate(cands.limbs):
         paf = np.asarray(cands.paf[l], dtype=np.float64).reshape(len(c_d[a]), len(c_d[b]))
         A = np.zeros((len(sc_out[a]), len(sc_out[b])))
-        A[: len(keep_idx[a]), : len(keep_idx[b])] = paf[np.ix_(keep_idx[a], keep_idx[b])]
+        A[: keep_idx[a].size, : keep_idx[b].size] = paf[np.ix_(keep_idx[a], keep_idx[b])]
         both = mem_out[a][:, None, :] * mem_out[b][None, :, :]  # (n_a, n_b, P)
         fb_link = settings.fb_affinity * both.max(axis=-1, initial=0.0)
         aff_out.append(np.maximum(A, fb_link))
