@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -94,6 +94,25 @@ def project_unscented(
     return ProjectedTracks(p.uv_px[0], p.cov_px2[0], p.visible[0])
 
 
+def _person_rows(
+    uv_px: NDArray[np.float64], cov_px2: NDArray[np.float64], visible: NDArray[np.bool_],
+    conf: NDArray[np.float64],
+) -> tuple[list[Any], list[Any], list[Any], list[Any], NDArray[np.bool_]]:
+    """Wire rows for tracks with any leading shape (..., T, 17): boxes, uv, cov (xx, xy, yy) and
+    confidence as nested lists (invisible joints zeroed), and which tracks have a visible joint."""
+    vis = visible
+    uv = np.where(vis[..., None], uv_px, 0.0)
+    # Scale the whole 2×2 down (not element-wise clipping, which breaks positive definiteness).
+    peak = np.maximum(cov_px2[..., 0, 0], cov_px2[..., 1, 1])
+    cov = cov_px2 * np.minimum(1.0, MAX_COV_PX2 / np.maximum(peak, 1e-12))[..., None, None]
+    cov3 = np.where(vis[..., None], np.stack([cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]], -1), 0.0)
+    c = np.where(vis, np.clip(conf, 0.0, 1.0), 0.0)
+    lo = np.where(vis[..., None], uv, np.inf).min(axis=-2)
+    hi = np.where(vis[..., None], uv, -np.inf).max(axis=-2)
+    boxes = np.concatenate([lo, hi], axis=-1)
+    return boxes.tolist(), uv.tolist(), cov3.tolist(), c.tolist(), vis.any(axis=-1)
+
+
 def feedback_persons(
     track_ids: Sequence[int], proj: ProjectedTracks, conf: NDArray[np.float64], occluded: NDArray[np.bool_]
 ) -> list[FeedbackPerson]:
@@ -101,24 +120,11 @@ def feedback_persons(
 
     proj: one camera's (T, 17, …) arrays; conf: (T, 17) fused confidence; occluded: (T, 17).
     """
-    vis = proj.visible
-    any_vis = vis.any(axis=1)
-    if not np.any(any_vis):
-        return []
-    uv = np.where(vis[..., None], proj.uv_px, 0.0)
-    # Scale the whole 2×2 down (not element-wise clipping, which breaks positive definiteness).
-    peak = np.maximum(proj.cov_px2[..., 0, 0], proj.cov_px2[..., 1, 1])
-    cov = proj.cov_px2 * np.minimum(1.0, MAX_COV_PX2 / np.maximum(peak, 1e-12))[..., None, None]
-    cov3 = np.where(vis[..., None], np.stack([cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]], -1), 0.0)
-    c = np.where(vis, np.clip(conf, 0.0, 1.0), 0.0)
-    big = np.where(vis[..., None], uv, np.inf)
-    lo = big.min(axis=1)
-    hi = np.where(vis[..., None], uv, -np.inf).max(axis=1)
-    boxes = np.concatenate([lo, hi], axis=1).tolist()
-    uv_l, cov_l, c_l, occ_l = uv.tolist(), cov3.tolist(), c.tolist(), occluded.tolist()
+    boxes, uv, cov, c, any_vis = _person_rows(proj.uv_px, proj.cov_px2, proj.visible, conf)
+    occ = occluded.tolist()
     # model_construct: every field is built here from finite, range-checked arrays.
-    return [FeedbackPerson.model_construct(track_id=int(track_ids[t]), box_px=boxes[t], uv_px=uv_l[t],
-                                           cov_px2=cov_l[t], confidence=c_l[t], occluded=occ_l[t])
+    return [FeedbackPerson.model_construct(track_id=int(track_ids[t]), box_px=boxes[t], uv_px=uv[t],
+                                           cov_px2=cov[t], confidence=c[t], occluded=occ[t])
             for t in np.flatnonzero(any_vis)]
 
 
@@ -131,24 +137,28 @@ def build_feedback_batch(
     """Feedback for S sensors from tracks predicted to each sensor's `capture_time_s`.
 
     xyz_m: (S, T, 17, 3), cov_m2: (S, T, 17, 3, 3) COCO joints of the T tracks as predicted for each
-    sensor; conf: (T, 17).
+    sensor; conf: (T, 17). The wire rows of all sensors are built in one vectorised pass.
     """
     T = len(track_ids)
+    S = len(sensor_ids)
+    persons: list[list[FeedbackPerson]] = [[] for _ in range(S)]
     if T:
         proj = project_unscented_multi(cameras, xyz_m, cov_m2)
-    out: dict[str, Feedback] = {}
-    for s, sid in enumerate(sensor_ids):
-        if T:
-            occ = occlusion(sid, xyz_m[s]) if occlusion is not None else np.zeros((T, N_COCO), bool)
-            persons = feedback_persons(
-                track_ids, ProjectedTracks(proj.uv_px[s], proj.cov_px2[s], proj.visible[s]), conf, occ)
-        else:
-            persons = []
-        out[sid] = Feedback.model_construct(
-            frameset_id=int(frameset_id), capture_time_s=float(capture_time_s[s]),
-            source_capture_time_s=float(source_capture_time_s[s]), server_time_s=float(now_s),
-            persons=persons)
-    return out
+        occ = np.stack([occlusion(sid, xyz_m[s]) for s, sid in enumerate(sensor_ids)]) \
+            if occlusion is not None else np.zeros((S, T, N_COCO), bool)
+        boxes, uv, cov, c, any_vis = _person_rows(proj.uv_px, proj.cov_px2, proj.visible,
+                                                  np.broadcast_to(conf, (S, T, N_COCO)))
+        occ_l = occ.tolist()
+        for s, t in zip(*np.nonzero(any_vis), strict=True):
+            # model_construct: every field is built here from finite, range-checked arrays.
+            persons[s].append(FeedbackPerson.model_construct(
+                track_id=int(track_ids[t]), box_px=boxes[s][t], uv_px=uv[s][t], cov_px2=cov[s][t],
+                confidence=c[s][t], occluded=occ_l[s][t]))
+    return {sid: Feedback.model_construct(
+                frameset_id=int(frameset_id), capture_time_s=float(capture_time_s[s]),
+                source_capture_time_s=float(source_capture_time_s[s]), server_time_s=float(now_s),
+                persons=persons[s])
+            for s, sid in enumerate(sensor_ids)}
 
 
 def build_feedback(
