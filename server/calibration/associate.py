@@ -27,6 +27,10 @@ TORSO_RATIO: Final = 0.2924
 # The near bound allows the least-foreshortened torso measure to be tilted by up to 45°.
 FORESHORTENING_RAD: Final = np.radians(45.0)
 MIN_DEPTH_M: Final = 0.3
+# Slack on the height range for torsos met by two cameras' rays: body proportions vary and the
+# midpoints of closest points carry the calibration error.
+HEIGHT_SLACK_LOW: Final = 0.6
+HEIGHT_SLACK_HIGH: Final = 1.4
 
 
 def depth_interval(
@@ -60,10 +64,10 @@ def torso_segments(
     return c + depth_m[:, None, :, None] * d_world[:, :, None, :]
 
 
-def segment_distance(
+def segment_closest_points(
     p0: NDArray[np.float64], p1: NDArray[np.float64], q0: NDArray[np.float64], q1: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Closest distance between segments p0–p1 and q0–q1 (..., 3), broadcast (Ericson, RTCD §5.1.9)."""
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Closest points (..., 3) on segments p0–p1 and q0–q1 (..., 3), broadcast (Ericson, RTCD §5.1.9)."""
     d1, d2, r = p1 - p0, q1 - q0, p0 - q0
     a = np.sum(d1 * d1, axis=-1)
     e = np.sum(d2 * d2, axis=-1)
@@ -79,17 +83,39 @@ def segment_distance(
     point_q = e <= 1e-12  # q degenerates to a point: the closest point of p to it
     s = np.where(point_q, np.clip(-c / a_safe, 0, 1), s)
     t = np.where(point_q, 0.0, t)
-    closest_p = p0 + s[..., None] * d1
-    closest_q = q0 + t[..., None] * d2
-    return np.linalg.norm(closest_p - closest_q, axis=-1)
+    return p0 + s[..., None] * d1, q0 + t[..., None] * d2
 
 
-def pair_costs(segments: NDArray[np.float64], camera: NDArray[np.int64]) -> NDArray[np.float64]:
-    """Mean torso segment distance (N, N) between detections; inf within the same camera."""
+def segment_distance(
+    p0: NDArray[np.float64], p1: NDArray[np.float64], q0: NDArray[np.float64], q1: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Closest distance between segments p0–p1 and q0–q1 (..., 3), broadcast."""
+    a, b = segment_closest_points(p0, p1, q0, q1)
+    return np.linalg.norm(a - b, axis=-1)
+
+
+def implied_heights_m(torso_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Body heights (..., 3) implied by a 3D torso (..., 4, 3) (shoulders l, r, hips l, r) through
+    its shoulder width, hip width and torso length."""
+    ls, rs, lh, rh = (torso_m[..., k, :] for k in range(4))
+    lengths = np.stack([np.linalg.norm(ls - rs, axis=-1), np.linalg.norm(lh - rh, axis=-1),
+                        np.linalg.norm(0.5 * (ls + rs) - 0.5 * (lh + rh), axis=-1)], axis=-1)
+    return lengths / np.array([SHOULDER_RATIO, HIP_RATIO, TORSO_RATIO])
+
+
+def pair_costs(
+    segments: NDArray[np.float64], camera: NDArray[np.int64], height_min_m: float, height_max_m: float,
+) -> NDArray[np.float64]:
+    """Mean torso segment distance (N, N) between detections; inf within the same camera and for
+    pairs whose closest points make an implausible torso (any implied height outside
+    [HEIGHT_SLACK_LOW × min, HEIGHT_SLACK_HIGH × max]): two persons' rays can pass close to each
+    other by chance (near a common epipolar plane), but then the torso they meet in is misshapen."""
     s = segments
-    d = segment_distance(s[:, None, :, 0], s[:, None, :, 1], s[None, :, :, 0], s[None, :, :, 1])  # (N, N, 4)
-    cost = d.mean(axis=-1)
-    return np.where(camera[:, None] == camera[None, :], np.inf, cost)
+    cp, cq = segment_closest_points(s[:, None, :, 0], s[:, None, :, 1], s[None, :, :, 0], s[None, :, :, 1])
+    cost = np.linalg.norm(cp - cq, axis=-1).mean(axis=-1)  # (N, N)
+    h = implied_heights_m(0.5 * (cp + cq))  # (N, N, 3)
+    plausible = np.all((h >= HEIGHT_SLACK_LOW * height_min_m) & (h <= HEIGHT_SLACK_HIGH * height_max_m), axis=-1)
+    return np.where((camera[:, None] == camera[None, :]) | ~plausible, np.inf, cost)
 
 
 def greedy_groups(
@@ -144,6 +170,6 @@ def associate(
         return []
     depth = depth_interval(det.xn, settings.height_min_m, settings.height_max_m)
     segments = torso_segments(det.xn, depth, T_world_camera[det.camera])
-    cost = pair_costs(segments, det.camera)
+    cost = pair_costs(segments, det.camera, settings.height_min_m, settings.height_max_m)
     order = np.argsort(depth[:, 0], kind="stable")
     return greedy_groups(cost, det.camera, order, settings.max_segment_distance_m)

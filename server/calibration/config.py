@@ -42,8 +42,8 @@ class CalibrationSettings:
     max_iterations: int = 20
     duration_s: float | None = None
     auto_stop: bool = False
-    converged_m: float = 0.005
+    converged_m: float = 0.01
     converged_deg: float = 0.1
-    converged_cycles: int = 20
+    converged_cycles: int = 60
     min_cycles: int = 30
     seed: int = 0

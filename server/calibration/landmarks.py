@@ -39,3 +39,4 @@ def reprojection_norm(
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = np.where(pc[..., 2:3] > 0.01, pc[..., :2] / pc[..., 2:3], np.nan)
     return np.linalg.norm(proj - xn, axis=-1)
+
