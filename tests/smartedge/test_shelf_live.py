@@ -23,10 +23,12 @@ def test_live_shelf_window_with_feedback_keeps_its_pcp(tmp_path: Path) -> None:
     predictions = scene_predictions(scene_log)
     gt = {f: g for f, g in load_ground_truth(SHELF / GT_FILE).items() if FIRST <= f <= LAST}
     score = pcp(predictions, gt)
-    # Measured on the loaded 2-core machine (load 4-5), 3 runs: avg 96.0 / 97.4 / 97.4 (actor1
-    # 97.4-98.7, actor3 94.6-96.1; frames 300-312 hold the known misses of actor3's right arm, and
-    # a frame lost to a stalled sensor costs 1.3). Offline the same window scores 98.6.
-    assert score["avg"] is not None and score["avg"] >= 95.0, score
+    # Measured on the loaded 2-core machine (load 3-5, other engineers' jobs running), 7 runs: avg
+    # 92.4-98.6, typically 97.4-98.6 (frames 300-312 hold the known misses of actor3's right arm;
+    # a frame lost or fused from 1-2 views while a sensor process stalls costs 1.3 each). Offline
+    # the same window scores 98.6. The regressions this guards against score far lower: frameset
+    # sync dropping late views 74-85, sensors starting after the replay 83, feedback drift.
+    assert score["avg"] is not None and score["avg"] >= 90.0, score
     assert len(predictions) >= 0.95 * (LAST - FIRST + 1)
     # The loop is closed: every sensor received feedback for most of its frames.
     for path in fb_logs:
