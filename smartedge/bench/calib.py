@@ -16,20 +16,18 @@ import argparse
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from api.messages import Percepts
-from edge_client.perception.topdown import TopDownPerception
-from edge_client.sim import World
-from edge_client.sources.base import SourceFrame
-from server.calibration.config import CalibrationSettings
 from server.calibration.lie import so3_exp
-from server.calibration.refine import rigid_alignment_errors
-from server.calibration.run import CalibrationRun
-from server.fusion.types import Frameset, View
 from smartedge.bench.report import print_summary, print_table
+
+if TYPE_CHECKING:  # the simulator and GTSAM load when a benchmark runs, not for `smartedge --help`
+    from edge_client.perception.topdown import TopDownPerception
+    from edge_client.sim import World
+    from server.fusion.types import Frameset
 
 RATE_HZ = 15.0
 
@@ -62,6 +60,10 @@ def perturb(T_true: Mapping[str, NDArray[np.float64]], reference: str, pos_m: fl
 def sim_frameset(world: World, perception: TopDownPerception, camera_ids: Sequence[str], frame: int,
                  rate_hz: float) -> Frameset:
     """One frameset of every camera's simulated percepts at frame / rate_hz."""
+    from api.messages import Percepts
+    from edge_client.sources.base import SourceFrame
+    from server.fusion.types import Frameset, View
+
     t = frame / rate_hz
     views = {}
     for sid in camera_ids:
@@ -73,6 +75,12 @@ def sim_frameset(world: World, perception: TopDownPerception, camera_ids: Sequen
 
 def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg: float, rate_hz: float,
              data_dir: Path | None) -> dict[str, float]:
+    from edge_client.perception.topdown import TopDownPerception
+    from edge_client.sim import World
+    from server.calibration.config import CalibrationSettings
+    from server.calibration.refine import rigid_alignment_errors
+    from server.calibration.run import CalibrationRun
+
     world = World("lab", n_persons, seed, data_dir=data_dir)
     ids = sorted(world.cameras)
     T_true = {sid: world.cameras[sid].T_world_camera for sid in ids}
