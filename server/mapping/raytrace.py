@@ -3,7 +3,8 @@
 A ray from `origin` to `end` visits every voxel its segment passes through, in order, starting
 with the origin's voxel; the end voxel (the measurement itself) is never part of the traversal.
 Three kernels share the stepping: `traverse` lists visited voxel keys (tests, benchmarks),
-`carve_rows` returns each existing map row met by any ray of a scan once (free-space updates),
+`carve_rows` returns each existing map row met by any ray of a scan once (free-space updates;
+parallel over blocks of rays, then a serial dedupe),
 and `count_occupied` counts occupied voxels along camera → joint rays (occlusion).
 """
 
@@ -116,10 +117,147 @@ def traverse(origin_m: NDArray[np.float64], end_m: NDArray[np.float64],
     return keys, rays
 
 
+# Rays per parallel block of carving: enough for the threads to share the work evenly, few enough
+# that each block's DDA state is allocated once, not once per ray.
+CARVE_BLOCK_RAYS = 1024
+
+
+@numba.njit(cache=True, inline="always")
+def _axis(o: float, e: float, inv_vs: float) -> tuple[np.int64, np.int64, float, float, np.int64]:
+    """One axis of _setup as scalars: start index, step, t_max, t_delta, steps along the axis."""
+    p0 = o * inv_vs
+    p1 = e * inv_vs
+    i0 = np.int64(np.floor(p0))
+    i1 = np.int64(np.floor(p1))
+    d = p1 - p0
+    if i1 > i0:
+        return i0, np.int64(1), (i0 + 1 - p0) / d, 1.0 / d, i1 - i0
+    if i1 < i0:
+        return i0, np.int64(-1), (i0 - p0) / d, -1.0 / d, i0 - i1
+    return i0, np.int64(0), np.inf, np.inf, np.int64(0)
+
+
+@numba.njit(cache=True, parallel=True)
+def _carve_hits(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: NDArray[np.float64],
+                ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
+                stamp: NDArray[np.int64], scan_id: np.int64, offsets: NDArray[np.int64],
+                hits: NDArray[np.int32], n_hits: NDArray[np.int64]) -> None:
+    """Parallel over blocks of rays: every existing, not-yet-stamped row each ray enters before its
+    t_stop, written from the block's start offset in `hits` (a block's bound is its voxel steps).
+    Only reads `stamp`, so blocks never race; duplicates are removed afterwards.
+
+    The same traversal as _setup/_advance (same tie-breaking), with the state in scalars and the
+    packed key stepped in place (a ±1 step on an axis adds ±1 at that axis's bit offset), which
+    keeps the inner loop in registers."""
+    sx = np.int64(1) << (2 * AXIS_BITS)
+    sy = np.int64(1) << AXIS_BITS
+    for b in numba.prange(n_hits.size):
+        r0 = b * CARVE_BLOCK_RAYS
+        r1 = min(r0 + CARVE_BLOCK_RAYS, ends.shape[0])
+        m = offsets[b]
+        last = np.int64(-1)
+        for r in range(r0, r1):
+            ix, stx, tmx, tdx, nx = _axis(origins[r, 0], ends[r, 0], inv_vs)
+            iy, sty, tmy, tdy, ny = _axis(origins[r, 1], ends[r, 1], inv_vs)
+            iz, stz, tmz, tdz, nz = _axis(origins[r, 2], ends[r, 2], inv_vs)
+            key = (((ix + AXIS_OFFSET) << (2 * AXIS_BITS)) | ((iy + AXIS_OFFSET) << AXIS_BITS)
+                   | (iz + AXIS_OFFSET))
+            dkx, dky, dkz = stx * sx, sty * sy, stz
+            stop = t_stop[r]
+            t_in = 0.0
+            for _ in range(nx + ny + nz):
+                if t_in >= stop:
+                    break
+                row = table_find(table, row_keys, key)
+                # Neighbouring rays of one sensor cross the same voxels one after the other: skipping
+                # a repeat of the block's previous hit removes most duplicates before the serial pass.
+                if row != EMPTY and row != last and stamp[row] != scan_id:
+                    hits[m] = row
+                    m += 1
+                    last = row
+                if tmy < tmx:
+                    if tmz < tmy:
+                        t_in = tmz
+                        tmz += tdz
+                        key += dkz
+                    else:
+                        t_in = tmy
+                        tmy += tdy
+                        key += dky
+                elif tmz < tmx:
+                    t_in = tmz
+                    tmz += tdz
+                    key += dkz
+                else:
+                    t_in = tmx
+                    tmx += tdx
+                    key += dkx
+        n_hits[b] = m - offsets[b]
+
+
 @numba.njit(cache=True)
-def _carve(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: NDArray[np.float64],
-           ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
-           stamp: NDArray[np.int64], scan_id: np.int64, out: NDArray[np.int64]) -> np.int64:
+def _dedupe_hits(hits: NDArray[np.int32], offsets: NDArray[np.int64], n_hits: NDArray[np.int64],
+                 stamp: NDArray[np.int64], scan_id: np.int64, out: NDArray[np.int64]) -> np.int64:
+    """Each hit row once (first seen), stamping it with scan_id; returns how many."""
+    m = 0
+    for b in range(n_hits.size):
+        for k in range(offsets[b], offsets[b] + n_hits[b]):
+            row = hits[k]
+            if stamp[row] != scan_id:
+                stamp[row] = scan_id
+                out[m] = row
+                m += 1
+    return m
+
+
+@numba.njit(cache=True, parallel=True)
+def _block_steps(origins: NDArray[np.float64], ends: NDArray[np.float64], inv_vs: float,
+                 n_blocks: int) -> NDArray[np.int64]:
+    """Voxel steps of each block of CARVE_BLOCK_RAYS rays (the most hits a block can write)."""
+    out = np.zeros(n_blocks, np.int64)
+    for b in numba.prange(n_blocks):
+        s = 0
+        for r in range(b * CARVE_BLOCK_RAYS, min((b + 1) * CARVE_BLOCK_RAYS, ends.shape[0])):
+            for a in range(3):
+                s += abs(np.int64(np.floor(ends[r, a] * inv_vs)) - np.int64(np.floor(origins[r, a] * inv_vs)))
+        out[b] = s
+    return out
+
+
+def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: NDArray[np.float64],
+               end_m: NDArray[np.float64], t_stop: NDArray[np.float64], voxel_m: float,
+               stamp: NDArray[np.int64], scan_id: int) -> NDArray[np.int64]:
+    """Existing map rows passed through by the rays of one scan, each once, not already stamped
+    with `scan_id` (rows stamped before the call — this scan's measured voxels — are never freed).
+
+    end_m (N, 3); t_stop (N,): a ray frees only voxels it enters before t_stop ∈ [0, 1] of its
+    length. `stamp` (rows,) is updated in place. Rows come in ray order (first ray to reach each).
+
+    Two passes: traversal and hash lookups in parallel over blocks of rays (the cost), then a
+    serial pass that keeps each row once (a few hits per ray: the map stores surfaces, not the free
+    space the rays mostly cross).
+    """
+    end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
+    org = _per_ray(origin_m, end)
+    inv_vs = 1.0 / voxel_m
+    n_blocks = -(-end.shape[0] // CARVE_BLOCK_RAYS)
+    steps = _block_steps(org, end, inv_vs, n_blocks)
+    offsets = np.zeros(n_blocks, np.int64)
+    np.cumsum(steps[:-1], out=offsets[1:])
+    # np.empty only maps the pages: a block touches just the few it writes.
+    hits = np.empty(int(steps.sum()), np.int32)
+    n_hits = np.zeros(n_blocks, np.int64)
+    _carve_hits(table, row_keys, org, end, np.ascontiguousarray(t_stop, dtype=np.float64), inv_vs,
+                stamp, np.int64(scan_id), offsets, hits, n_hits)
+    out = np.empty(int(n_hits.sum()), np.int64)
+    m = int(_dedupe_hits(hits, offsets, n_hits, stamp, np.int64(scan_id), out))
+    return out[:m].copy()
+
+
+@numba.njit(cache=True)
+def _carve_serial(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: NDArray[np.float64],
+                  ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
+                  stamp: NDArray[np.int64], scan_id: np.int64, out: NDArray[np.int64]) -> np.int64:
     i = np.empty(3, np.int64)
     step = np.empty(3, np.int64)
     t_max = np.empty(3)
@@ -140,20 +278,16 @@ def _carve(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: NDArr
     return m
 
 
-def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: NDArray[np.float64],
-               end_m: NDArray[np.float64], t_stop: NDArray[np.float64], voxel_m: float,
-               stamp: NDArray[np.int64], scan_id: int) -> NDArray[np.int64]:
-    """Existing map rows passed through by the rays of one scan, each once, not already stamped
-    with `scan_id` (rows stamped before the call — this scan's measured voxels — are never freed).
-
-    end_m (N, 3); t_stop (N,): a ray frees only voxels it enters before t_stop ∈ [0, 1] of its
-    length. `stamp` (rows,) is updated in place.
-    """
+def carve_rows_serial(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: NDArray[np.float64],
+                      end_m: NDArray[np.float64], t_stop: NDArray[np.float64], voxel_m: float,
+                      stamp: NDArray[np.int64], scan_id: int) -> NDArray[np.int64]:
+    """carve_rows on one thread, deduplicating as it goes: the reference the parallel kernel is
+    tested and benchmarked against (same rows in the same order)."""
     end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
     org = _per_ray(origin_m, end)
     out = np.empty(stamp.size, np.int64)  # each row is returned at most once
-    m = int(_carve(table, row_keys, org, end, np.ascontiguousarray(t_stop, dtype=np.float64),
-                   1.0 / voxel_m, stamp, np.int64(scan_id), out))
+    m = int(_carve_serial(table, row_keys, org, end, np.ascontiguousarray(t_stop, dtype=np.float64),
+                          1.0 / voxel_m, stamp, np.int64(scan_id), out))
     return out[:m].copy()
 
 

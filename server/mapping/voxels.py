@@ -12,7 +12,11 @@ Parameters from ../shared/docs/reference-parameters.md (Mapping):
   (floor, table top) and would otherwise carve the very voxels the neighbouring rays measure.
 
 One scan gives each voxel at most one reading, and a measured voxel wins over a traversed one
-(OctoMap's rule). Free readings only update voxels already in the map: free space is most of the
+(OctoMap's rule). Free space is carved along one ray per measured voxel, not per point (OctoMap's
+discretised insertion, Hornung et al. 2013): the 5 cm cloud puts several points in each 10 cm
+voxel, and their rays from one origin cross the same voxels but for the last one or two — which
+the grazing truncation mostly leaves alone anyway — so this traces 2–4× fewer rays for the same
+free readings. Free readings only update voxels already in the map: free space is most of the
 volume and storing it would cost memory and time for no change of any occupied voxel's fate.
 """
 
@@ -170,13 +174,22 @@ class SemanticVoxelMap:
         self.stamp[p_rows[p_rows >= 0]] = scan_id
         free_rows = np.zeros(0, np.int64)
         if carve and xyz.shape[0]:
+            ends, t_stop = self.carving_rays(origin_world_m, xyz, keys)
             free_rows = carve_rows(self.index.table, self.index.row_keys, self.grid_m(origin_world_m),
-                                   self.grid_m(xyz), self._t_stop(np.asarray(origin_world_m, np.float64),
-                                                                  xyz), self.voxel_m, self.stamp, scan_id)
+                                   self.grid_m(ends), t_stop, self.voxel_m, self.stamp, scan_id)
         changed_on, changed_off = self._readings(occ_rows, free_rows)
         self._add_semantics(rows, occ_rows, lp)
         return ScanUpdate(xyz.shape[0], int(person.sum()), occ_rows.size, free_rows.size,
                           changed_on, changed_off)
+
+    def carving_rays(self, origin_world_m: NDArray[np.float64], xyz_world_m: NDArray[np.float64],
+                     keys: NDArray[np.int64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The free-space rays of a scan: one per measured voxel, to the first of its points
+        (person points included: they stop rays too) -> ray ends (R, 3) world m and t_stop (R,)."""
+        xyz = np.asarray(xyz_world_m, dtype=np.float64).reshape(-1, 3)
+        _, first = np.unique(self.keys_of(xyz) if keys is None else keys, return_index=True)
+        ends = xyz[np.sort(first)]
+        return ends, self._t_stop(np.asarray(origin_world_m, np.float64), ends)
 
     def _t_stop(self, origin: NDArray[np.float64], xyz: NDArray[np.float64]) -> NDArray[np.float64]:
         d = xyz - origin
