@@ -5,7 +5,11 @@ Threads and the loop:
   hands each frame to the event loop;
 - perception runs in a one-thread executor. If it is still busy when a new frame arrives, the
   waiting frame is replaced (newest wins) and counted as dropped, so latency never builds up;
-- the link (socket, reconnects, buffering), feedback handling and the 1 Hz status run on the loop.
+- the link (socket, reconnects, buffering), feedback handling and the 1 Hz status run on the loop;
+- a source with a depth capability (`source.clouds`, edge_client.perception.cloud.CloudMaker)
+  gets a second one-thread executor for its semantic clouds (about 1 Hz): a frame starts a cloud
+  only when the last one is done, the link is up and no percept waits, so clouds never hold up
+  perception or percepts — they are skipped instead.
 
 Local autonomy: nothing here waits for the backend. While it is away the sensor keeps perceiving
 (without feedback), the link buffers boundedly and resumes by itself.
@@ -27,6 +31,7 @@ from typing import IO, Any
 from api.camera import Extrinsics, Intrinsics
 from api.messages import Capability, Feedback, Hello, Percepts, SensorStatus
 from edge_client.link import SensorLink
+from edge_client.perception.cloud import CloudMaker
 from edge_client.recording import PerceptRecorder, RecordingHeader
 from edge_client.settings import Settings
 from edge_client.sources.base import Perception, Source, SourceFrame
@@ -81,6 +86,9 @@ class SensorSummary:
     frames_dropped: int = 0  # perception was busy: a newer frame replaced this one
     perception_errors: int = 0
     percepts_recorded: int = 0
+    clouds_made: int = 0
+    clouds_skipped: int = 0  # due but the previous cloud was still being made, or the link busy/down
+    cloud_errors: int = 0
     feedback_delay_s: float = 0.0
     link: dict[str, Any] = field(default_factory=dict)
 
@@ -103,14 +111,18 @@ class Sensor:
         duration_s: float | None = None,
         max_frames: int | None = None,
         clock: Callable[[], float] = time.time,
+        clouds: CloudMaker | None = None,
     ) -> None:
+        """`clouds`: the depth capability (default: the source's `clouds` attribute, if any)."""
         self.settings = settings
         self.source = source
         self.perception = perception
+        self.clouds: CloudMaker | None = clouds if clouds is not None else getattr(source, "clouds", None)
         intrinsics, extrinsics = (source.intrinsics, source.extrinsics_guess) if camera is None else camera
+        capabilities = [Capability.keypoints] + ([Capability.semantic_cloud] if self.clouds else [])
         self.hello = Hello(
             sensor_id=settings.sensor_id, kind=settings.kind, intrinsics=intrinsics,
-            extrinsics_guess=extrinsics, capabilities=[Capability.keypoints], encoding=settings.encoding,
+            extrinsics_guess=extrinsics, capabilities=capabilities, encoding=settings.encoding,
             nominal_rate_hz=min(1000.0, max(1e-3, source.nominal_rate_hz)),
         )
         self.link = SensorLink(settings, self.hello, on_feedback=self._on_feedback, clock=clock)
@@ -132,6 +144,9 @@ class Sensor:
         self._stop_reason = ""
         self._capture_stop = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._cloud_executor: ThreadPoolExecutor | None = None
+        self._cloud_busy = False
+        self._last_cloud_capture_s = -float("inf")
 
     def request_stop(self, reason: str = "shutdown") -> None:
         """Stop soon (safe to call from a signal handler on the loop)."""
@@ -151,6 +166,8 @@ class Sensor:
         if self._feedback_log_path is not None:
             self._feedback_log = FeedbackLog(self._feedback_log_path)
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
+        if self.clouds is not None:
+            self._cloud_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cloud")
         capture = threading.Thread(target=self._capture, name="capture", daemon=True)
         link_task = asyncio.create_task(self.link.run(), name="link")
         status_task = asyncio.create_task(self._status_loop(), name="status")
@@ -172,6 +189,8 @@ class Sensor:
             await asyncio.gather(link_task, status_task, return_exceptions=True)
             await asyncio.to_thread(capture.join, 2.0)
             executor.shutdown(wait=False)
+            if self._cloud_executor is not None:
+                self._cloud_executor.shutdown(wait=False, cancel_futures=True)
             if self._recorder is not None:
                 self.summary.percepts_recorded = self._recorder.count
                 self._recorder.close()
@@ -210,6 +229,34 @@ class Sensor:
             self.summary.frames_dropped += 1
         self._pending = frame
         self._frame_ready.set()
+        self._maybe_start_cloud(frame)
+
+    def _maybe_start_cloud(self, frame: SourceFrame) -> None:
+        if self.clouds is None or self._cloud_executor is None or self._stop.is_set():
+            return
+        # Half a frame of slack, so a 1 Hz cloud falls on every 30th frame of a 30 Hz source.
+        slack_s = 0.5 / max(self.source.nominal_rate_hz, 1e-3)
+        if frame.capture_time_s - self._last_cloud_capture_s < 1.0 / self.clouds.rate_hz - slack_s:
+            return
+        self._last_cloud_capture_s = frame.capture_time_s
+        if self._cloud_busy or not self.link.connected or self.link.buffered or self.link.cloud_pending:
+            self.summary.clouds_skipped += 1
+            return
+        self._cloud_busy = True
+        assert self._loop is not None
+        future = self._loop.run_in_executor(self._cloud_executor, self.clouds.clouds, frame)
+        future.add_done_callback(self._on_cloud)
+
+    def _on_cloud(self, future: asyncio.Future[list[Any]]) -> None:
+        self._cloud_busy = False
+        if future.cancelled():
+            return
+        if future.exception() is not None:
+            self.summary.cloud_errors += 1
+            log.error("semantic cloud failed: %s", future.exception())
+            return
+        self.summary.clouds_made += 1
+        self.link.send_cloud(future.result())
 
     def _on_source_end(self) -> None:
         self._source_done = True

@@ -6,6 +6,9 @@ One `SensorLink` per sensor process, driven by `run()` on the daemon's event loo
 - send the Hello as a JSON text frame (it asks for the configured encoding), wait for HelloAck;
 - then, concurrently: send percepts and status in the negotiated encoding, receive Feedback,
   Error, Notice and Bye;
+- semantic clouds (about 1 Hz, large) go last: only when no status or percept waits, one cloud
+  slot (a newer cloud replaces an unsent one), and none while disconnected or backlogged — a
+  cloud is dropped rather than a percept delayed;
 - when the socket is gone: percepts wait in a bounded buffer (oldest dropped and counted), stale
   ones are dropped on flush, and the link reconnects with capped, jittered exponential backoff.
   Fatal refusals (bad version, bad token, unknown sensor) are logged once per attempt with the
@@ -37,6 +40,7 @@ from api.messages import (
     HelloAck,
     Notice,
     Percepts,
+    SemanticCloud,
     SensorStatus,
     _Msg,
 )
@@ -70,6 +74,9 @@ class LinkStats:
     errors_received: int = 0
     errors_by_code: dict[str, int] = field(default_factory=dict)
     undecodable_received: int = 0
+    clouds_sent: int = 0  # whole clouds (all their messages) put on the socket
+    clouds_dropped: int = 0  # disconnected, backlogged, replaced by a newer one, or stale
+    cloud_bytes_up: int = 0
     bytes_up: int = 0
     bytes_down: int = 0
     send_latency_s: float = 0.0  # moving average of capture → put on the socket
@@ -107,6 +114,7 @@ class SensorLink:
         self._rng = rng or random.Random()
         self._outbox: deque[Percepts] = deque()
         self._status: SensorStatus | None = None
+        self._cloud: deque[SemanticCloud] = deque()  # the messages of at most one cloud
         self._wake = asyncio.Event()
         self._stop = asyncio.Event()
         self._bye_reason = ""
@@ -138,6 +146,22 @@ class SensorLink:
             self.stats.percepts_dropped_full += 1
         self._outbox.append(percepts)
         self._wake.set()
+
+    def send_cloud(self, messages: list[SemanticCloud]) -> bool:
+        """Queue one cloud (its messages) behind percepts; never blocks. Dropped (False) when the
+        link is down or percepts are waiting; replaces an unsent older cloud."""
+        if not self.connected or self._outbox or not messages:
+            self.stats.clouds_dropped += 1
+            return False
+        if self._cloud:
+            self.stats.clouds_dropped += 1
+        self._cloud = deque(messages)
+        self._wake.set()
+        return True
+
+    @property
+    def cloud_pending(self) -> bool:
+        return bool(self._cloud)
 
     def send_status(self, status: SensorStatus) -> None:
         """Send a status when connected; only the latest unsent status is kept."""
@@ -227,6 +251,9 @@ class SensorLink:
                 await self._serve(ws, encoding)
             finally:
                 self._encoding = None
+                if self._cloud:  # a cloud never waits out an outage
+                    self._cloud.clear()
+                    self.stats.clouds_dropped += 1
 
     async def _handshake(self, ws: ClientConnection) -> Encoding:
         await self._send_message(ws, self._hello, Encoding.json)
@@ -280,7 +307,10 @@ class SensorLink:
         max_age_s = self._settings.buffer_max_age_s
         alpha = self._settings.feedback_delay_smoothing
         while True:
-            while self._status is not None or self._outbox:
+            while self._status is not None or self._outbox or self._cloud:
+                if not self._outbox and self._status is None:
+                    await self._send_cloud_part(ws, encoding)
+                    continue
                 if self._status is not None:
                     status, self._status = self._status, None
                     await self._send_message(ws, status, encoding)
@@ -309,6 +339,20 @@ class SensorLink:
                     await asyncio.sleep(0)
             self._wake.clear()
             await self._wake.wait()
+
+    async def _send_cloud_part(self, ws: ClientConnection, encoding: Encoding) -> None:
+        """One message of the pending cloud (percepts get the socket back between messages)."""
+        msg = self._cloud.popleft()
+        if self._clock() - msg.capture_time_s > self._settings.buffer_max_age_s:
+            self._cloud.clear()
+            self.stats.clouds_dropped += 1
+            return
+        before = self.stats.bytes_up
+        await self._send_message(ws, msg, encoding)
+        self.stats.cloud_bytes_up += self.stats.bytes_up - before
+        if not self._cloud:
+            self.stats.clouds_sent += 1
+        await asyncio.sleep(0)
 
     def _requeue(self, percepts: Percepts) -> None:
         if len(self._outbox) < self._settings.buffer_max_percepts:

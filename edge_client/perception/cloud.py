@@ -11,7 +11,7 @@ cluster inside the box once the ground plane is removed.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 
 from api.messages import MAX_CLOUD_POINTS, SemanticCloud
 from api.semantics import N_CLASSES, TOP_K_CLASSES
+from edge_client.sources.base import SourceFrame
 
 VOXEL_FILTER_M: Final = 0.05
 OUTLIER_K: Final = 10
@@ -171,3 +172,14 @@ def to_messages(points: SemanticPoints, frame_index: int, capture_time_s: float,
             frame_index=frame_index, capture_time_s=capture_time_s, quantum_m=QUANTUM_M,
             xyz_q=xyz_q[sl].tolist(), class_ids=top[sl].tolist(), class_prob_q=p_q[sl].tolist()))
     return out
+
+
+class CloudMaker(Protocol):
+    """A sensor's depth capability: semantic clouds of some of its frames, at about `rate_hz`.
+
+    The daemon calls `clouds` on its own worker thread (never the perception thread), so a slow
+    cloud delays no percept; a source that has one exposes it as `source.clouds`."""
+
+    rate_hz: float
+
+    def clouds(self, frame: SourceFrame) -> list[SemanticCloud]: ...

@@ -14,14 +14,17 @@ Randomness comes from (seed, camera index, frame index), like the keypoint detec
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
+from typing import Any, Final, Protocol
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from api.semantics import CEILING, FLOOR, N_CLASSES, PERSON
+from api.messages import SemanticCloud
+from api.semantics import CEILING, CHAIR, FLOOR, N_CLASSES, PERSON, SHELF, TABLE
+from edge_client.perception.cloud import CLOUD_RATE_HZ, Detection2D, semantic_cloud, to_messages
 from edge_client.sim.scenes import SimCamera
+from edge_client.sources.base import SourceFrame
 
 PERSON_SPHERE_M: Final = 0.13
 _CHUNK: Final = 2048
@@ -178,3 +181,47 @@ def box_detections(camera: SimCamera, boxes_m: NDArray[np.float64], box_class: N
     ok = np.all((hi - lo) >= min_side_px, axis=1)
     return [((float(lo[i, 0]), float(lo[i, 1]), float(hi[i, 0]), float(hi[i, 1])), int(box_class[sel[i]]), score)
             for i in np.flatnonzero(ok)]
+
+
+class StaticGeometry(Protocol):
+    """What SimRGBD needs of a world: its cameras, people and true static boxes at a time
+    (edge_client.sim.furniture.FurnishedLab is one)."""
+
+    cameras: Any
+    seed: int
+    scene: Any  # .height_m: the ceiling
+
+    def static_boxes_at(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]: ...
+
+    def joints_world_m(self, t_s: float) -> NDArray[np.float64]: ...
+
+
+# Furniture an object detector reports boxes for (the rest is left to the segmentation).
+DETECTED_CLASSES: Final = (CHAIR, TABLE, SHELF)
+
+
+class SimRGBD:
+    """The depth side of one simulated RGB-D camera: depth, segmentation and detection boxes of the
+    world at time t, rendered on the pixel grid, and the semantic clouds the sensor makes of them
+    (edge_client.perception.cloud.CloudMaker, for the daemon)."""
+
+    rate_hz: float = CLOUD_RATE_HZ
+
+    def __init__(self, world: StaticGeometry, camera_id: str, noise: DepthNoise | None = None) -> None:
+        self.world = world
+        self.camera = world.cameras[camera_id]
+        self.noise = noise or DepthNoise()
+
+    def render(self, t_s: float, frame_index: int) -> tuple[DepthFrame, list[Detection2D]]:
+        boxes, classes = self.world.static_boxes_at(t_s)
+        frame = render_depth(self.camera, boxes, classes, self.world.joints_world_m(t_s),
+                             self.world.scene.height_m, self.world.seed, frame_index, self.noise)
+        return frame, [Detection2D(*d) for d in box_detections(self.camera, boxes, classes, DETECTED_CLASSES)]
+
+    def clouds(self, frame: SourceFrame) -> list[SemanticCloud]:
+        """The semantic cloud of a simulated source frame (its `extra["sim_time_s"]` is the world time),
+        through the real edge stage, as messages."""
+        depth, detections = self.render(float(frame.extra["sim_time_s"]), frame.frame_index)
+        points = semantic_cloud(depth.depth_m, depth.rays_z1, depth.seg_prob, depth.uv_px, detections,
+                                seed=frame.frame_index)
+        return to_messages(points, frame.frame_index, frame.capture_time_s)

@@ -21,6 +21,8 @@ from api.camera import Extrinsics, Intrinsics
 from edge_client.sources.base import SourceFrame
 
 _EPOCH_GRID_S = 3600.0
+# The lab with walls and (moving) furniture: the world whose geometry simulated depth renders.
+FURNISHED_LAB = "lab-furnished"
 
 
 def default_world_epoch_s(now_s: float | None = None) -> float:
@@ -44,6 +46,10 @@ def make_world(scene: str, n_persons: int, seed: int, n_cameras: int | None) -> 
     kwargs: dict[str, Any] = {}
     if n_cameras is not None:
         kwargs["n_cameras"] = n_cameras
+    if scene == FURNISHED_LAB:
+        from edge_client.sim.furniture import FurnishedLab  # noqa: PLC0415
+
+        return FurnishedLab(n_persons, seed, **kwargs)
     return World(scene, n_persons=n_persons, seed=seed, **kwargs)  # type: ignore[no-any-return]
 
 
@@ -52,6 +58,10 @@ class SimSource:
 
     Ground truth never goes into the payload: `SourceFrame.extra["observation"]` holds the whole
     observation (with its ground truth) for benchmarks, and `extra["sim_time_s"]` the world time.
+
+    `depth=True` makes it an RGB-D camera: `clouds` (edge_client.perception.cloud.CloudMaker)
+    renders the world's static geometry into semantic clouds; it needs a world with true static
+    boxes (sim:lab-furnished).
     """
 
     def __init__(
@@ -66,6 +76,7 @@ class SimSource:
         n_cameras: int | None = None,
         world: SimWorld | None = None,
         clock: Callable[[], float] = time.time,
+        depth: bool = False,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
@@ -78,6 +89,14 @@ class SimSource:
         camera = self.world.cameras[camera_id]
         self.intrinsics: Intrinsics = camera.intrinsics
         self.extrinsics_guess: Extrinsics | None = Extrinsics.from_matrix(camera.T_world_camera)
+        self.clouds: Any = None
+        if depth:
+            if not hasattr(self.world, "static_boxes_at"):
+                raise ValueError(f"scene {scene!r} has no static geometry to render depth from; "
+                                 f"use sim:{FURNISHED_LAB}")
+            from edge_client.sim.depth import SimRGBD  # noqa: PLC0415
+
+            self.clouds = SimRGBD(self.world, camera_id)  # type: ignore[arg-type]
         self.nominal_rate_hz = rate_hz
         self._clock = clock
         now_s = clock()

@@ -1,6 +1,8 @@
 """Source strings (`--source`) → a (Source, Perception) pair.
 
-    sim:<scene>[?persons=6&seed=1&cameras=N&camera=ID]   a camera of the simulated world
+    sim:<scene>[?persons=6&seed=1&cameras=N&camera=ID&depth=1]   a camera of the simulated world
+                                                        (depth=1: also an RGB-D camera sending
+                                                        semantic clouds; scene lab-furnished)
     replay:<path>[?loop=1&realtime=1]                   a percept recording (edge_client/recording.py)
     shelf:<dir>:<cam>[?start=300&end=600]               a Shelf benchmark camera (bottom-up detections)
     video:<file|folder|device index|rtsp://…>           images through OpenCV → on-sensor pose nets
@@ -20,7 +22,7 @@ from urllib.parse import parse_qsl
 from edge_client.sources.base import Perception, Source
 
 SCHEMES = ("sim", "replay", "shelf", "video", "rgbd")
-_SIM_KEYS = {"persons": int, "seed": int, "cameras": int, "camera": str}
+_SIM_KEYS = {"persons": int, "seed": int, "cameras": int, "camera": str, "depth": bool}
 _REPLAY_KEYS = {"loop": bool, "realtime": bool}
 _SHELF_KEYS = {"start": int, "end": int}
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off"}
@@ -112,7 +114,8 @@ def _sim(spec: str, rest: str, opts: SourceOptions) -> tuple[Source, Perception]
         source = SimSource(scene, str(camera_id), n_persons=int(q.get("persons", 6)),  # type: ignore[call-overload]
                            seed=int(q.get("seed", 1)), rate_hz=opts.rate_hz,  # type: ignore[call-overload]
                            world_epoch_s=opts.world_epoch_s,
-                           n_cameras=q.get("cameras"))  # type: ignore[arg-type]
+                           n_cameras=q.get("cameras"),  # type: ignore[arg-type]
+                           depth=bool(q.get("depth", False)))
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise SourceSpecError(f"--source {spec!r}: {e}") from None
     fb = FeedbackSettings(max_age_s=opts.feedback_max_age_s, enabled=opts.feedback_enabled)
