@@ -1,5 +1,6 @@
-"""The live 3D view: a viser server showing cameras, fused skeletons, trails, joint uncertainty and a
-per-sensor 2D panel (detections beside feedback), with controls (feedback, pause, record, calibration).
+"""The live 3D view: a viser server showing cameras, fused skeletons, trails, joint uncertainty, the
+semantic voxel map and a per-sensor 2D panel (detections beside feedback), with controls (feedback,
+pause, record, calibration).
 
 Threading: viser's scene and GUI calls are meant to be made from ordinary (non-asyncio) threads —
 every outgoing message goes through a locked buffer and wakes viser's own event loop with
@@ -26,6 +27,7 @@ from api.rest import SceneState
 from server.dashboard.camera_layer import CameraLayer
 from server.dashboard.controls import Controls, ControlsPanel
 from server.dashboard.geometry import initial_view
+from server.dashboard.map_layer import MapLayer, MapSource
 from server.dashboard.palette import SENSOR_STATUSES
 from server.dashboard.panel import Panel
 from server.dashboard.person_layer import PersonLayer
@@ -48,7 +50,7 @@ class _Drawing:
     """Everything that exists only while the viser server runs."""
 
     def __init__(self, server: viser.ViserServer, trail_window_s: float, controls: Controls | None,
-                 record_dir: Path | None) -> None:
+                 record_dir: Path | None, map_source: MapSource | None = None) -> None:
         self.server = server
         server.scene.set_up_direction("+z")
         server.initial_camera.position = INITIAL_CAMERA_POSITION_M
@@ -59,15 +61,16 @@ class _Drawing:
         self.cameras = CameraLayer(server.scene)
         self.persons = PersonLayer(server.scene, trail_window_s=trail_window_s)
         self.uncertainty = UncertaintyLayer(server.scene)
-        self.panel = Panel(
-            server.gui,
-            {
-                "cameras": self.cameras.frame,
-                "skeletons": self.persons.skeleton_frame,
-                "trails": self.persons.trail_frame,
-                "uncertainty": self.uncertainty.frame,
-            },
-        )
+        self.map = MapLayer(server.scene, map_source)
+        layers = {
+            "cameras": self.cameras.frame,
+            "skeletons": self.persons.skeleton_frame,
+            "trails": self.persons.trail_frame,
+            "uncertainty": self.uncertainty.frame,
+        }
+        if map_source is not None:
+            layers["voxel map"] = self.map.frame
+        self.panel = Panel(server.gui, layers)
         self.controls = ControlsPanel(server.gui, controls, can_record=record_dir is not None)
         self.sensor_panel = SensorPanel(server.gui)
         self.record_dir = record_dir
@@ -111,14 +114,18 @@ class Dashboard:
     def __init__(
         self, host: str = "127.0.0.1", port: int = 8081, trail_window_s: float = DEFAULT_TRAIL_WINDOW_S,
         controls: Controls | None = None, record_dir: Path | None = None,
+        map_source: MapSource | None = None,
     ) -> None:
         """`controls`: what the feedback and calibration controls act on (none: those are not shown);
-        `record_dir`: where the record control writes (none: no record control)."""
+        `record_dir`: where the record control writes (none: no record control); `map_source`:
+        the semantic voxel map (server.mapping.service.MappingService) for the voxel-map layer
+        (none: no such layer)."""
         self.host = host
         self._requested_port = port
         self._trail_window_s = trail_window_s
         self._controls = controls
         self._record_dir = record_dir
+        self._map_source = map_source
         self._lock = threading.Lock()
         self._drawing: _Drawing | None = None
 
@@ -152,6 +159,10 @@ class Dashboard:
         return self._require().uncertainty
 
     @property
+    def map(self) -> MapLayer:
+        return self._require().map
+
+    @property
     def controls(self) -> ControlsPanel:
         return self._require().controls
 
@@ -173,7 +184,8 @@ class Dashboard:
                 host=self.host, port=self._requested_port, label="smartedge", verbose=False
             )
             try:
-                self._drawing = _Drawing(server, self._trail_window_s, self._controls, self._record_dir)
+                self._drawing = _Drawing(server, self._trail_window_s, self._controls, self._record_dir,
+                                         self._map_source)
             except BaseException:
                 server.stop()
                 raise
@@ -222,6 +234,8 @@ class Dashboard:
                     {sid: (c.intrinsics.width_px, c.intrinsics.height_px) for sid, c in cameras.items()},
                     percepts or {}, feedback or {},
                 )
+            # Outside the frame's batch: a (≤ 1 Hz) map redraw must not hold up the skeletons.
+            drawing.map.update()
             if new_frame and drawing.recording is not None:
                 drawing.recording.write(scene)
             drawing.last_frameset_id = scene.frameset_id

@@ -74,6 +74,17 @@ class MappingService:
         self._cameras = cameras or (lambda: {})
         self._thread: threading.Thread | None = None
         self._dirty = False
+        self._version = 0
+
+    @property
+    def version(self) -> tuple[int, int, int]:
+        """Changes whenever the map does — a cloud integrated, a snapshot loaded, voxels added (a
+        prior import) — and costs nothing to read: views compare it to know when to redraw."""
+        return self._version, id(self.map), self.map.n_voxels
+
+    @property
+    def voxel_m(self) -> float:
+        return self.map.voxel_m
 
     # ---- lifecycle ----------------------------------------------------------------------------
     def start(self, load_latest: bool = True) -> None:
@@ -82,6 +93,7 @@ class MappingService:
             if loaded is not None:
                 with self.lock:
                     self.map = loaded
+                    self._version += 1
                 log.info(kv("map_loaded", voxels=loaded.n_voxels))
         self._thread = threading.Thread(target=self._run, name="mapper", daemon=True)
         self._thread.start()
@@ -119,6 +131,7 @@ class MappingService:
             update = self.map.integrate(T_world_camera[:3, 3], xyz_world, logp)
         self.stats.integrate_s += time.perf_counter() - t0
         self.stats.clouds += 1
+        self._version += 1
         self.stats.points += update.n_points
         self.stats.last_cloud_time_s = cloud.capture_time_s
         self._dirty = True
@@ -172,6 +185,7 @@ class MappingService:
             return False
         with self.lock:
             self.map = loaded
+            self._version += 1
         return True
 
     def occupied_voxels(self) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float32]]:
