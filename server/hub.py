@@ -264,7 +264,8 @@ class Hub:
         controls = RestControls(f"http://{self.settings.host}:{self.settings.port}",
                                 self.settings.admin_token or "", lambda: self.feedback_enabled, set_feedback)
         self._dashboard = Dashboard(self.settings.dashboard_host, self.settings.dashboard_port,
-                                    controls=controls, record_dir=self.settings.data_dir / "recordings")
+                                    controls=controls, record_dir=self.settings.data_dir / "recordings",
+                                    map_source=self.mapping)
         self._dashboard.start()
         self._feeder = DashboardFeeder(self._dashboard, max_rate_hz=self.settings.dashboard_rate_hz)
         self._feeder.start()
