@@ -7,7 +7,9 @@
    (simulated depth, segmentation and furniture boxes, through the real edge stage and the
    12 B/point message); the map is compared with the true geometry voxelised from noise-free
    renders of the same cameras (what they can see): occupancy IoU, per-class IoU, mIoU.
-3. Carving: a chair is carried away at 20 s; seconds until 90 % of its old voxels are not occupied.
+3. Carving: a chair is carried away at 20 s; seconds until 90 % of its old voxels that the
+   cameras can still observe (crossed by at least one free-space ray after the move) are not
+   occupied (`carve_s`), and until 90 % of all of them (`carve_all_s`, raw).
 4. Occlusion feedback: 2D reprojection error of the sensors' keypoints (px) on the lab with
    furniture, without feedback, with feedback, and with feedback + occlusion flags from the map.
 Last line JSON: points_per_s, rays_per_s, miou, occupancy_iou, carve_s, reproj_px.
@@ -17,22 +19,24 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from api.messages import Feedback, Percepts
-from api.semantics import CHAIR, INDOOR_CLASSES, N_CLASSES, PERSON, SHELF, TABLE
-from edge_client.perception.cloud import Detection2D, semantic_cloud, to_messages
+from api.codec import encode
+from api.messages import Encoding, Feedback, Percepts
+from api.semantics import INDOOR_CLASSES, N_CLASSES, PERSON
 from edge_client.perception.feedback_fusion import FeedbackSettings
 from edge_client.perception.topdown import TopDownPerception, TopDownSettings
-from edge_client.sim.depth import DepthNoise, box_detections, render_depth
+from edge_client.sim.depth import DepthNoise, SimRGBD, render_depth
 from edge_client.sim.furniture import LAB_CHAIR_MOVE, FurnishedLab
 from edge_client.sources.base import SourceFrame
 from server.fusion.pipeline import FusionPipeline, FusionSettings
 from server.fusion.types import Frameset, View
+from server.mapping.keys import KeyTable
 from server.mapping.prior import floor_map_voxels, load_floor_map
-from server.mapping.raytrace import carve_rows
+from server.mapping.raytrace import carve_rows, carve_rows_serial
 from server.mapping.service import cloud_points
 from server.mapping.voxels import SemanticVoxelMap
 from smartedge.bench.report import print_summary, print_table
@@ -54,16 +58,11 @@ def _clouds(world: FurnishedLab, t_s: float, k: int) -> list[tuple[NDArray[np.fl
                                                                    NDArray[np.float64]]]:
     """Per depth camera: sensor origin (3,), world points (N, 3), class log-probabilities (N, C),
     through the edge stage and the wire format."""
-    boxes, classes = world.static_boxes_at(t_s)
     out = []
     for cid in DEPTH_CAMERAS:
-        cam = world.cameras[cid]
-        f = render_depth(cam, boxes, classes, world.joints_world_m(t_s), world.scene.height_m, world.seed, k)
-        dets = [Detection2D(*d) for d in box_detections(cam, boxes, classes, (CHAIR, TABLE, SHELF))]
-        pts = semantic_cloud(f.depth_m, f.rays_z1, f.seg_prob, f.uv_px, dets, seed=k)
-        T = cam.T_world_camera
+        T = world.cameras[cid].T_world_camera
         xyz, lp = [], []
-        for msg in to_messages(pts, k, t_s):
+        for msg in SimRGBD(world, cid).clouds(SourceFrame(k, t_s, None, extra={"sim_time_s": t_s})):
             x, p = cloud_points(msg)
             xyz.append(x @ T[:3, :3].T + T[:3, 3])
             lp.append(p)
@@ -109,7 +108,16 @@ def _ious(vmap: SemanticVoxelMap, truth: dict[int, int]) -> tuple[float, dict[st
     return occ_iou, per_class
 
 
-def _throughput(world: FurnishedLab) -> tuple[float, float, float]:
+@dataclass(frozen=True)
+class Throughput:
+    points_per_s: float  # endpoint integration (no carving)
+    rays_per_s: float  # carving kernel, every ray traced (parallel over blocks of rays)
+    rays_per_s_serial: float  # the single-threaded reference kernel, same rays, same run
+    points_per_s_with_carving: float  # integrate(): endpoints + one carving ray per measured voxel
+    rays_per_point: float  # carving rays traced per point by integrate()
+
+
+def _throughput(world: FurnishedLab) -> Throughput:
     clouds = _clouds(world, 1.0, 0) * 8
     vmap = SemanticVoxelMap()
     origins = np.concatenate([np.broadcast_to(o, x.shape) for o, x, _ in clouds])
@@ -120,20 +128,78 @@ def _throughput(world: FurnishedLab) -> tuple[float, float, float]:
     for o, x, p in clouds:
         vmap.integrate(o, x, p, carve=False)
     pts_s = len(xyz) / (time.perf_counter() - t0)
-    # Carving rays: DDA from the sensor to each point with a hash lookup per voxel passed.
+    # Carving rays: DDA from the sensor to each point with a hash lookup per voxel passed. The two
+    # kernels alternate, so a noisy (shared) machine slows both alike; the best of 3 rounds each.
     ones = np.ones(len(xyz))
-    carve_rows(vmap.index.table, vmap.index.row_keys, vmap.grid_m(origins[0]), vmap.grid_m(xyz[:10]), ones[:10],
+    best = {carve_rows: 0.0, carve_rows_serial: 0.0}
+    scan = -10
+    for kernel in best:
+        kernel(vmap.index.table, vmap.index.row_keys, vmap.grid_m(origins[0]), vmap.grid_m(xyz[:10]), ones[:10],
                vmap.voxel_m, vmap.stamp, -5)
-    t0 = time.perf_counter()
-    for i, (o, x, _) in enumerate(clouds):
-        carve_rows(vmap.index.table, vmap.index.row_keys, vmap.grid_m(o), vmap.grid_m(x), ones[: len(x)],
-                   vmap.voxel_m, vmap.stamp, -10 - i)
-    rays_s = len(xyz) / (time.perf_counter() - t0)
+    for _ in range(3):
+        for kernel in best:
+            t0 = time.perf_counter()
+            for o, x, _ in clouds:
+                scan -= 1
+                kernel(vmap.index.table, vmap.index.row_keys, vmap.grid_m(o), vmap.grid_m(x), ones[: len(x)],
+                       vmap.voxel_m, vmap.stamp, scan)
+            best[kernel] = max(best[kernel], len(xyz) / (time.perf_counter() - t0))
+    n_rays = sum(len(vmap.carving_rays(o, x)[0]) for o, x, _ in clouds)
     t0 = time.perf_counter()
     for o, x, p in clouds:
         vmap.integrate(o, x, p)
     full_s = len(xyz) / (time.perf_counter() - t0)
-    return pts_s, rays_s, full_s
+    return Throughput(pts_s, best[carve_rows], best[carve_rows_serial], full_s, n_rays / len(xyz))
+
+
+@dataclass(frozen=True)
+class Carving:
+    """The moved chair's old voxels (occupied when it moved) and how they were carved.
+
+    observable: crossed, before its grazing truncation, by at least one free-space ray of the
+    depth cameras after the move (in the whole run) — a voxel no ray crosses cannot be carved by
+    any occupancy rule; it stays as last seen, like any unobserved voxel.
+    """
+
+    n_old: int
+    n_observable: int
+    carve_s: float | None  # until 90 % of the observable old voxels are not occupied
+    carve_all_s: float | None  # until 90 % of all old voxels are (raw figure)
+    final_share_observable: float
+    final_share_all: float
+
+
+def _carving(times_s: list[float], gone: list[NDArray[np.bool_]], observable: NDArray[np.bool_],
+             n_old: int) -> Carving:
+    def first(mask: NDArray[np.bool_]) -> float | None:
+        for t, g in zip(times_s, gone, strict=True):
+            if mask.any() and g[mask].mean() >= CARVED_SHARE:
+                return t - LAB_CHAIR_MOVE.t_s
+        return None
+
+    everything = np.ones(n_old, bool)
+    last = gone[-1] if gone else np.zeros(n_old, bool)
+    return Carving(n_old, int(observable.sum()), first(observable), first(everything),
+                   float(last[observable].mean()) if observable.any() else 0.0,
+                   float(last.mean()) if n_old else 0.0)
+
+
+@dataclass(frozen=True)
+class Wire:
+    """What a depth camera's cloud costs on the socket (msgpack, the binary encoding)."""
+
+    points_per_cloud: float
+    bytes_per_cloud: float
+    bytes_per_point: float
+
+
+def _wire(world: FurnishedLab, t_s: float) -> Wire:
+    sizes, points = [], []
+    for cid in DEPTH_CAMERAS:
+        msgs = SimRGBD(world, cid).clouds(SourceFrame(0, t_s, None, extra={"sim_time_s": t_s}))
+        sizes.append(sum(len(encode(m, Encoding.msgpack)) for m in msgs))
+        points.append(sum(len(m.xyz_q) for m in msgs))
+    return Wire(float(np.mean(points)), float(np.mean(sizes)), sum(sizes) / max(1, sum(points)))
 
 
 def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
@@ -169,7 +235,8 @@ def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
 
 def main(args: argparse.Namespace) -> int:
     world = FurnishedLab(args.persons, args.seed)
-    pts_s, rays_s, full_s = _throughput(world)
+    tp = _throughput(world)
+    wire = _wire(world, 1.0)
 
     vmap = SemanticVoxelMap()
     fm = load_floor_map(world.data_dir / "bonn_lab" / "map.yaml")
@@ -179,21 +246,37 @@ def main(args: argparse.Namespace) -> int:
     chair_old = world.furniture.boxes_at(0.0)[LAB_CHAIR_MOVE.index]
     probe = vmap.keys_of(np.stack(np.meshgrid(*[np.arange(chair_old[a] + 0.05, chair_old[a + 3], 0.1)
                                                 for a in range(3)], indexing="ij"), -1).reshape(-1, 3))
-    carve_s = None
+    old = np.zeros(0, np.int64)
+    crossed = np.zeros(0, bool)
+    old_table = KeyTable(16)
+    times, gone = [], []
     k = 0
     t = 0.0
     while t <= args.seconds:
+        if t >= LAB_CHAIR_MOVE.t_s and not times:  # the chair has just moved: what was there?
+            rows = vmap.index.find(probe)
+            old = probe[rows >= 0][vmap.occupied()[rows[rows >= 0]]]
+            old_table = KeyTable(max(16, old.size))
+            old_table.insert(old)
+            crossed = np.zeros(old.size, bool)
         for o, x, p in _clouds(world, t, k):
+            if t >= LAB_CHAIR_MOVE.t_s and old.size:
+                # The map's own carving rays, traced through a table of the old voxels only.
+                ends, t_stop = vmap.carving_rays(o, x)
+                hit = carve_rows(old_table.table, old_table.row_keys, vmap.grid_m(o), vmap.grid_m(ends), t_stop,
+                                 vmap.voxel_m, np.full(old.size, -1, np.int64), 0)
+                crossed[hit] = True
             vmap.integrate(o, x, p)
-        rows = vmap.index.find(probe)
-        was = rows >= 0
-        if t >= LAB_CHAIR_MOVE.t_s and carve_s is None and was.any():
-            gone = ~vmap.occupied()[rows[was]]
-            print(f"t={t:.0f} s: {gone.mean():.0%} of the moved chair's old voxels carved", flush=True)
-            if gone.mean() >= CARVED_SHARE:
-                carve_s = t - LAB_CHAIR_MOVE.t_s
+        if t >= LAB_CHAIR_MOVE.t_s:
+            g = ~vmap.occupied()[vmap.index.find(old)]
+            times.append(t)
+            gone.append(g)
+            print(f"t={t:.0f} s: old chair voxels carved: {g.mean():.0%} of {old.size}, "
+                  f"{g[crossed].mean() if crossed.any() else 0:.0%} of the {int(crossed.sum())} crossed so far",
+                  flush=True)
         k += 1
         t += 1.0
+    carving = _carving(times, gone, crossed, old.size)
     truth = _truth(world, vmap, args.seconds)
     occ_iou, per_class = _ious(vmap, truth)
     miou = float(np.mean(list(per_class.values())))
@@ -203,19 +286,35 @@ def main(args: argparse.Namespace) -> int:
     reproj = {k: round(float(np.mean(s.err2d_px)), 3) if s.err2d_px else None for k, s in runs.items()}
 
     print_table([
-        ("points/s (endpoint integration)", f"{pts_s:,.0f}"),
-        ("rays/s (3D DDA carving: traversal + lookup)", f"{rays_s:,.0f}"),
-        ("points/s (integration + carving)", f"{full_s:,.0f}"),
+        ("points/s (endpoint integration)", f"{tp.points_per_s:,.0f}"),
+        ("rays/s (3D DDA carving: traversal + lookup, parallel)", f"{tp.rays_per_s:,.0f}"),
+        ("rays/s (same rays, single-threaded reference)", f"{tp.rays_per_s_serial:,.0f}"),
+        ("points/s (integration + carving)", f"{tp.points_per_s_with_carving:,.0f}"),
+        ("carving rays per point (one per measured voxel)", f"{tp.rays_per_point:.2f}"),
+        ("cloud on the wire: points / bytes (msgpack) / bytes per point",
+         f"{wire.points_per_cloud:,.0f} / {wire.bytes_per_cloud:,.0f} / {wire.bytes_per_point:.2f}"),
         ("occupancy IoU", f"{occ_iou:.3f}"),
         ("mIoU", f"{miou:.3f}"),
         *[(f"IoU {name}", f"{v:.3f}") for name, v in per_class.items()],
-        ("moved chair carved after", "never" if carve_s is None else f"{carve_s:.0f} s"),
+        ("moved chair: old voxels / observable (crossed by a ray)", f"{carving.n_old} / {carving.n_observable}"),
+        ("90 % of the observable old voxels carved after",
+         "never" if carving.carve_s is None else f"{carving.carve_s:.0f} s"),
+        ("90 % of all old voxels carved after", "never" if carving.carve_all_s is None
+         else f"{carving.carve_all_s:.0f} s"),
+        ("carved at the end: observable / all", f"{carving.final_share_observable:.0%} / "
+                                                f"{carving.final_share_all:.0%}"),
         ("voxels / occupied / prior", f"{vmap.n_voxels} / {int(vmap.occupied().sum())} / "
                                       f"{int(vmap.prior[: vmap.n_voxels].sum())}"),
         *[(f"2D error px, {name}", f"{v}") for name, v in reproj.items()],
     ], "semantic voxel map, simulated lab")
-    print_summary({"points_per_s": round(pts_s), "rays_per_s": round(rays_s), "points_per_s_with_carving":
-                   round(full_s), "miou": round(miou, 4), "occupancy_iou": round(occ_iou, 4),
-                   "class_iou": {k: round(v, 4) for k, v in per_class.items()}, "carve_s": carve_s,
+    print_summary({"points_per_s": round(tp.points_per_s), "rays_per_s": round(tp.rays_per_s),
+                   "rays_per_s_serial": round(tp.rays_per_s_serial),
+                   "points_per_s_with_carving": round(tp.points_per_s_with_carving),
+                   "bytes_per_cloud": round(wire.bytes_per_cloud), "bytes_per_point": round(wire.bytes_per_point, 2),
+                   "points_per_cloud": round(wire.points_per_cloud), "miou": round(miou, 4),
+                   "occupancy_iou": round(occ_iou, 4),
+                   "class_iou": {k: round(v, 4) for k, v in per_class.items()}, "carve_s": carving.carve_s,
+                   "carve_all_s": carving.carve_all_s, "carve_old_voxels": carving.n_old,
+                   "carve_observable_voxels": carving.n_observable,
                    "reproj_px": reproj, "n_classes": N_CLASSES})
     return 0
