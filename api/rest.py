@@ -169,7 +169,9 @@ class CalibrationRunCreate(_Body):
     height_max_m: Annotated[float, Field(gt=0.5, le=2.5)] = Field(default=2.00, description="upper end, m")
     duration_s: Annotated[float | None, Field(gt=0, le=86400)] = Field(
         default=None, description="stop after this much capture time, s; null: until stopped or converged")
-    auto_stop: bool = Field(default=True, description="stop by itself once converged")
+    auto_stop: bool = Field(
+        default=False, description="stop by itself once no camera moved > 1 cm / 0.1° over 60 cycles (30 s); "
+                                   "off by default: with one person the estimate can stall and resume")
     reference_camera: SensorId | None = Field(
         default=None, description="camera kept fixed (the gauge); default: at the first cycle, the camera in most "
                     "person hypotheses")

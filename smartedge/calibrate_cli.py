@@ -26,7 +26,8 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server", required=True, help="backend base URL, e.g. http://127.0.0.1:8000")
     parser.add_argument("--token", default=None, help="admin token (default $SMARTEDGE_ADMIN_TOKEN)")
     parser.add_argument("--duration", type=float, default=120.0, help="seconds of capture time (default 120)")
-    parser.add_argument("--no-auto-stop", action="store_true", help="do not stop early on convergence")
+    parser.add_argument("--auto-stop", action="store_true",
+                        help="stop early once the poses stop moving (can stop during a stall with one person)")
     parser.add_argument("--height-min", type=float, default=1.70, help="expected person height, lower end, m")
     parser.add_argument("--height-max", type=float, default=2.00, help="upper end, m")
     parser.add_argument("--reference", default=None, help="camera kept fixed (default: the one seeing most people)")
@@ -53,7 +54,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if not token:
         print("an admin token is needed (--token or SMARTEDGE_ADMIN_TOKEN)", file=sys.stderr)
         return 2
-    body: dict[str, Any] = {"duration_s": args.duration, "auto_stop": not args.no_auto_stop,
+    body: dict[str, Any] = {"duration_s": args.duration, "auto_stop": args.auto_stop,
                             "height_min_m": args.height_min, "height_max_m": args.height_max,
                             "reference_camera": args.reference}
     if args.initial:
