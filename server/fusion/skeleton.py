@@ -162,60 +162,54 @@ def _solve_gtsam(
     return xyz
 
 
-def _bone_jacobian(
+# Bone incidence: row b has +1 at joint a and −1 at joint b, so INC @ x (19, 3) are the bone vectors
+# a − b and INC.T @ f scatters per-bone forces back onto joints (one matmul instead of fancy indexing).
+_INC: Final = np.zeros((len(BONE_PAIRS), N_BODY))
+_INC[np.arange(len(BONE_PAIRS)), BONE_PAIRS[:, 0]] = 1.0
+_INC[np.arange(len(BONE_PAIRS)), BONE_PAIRS[:, 1]] = -1.0
+# INC[b, i]·INC[b, j] flattened (18, 19·19): a per-bone 3×3 block G_b lands at (a, a), (b, b) with
+# + and at (a, b), (b, a) with −; all bones' blocks are summed by one matrix product.
+_PAIR: Final = (_INC[:, :, None] * _INC[:, None, :]).reshape(len(BONE_PAIRS), N_BODY * N_BODY)
+
+
+def _bone_terms(
     xyz: NDArray[np.float64], bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64],
     bone_ok: NDArray[np.bool_],
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Whitened range residuals r (K, 18) and their Jacobian A (K, 18, 57) (zero for absent bones).
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Whitened range residuals r (K, 18), unit bone directions u (K, 18, 3), lengths (K, 18) and the
+    gradient of ½Σr² with respect to the joints (K, 57) (zero for absent bones).
 
     r = (‖x_a − x_b‖ − mean)/σ; ∂r/∂x_a = uᵀ/σ, ∂r/∂x_b = −uᵀ/σ with u the unit vector b→a.
     """
-    K = xyz.shape[0]
-    a, b = BONE_PAIRS[:, 0], BONE_PAIRS[:, 1]
-    d = xyz[:, a] - xyz[:, b]
-    length = np.linalg.norm(d, axis=-1)
-    u = d / np.maximum(length, 1e-9)[..., None]
-    okf = bone_ok.astype(np.float64)
-    r = (length - bone_mean) / bone_sigma * okf
-    g = u * (okf / bone_sigma)[..., None]
-    A = np.zeros((K, len(BONE_PAIRS), N_BODY, 3))
-    rows = np.arange(len(BONE_PAIRS))
-    A[:, rows, a] = g
-    A[:, rows, b] = -g
-    return r, A.reshape(K, len(BONE_PAIRS), 3 * N_BODY)
-
-
-def _stretch_curvature(
-    xyz: NDArray[np.float64], bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64],
-    bone_ok: NDArray[np.bool_],
-) -> NDArray[np.float64]:
-    """Second-order term ρ ∇²ρ of the stretched range factors as a matrix square root Q (K, 36, 57).
-
-    For ρ = (d − mean)/σ the Hessian of ½ρ² is ∇ρ∇ρᵀ + ρ ∇²ρ, with ∇²ρ = (I − u uᵀ)/(d σ) on the
-    (a, a), (b, b) blocks and its negative on (a, b). Gauss–Newton drops the second term, which
-    makes it crawl (linear convergence) when a limb is measured several σ too long — common on
-    Shelf. Adding it where ρ > 0 (there it is PSD) restores Newton's quadratic convergence; the
-    optimum is unchanged. QᵀQ is the term: rows √(ρ/(dσ))·[e_i at a, −e_i at b], e_1, e_2 ⟂ u.
-    """
-    K = xyz.shape[0]
-    nb = len(BONE_PAIRS)
-    a, b = BONE_PAIRS[:, 0], BONE_PAIRS[:, 1]
-    d = xyz[:, a] - xyz[:, b]
-    length = np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
+    d = np.matmul(_INC, xyz)  # (K, 18, 3)
+    length = np.maximum(np.sqrt(np.einsum("kbi,kbi->kb", d, d)), 1e-9)
     u = d / length[..., None]
-    rho = (length - bone_mean) / bone_sigma
-    scale = np.sqrt(np.where(bone_ok & (rho > 0), rho / (length * bone_sigma), 0.0))  # (K, 18)
-    helper = np.where(np.abs(u[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    e1 = np.cross(u, helper)
-    e1 /= np.maximum(np.linalg.norm(e1, axis=-1, keepdims=True), 1e-12)  # zero only for absent bones
-    e2 = np.cross(u, e1)
-    Q = np.zeros((K, nb, 2, N_BODY, 3))
-    rows = np.arange(nb)
-    for i, e in enumerate((e1, e2)):
-        g = e * scale[..., None]
-        Q[:, rows, i, a] = g
-        Q[:, rows, i, b] = -g
-    return Q.reshape(K, 2 * nb, 3 * N_BODY)
+    okf = bone_ok / bone_sigma  # (K, 18): 1/σ where the bone is in the graph, else 0
+    r = (length - bone_mean) * okf
+    grad = np.matmul(_INC.T, u * (r * okf)[..., None]).reshape(-1, 3 * N_BODY)
+    return r, u, length, grad
+
+
+def _bone_hessian(
+    u: NDArray[np.float64], length: NDArray[np.float64], r: NDArray[np.float64],
+    bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_], curvature: bool,
+) -> NDArray[np.float64]:
+    """Hessian (K, 57, 57) of the range factors' ½Σr²: Gauss–Newton u uᵀ/σ² per bone, plus (with
+    `curvature`) the second-order term r ∇²r = r/(d σ) (I − u uᵀ) of stretched bones (r > 0).
+
+    Gauss–Newton drops the second-order term, which makes it crawl (linear convergence) when a limb
+    is measured several σ too long — common on Shelf. Adding it where r > 0 (there it is PSD)
+    restores Newton's quadratic convergence; the optimum is unchanged.
+    """
+    K, nb = u.shape[:2]
+    okf = bone_ok / bone_sigma
+    uu = u[..., :, None] * u[..., None, :]  # (K, 18, 3, 3)
+    G = uu * (okf * okf)[..., None, None]
+    if curvature:
+        c = np.where(r > 0, r * okf / length, 0.0)
+        G = G + c[..., None, None] * (np.eye(3) - uu)
+    H = np.matmul(np.swapaxes(G.reshape(K, nb, 9), 1, 2), _PAIR)  # (K, 9, 19·19)
+    return H.reshape(K, 3, 3, N_BODY, N_BODY).transpose(0, 3, 1, 4, 2).reshape(K, 3 * N_BODY, 3 * N_BODY)
 
 
 def _prior_information(prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool_]) -> NDArray[np.float64]:
@@ -236,7 +230,7 @@ def _solve_numpy(
     """Levenberg–Marquardt on the same graph, batched over persons (λ per person, as GTSAM's).
 
     Differs from GTSAM's only in the step: the curvature of stretched bones is kept (see
-    _stretch_curvature), so it takes fewer iterations to the same optimum.
+    _bone_hessian), so it takes fewer iterations to the same optimum.
     """
     K = prior_xyz.shape[0]
     n = 3 * N_BODY
@@ -245,43 +239,42 @@ def _solve_numpy(
     gmask = np.repeat(in_graph, 3, axis=1).astype(np.float64)  # (K, 57)
 
     def cost_terms(x: NDArray[np.float64], ix: NDArray[np.int64]) -> tuple[NDArray[np.float64], ...]:
-        """Cost (k,), prior gradient Σ⁻¹e (k, 57), bone residuals and Jacobian of persons ix at x."""
+        """Cost (k,), gradient (k, 57), bone residuals, directions and lengths of persons ix at x."""
         e = (x - mu[ix]) * gmask[ix]
         He = np.matmul(Hp[ix], e[..., None])[..., 0]
-        r, A = _bone_jacobian(x.reshape(-1, N_BODY, 3), bone_mean[ix], bone_sigma[ix], bone_ok[ix])
-        cost = 0.5 * (np.sum(e * He, axis=1) + np.sum(r * r, axis=1))
-        return cost, He, r, A
+        r, u, length, g_bone = _bone_terms(x.reshape(-1, N_BODY, 3), bone_mean[ix], bone_sigma[ix],
+                                           bone_ok[ix])
+        cost = 0.5 * (np.einsum("ki,ki->k", e, He) + np.einsum("kb,kb->k", r, r))
+        return cost, He + g_bone, r, u, length
 
     everyone = np.arange(K)
     x = init.reshape(K, n).copy()
     lam = np.full(K, LM_LAMBDA_INITIAL)
-    cost, He, r, A = cost_terms(x, everyone)
+    cost, grad, r, u, length = cost_terms(x, everyone)
     active = np.ones(K, dtype=bool)
     eye = np.eye(n)
     for _ in range(LM_MAX_ITERATIONS):
         ia = np.flatnonzero(active)  # persons still iterating: solve only those
         if ia.size == 0:
             break
-        At = np.swapaxes(A[ia], 1, 2)
-        Q = _stretch_curvature(x[ia].reshape(-1, N_BODY, 3), bone_mean[ia], bone_sigma[ia], bone_ok[ia])
-        H = Hp[ia] + np.matmul(At, A[ia]) + np.matmul(np.swapaxes(Q, 1, 2), Q)
-        grad = He[ia] + np.matmul(At, r[ia][..., None])[..., 0]
+        H = Hp[ia] + _bone_hessian(u[ia], length[ia], r[ia], bone_sigma[ia], bone_ok[ia], curvature=True)
+        g = grad[ia]
         pending = np.arange(ia.size)  # positions in ia still looking for a cost-lowering step
         while pending.size:
             ip = ia[pending]
-            step = np.linalg.solve(H[pending] + lam[ip, None, None] * eye, -grad[pending][..., None])[..., 0]
-            step *= gmask[ip]
+            Hk, gk = (H, g) if pending.size == ia.size else (H[pending], g[pending])
+            step = np.linalg.solve(Hk + lam[ip, None, None] * eye, -gk[..., None])[..., 0] * gmask[ip]
             # Decrease the linearised model promises; below the absolute tolerance we are converged.
-            promised = -np.sum(grad[pending] * step, axis=1) - 0.5 * np.sum(
-                step * np.matmul(H[pending], step[..., None])[..., 0], axis=1)
+            promised = -np.einsum("ki,ki->k", gk, step) - 0.5 * np.einsum(
+                "ki,ki->k", step, np.matmul(Hk, step[..., None])[..., 0])
             x_new = x[ip] + step
-            c_new, He_new, r_new, A_new = cost_terms(x_new, ip)
+            c_new, g_new, r_new, u_new, l_new = cost_terms(x_new, ip)
             better = c_new <= cost[ip]
             ok = ip[better]
             decrease = cost[ok] - c_new[better]
             rel = decrease / np.maximum(cost[ok], 1e-300)
-            x[ok], He[ok], r[ok], A[ok], cost[ok] = x_new[better], He_new[better], r_new[better], \
-                A_new[better], c_new[better]
+            x[ok], grad[ok], r[ok], u[ok], length[ok], cost[ok] = (
+                x_new[better], g_new[better], r_new[better], u_new[better], l_new[better], c_new[better])
             lam[ok] /= LM_LAMBDA_FACTOR
             active[ok] = (rel > relative_tol) & (decrease > absolute_tol)
             bad = ip[~better]
@@ -302,8 +295,10 @@ def marginal_covariances(
     between a and b with unit direction u adds u uᵀ/σ² to (a,a), (b,b) and −u uᵀ/σ² to (a,b), (b,a)).
     """
     K = xyz.shape[0]
-    _, A = _bone_jacobian(np.nan_to_num(xyz), np.zeros_like(bone_sigma), bone_sigma, bone_ok)
-    H = _prior_information(prior_cov, in_graph) + np.matmul(np.swapaxes(A, 1, 2), A)
+    zeros = np.zeros_like(bone_sigma)
+    r, u, length, _ = _bone_terms(np.nan_to_num(xyz), zeros, bone_sigma, bone_ok)
+    H = _prior_information(prior_cov, in_graph) + _bone_hessian(u, length, r, bone_sigma, bone_ok,
+                                                                 curvature=False)
     Sigma = np.linalg.inv(H).reshape(K, N_BODY, 3, N_BODY, 3)
     idx = np.arange(N_BODY)
     cov = Sigma[:, idx, :, idx, :].swapaxes(0, 1)
