@@ -32,7 +32,9 @@ def _session(conn: HTTPConnection) -> Iterator[Session]:
 
 SettingsDep = Annotated[Settings, Depends(_settings)]
 HubDep = Annotated[Hub, Depends(_hub)]
-SessionDep = Annotated[Session, Depends(_session)]
+# scope="function": the unit of work commits before the response leaves, so a client that acts on
+# a 201 (e.g. PUT /cameras right after POST /sensors) never races the commit.
+SessionDep = Annotated[Session, Depends(_session, scope="function")]
 AuthorizationHeader = Annotated[str | None, Header(description="Bearer <token>")]
 
 _UNAUTHENTICATED = {"WWW-Authenticate": "Bearer"}
