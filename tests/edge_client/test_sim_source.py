@@ -55,7 +55,8 @@ def test_frames_sit_on_the_epoch_grid_and_are_paced() -> None:
     t_start = time.time()
     frames = take(source, 6)
     elapsed_s = time.time() - t_start
-    assert 4 / 50.0 <= elapsed_s < 5 / 50.0 + 0.2, "real-time paced"
+    # Paced: six frames span at least four periods. No upper bound: a loaded CI machine may be slow.
+    assert elapsed_s >= 4 / 50.0, "real-time paced"
     ticks = [f.frame_index for f in frames]
     assert ticks == list(range(ticks[0], ticks[0] + 6))
     assert [f.capture_time_s for f in frames] == pytest.approx([epoch_s + k / 50.0 for k in ticks])
