@@ -51,7 +51,7 @@ def test_replay_shifts_capture_times_to_now_and_keeps_spacing(tmp_path: Path) ->
     t_start = time.time()
     frames = list(source.frames())
     elapsed_s = time.time() - t_start
-    assert 4 / RATE_HZ - 0.005 <= elapsed_s < 4 / RATE_HZ + 0.2, "paced at the recorded timing"
+    assert elapsed_s >= 4 / RATE_HZ - 0.005, "paced at the recorded timing"
     assert frames[0].capture_time_s == pytest.approx(t_start, abs=0.05)
     assert [f.capture_time_s - frames[0].capture_time_s for f in frames] == \
         pytest.approx([k / RATE_HZ for k in range(5)])

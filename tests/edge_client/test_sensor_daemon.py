@@ -155,7 +155,8 @@ def test_duration_and_max_frames_stop_the_sensor() -> None:
 
     by_frames, by_time, elapsed_s = asyncio.run(scenario())
     assert by_frames.summary.frames_perceived == 5
-    assert 0.3 <= elapsed_s < 1.5
+    # Stops by time (lower bound); the wait_for above bounds it from above without a wall-clock test.
+    assert elapsed_s >= 0.3
     assert 5 <= by_time.summary.frames_perceived <= 40
 
 

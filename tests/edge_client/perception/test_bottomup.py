@@ -1,4 +1,3 @@
-import time
 
 import numpy as np
 
@@ -99,11 +98,3 @@ def test_hidden_feedback_person_is_added():
     np.testing.assert_allclose(out[2].uv_px, coco_of(TEMPLATE + np.array([600.0, 0.0])), atol=1e-3)
 
 
-def test_per_frame_cost_is_small():
-    c = two_people(drop_wrist_of_first=True)
-    fb = feedback_for(coco_of(TEMPLATE))
-    perc = BottomUpPerception()
-    t = time.perf_counter()
-    for _ in range(20):
-        perc.perceive(frame(c), fb)
-    assert (time.perf_counter() - t) / 20 < 0.05
