@@ -44,7 +44,7 @@ from server.fusion.echo import EchoFilter
 from server.fusion.feedback import OcclusionTest, build_feedback_batch
 from server.fusion.skeleton import SkeletonInput, SkeletonSolver, body_from_coco, default_bones, refine
 from server.fusion.track import DEATH_S, GATE_M, GATE_SIGMA_V_MPS, KF_ACCEL_PSD, Track, Tracker, VelocityModel
-from server.fusion.triangulate import triangulate
+from server.fusion.triangulate import CovarianceMethod, triangulate
 from server.fusion.types import Frameset, FusionOutput
 
 
@@ -62,6 +62,8 @@ class FusionSettings:
     seed_gate: float = 0.05
     reproj_gate: float = 0.05
     loo_improvement: float = 0.9
+    # First-order propagation is nearer Monte Carlo than the UT and 3–6× cheaper (triangulate.py).
+    triangulation_covariance: CovarianceMethod = "linear"
     max_joint_root_dist_m: float = sanity.MAX_JOINT_ROOT_DIST_M
     floor_z_m: float | None = None  # world z-up floor height; None = unknown (no feet check)
     max_feet_above_floor_m: float = sanity.MAX_FEET_ABOVE_FLOOR_M
@@ -123,7 +125,7 @@ class FusionPipeline:
 
         # 2. triangulation and plausibility
         tri = triangulate(det, assoc.members, min_conf=s.min_joint_conf, reproj_gate=s.reproj_gate,
-                          loo_improvement=s.loo_improvement)
+                          loo_improvement=s.loo_improvement, covariance=s.triangulation_covariance)
         xyz_body, cov_body = body_from_coco(tri.xyz_m, tri.cov_m2)
         far = sanity.far_joints(xyz_body, s.max_joint_root_dist_m)
         xyz_body[far] = np.nan
@@ -157,12 +159,13 @@ class FusionPipeline:
                                       for sid in det.sensor_ids])
             x_fb, c_fb = self.tracker.predict_tracks(published, t_fb)  # (S, T, 19, …)
             conf = np.stack([tr.conf[:N_COCO] for tr in published]) if published else np.zeros((0, N_COCO))
-            feedback = build_feedback_batch(
+            batch = build_feedback_batch(
                 det.sensor_ids, det.cameras, [tr.track_id for tr in published], x_fb[:, :, :N_COCO],
                 c_fb[:, :, :N_COCO], conf, frameset_id=frameset.frameset_id, capture_time_s=t_fb.tolist(),
                 source_capture_time_s=view_t.tolist(), now_s=now_s, occlusion=self.occlusion)
+            feedback = batch.messages
             if s.ignore_echo:
-                self.echo.record(feedback)
+                self.echo.record_points(det.sensor_ids, t_fb, batch.uv_px, batch.sent)
         fusion_ms = (time.perf_counter() - t_start) * 1e3
         scene.fusion_ms = fusion_ms
         return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms)

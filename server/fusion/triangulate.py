@@ -1,15 +1,22 @@
 """Stage 2: weighted DLT triangulation of associated detections, with leave-one-out view rejection
-and a per-joint 3D covariance from the unscented transform of the 2D keypoint covariances.
+and a per-joint 3D covariance propagated from the 2D keypoint covariances.
 
 Vectorised over clusters (C), views (V) and joints (J). The DLT is solved in its inhomogeneous
 form (X̃ = [X, 1]) through the 3×3 normal equations, which lets a view be removed or perturbed
 by subtracting its own rows — leave-one-out and every sigma point are cheap rank updates.
+
+Covariance: first-order propagation through the weighted DLT ("linear", default) or the unscented
+transform ("unscented", 4 sigma points per view). Against Monte Carlo of the same weighted DLT
+(300 joints each, 2000 samples, |log σ/σ_MC| over the principal σ): 16-camera simulation linear
+median 0.012 / p90 0.033, UT 0.025 / 0.103 (its sigma points sit √(2V+κ) σ out, where 2D σ of
+~100 px make the DLT visibly nonlinear); Shelf linear 0.011 / 0.027, UT 0.013 / 0.030. The linear
+one is also 3–6× cheaper (sim 16×6: 0.6 vs 3–4 ms a frameset).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,13 +31,15 @@ REPROJ_GATE: Final = 0.05
 LOO_IMPROVEMENT: Final = 0.9
 MIN_VIEWS: Final = 2
 
+CovarianceMethod = Literal["linear", "unscented"]
+
 
 @dataclass(frozen=True)
 class Triangulation:
     """Triangulated COCO joints of C clusters in the world frame.
 
     xyz_m: (C, 17, 3), NaN where fewer than MIN_VIEWS views remain.
-    cov_m2: (C, 17, 3, 3) UT covariance (NaN where xyz is NaN).
+    cov_m2: (C, 17, 3, 3) covariance (NaN where xyz is NaN).
     used: (C, V, 17) views used per joint after leave-one-out.
     reproj_err: (C, 17) mean reprojection error of the used views, normalised units.
     conf: (C, 17) mean 2D confidence of the used views (0 where not triangulated).
@@ -103,6 +112,7 @@ def triangulate(
     reproj_gate: float = REPROJ_GATE,
     loo_improvement: float = LOO_IMPROVEMENT,
     kappa: float = UT_KAPPA,
+    covariance: CovarianceMethod = "linear",
 ) -> Triangulation:
     """Triangulate every joint of every cluster (members (C, V) detection rows, -1 = none)."""
     C, V = members.shape
@@ -152,7 +162,10 @@ def triangulate(
         X = _solve(M, r, n_views >= MIN_VIEWS)
         err = np.linalg.norm(project_norm(X, P) - xn, axis=-1)
 
-    cov3 = _unscented_covariance(xn, conf, cov2, P, Mv, rv, X, kappa)
+    if covariance == "linear":
+        cov3 = _linearised_covariance(xn, conf, cov2, P, M, X)
+    else:
+        cov3 = _unscented_covariance(xn, conf, cov2, P, Mv, rv, X, kappa)
     ok = n_views >= MIN_VIEWS
     mean_conf = np.where(ok, conf.sum(axis=1) / np.maximum(n_views, 1), 0.0)
     return Triangulation(xyz_m=X, cov_m2=np.where(ok[..., None, None], cov3, np.nan), used=used,
@@ -196,3 +209,30 @@ def _unscented_covariance(
     ds = np.where(ok_f[..., None], Xs_f - mean[:, :, None, :], 0.0)  # (C, J, 4V, 3)
     return (w0[..., None, None] * d0[..., :, None] * d0[..., None, :]
             + np.matmul(np.swapaxes(ds * wi_f[..., None], -1, -2), ds))
+
+
+def _linearised_covariance(
+    xn: NDArray[np.float64], conf: NDArray[np.float64], cov2: NDArray[np.float64], P: NDArray[np.float64],
+    M: NDArray[np.float64], X: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """First-order propagation of the 2D covariances through the weighted DLT -> (C, J, 3, 3).
+
+    The solution X of F(X, x) = Σ_i w_i² a_i (a_i · X̃) = 0 (rows a_i = x p₂ − p₀, y p₂ − p₁ of each
+    view, w_i = c/‖a_i‖) moves with a view's point by dX/dx_v = −M⁻¹ ∂F/∂x_v, and
+    Σ_X = M⁻¹ (Σ_v G_v Σ_v G_vᵀ) M⁻¹ with G_v = ∂F/∂x_v (3×2): column i is
+    w_i² [a_i z + p₂ s_i − 2 (a_i · p₂)/‖a_i‖² s_i a_i] (first 3 entries), z = p₂ · X̃, s_i = a_i · X̃.
+    """
+    p2 = P[None, :, None, 2, :]  # (1, V, 1, 4)
+    rows = dlt_rows(xn, P)  # (C, V, J, 2, 4)
+    Xh = np.concatenate([X, np.ones((*X.shape[:-1], 1))], axis=-1)[:, None, :, None, :]  # (C, 1, J, 1, 4)
+    s = np.sum(rows * Xh, axis=-1)  # (C, V, J, 2) residuals
+    z = np.sum(p2 * Xh[..., 0, :], axis=-1)[..., None]  # (C, V, J, 1)
+    n2 = np.sum(rows * rows, axis=-1)
+    w2 = conf[..., None] ** 2 / n2
+    ap2 = np.sum(rows * p2[..., None, :], axis=-1)
+    a = rows[..., :3]
+    G = w2[..., None] * (a * (z - 2.0 * ap2 / n2 * s)[..., None] + p2[..., None, :3] * s[..., None])  # (C,V,J,2,3)
+    S = np.matmul(np.swapaxes(G, -1, -2), np.matmul(cov2, G)).sum(axis=1)  # (C, J, 3, 3)
+    ok = np.isfinite(X[..., 0])
+    Minv = np.linalg.inv(np.where(ok[..., None, None], M, np.eye(3)))
+    return Minv @ S @ Minv

@@ -1,12 +1,13 @@
-"""Triangulation: exactness with distortion, UT covariance vs Monte Carlo, leave-one-out."""
+"""Triangulation: exactness with distortion, covariance (linearised and UT) vs Monte Carlo, leave-one-out."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from fusion_synth import frameset_for, ring_cameras, scene_bodies, standing_body, walkers
 
 from server.fusion.detections import stack_detections
-from server.fusion.triangulate import triangulate
+from server.fusion.triangulate import CovarianceMethod, triangulate
 
 
 def _members_by_person(det, n_persons: int, order: list[list[int]]) -> np.ndarray:
@@ -38,13 +39,14 @@ def test_point_seen_by_n_cameras_triangulates_exactly_with_distortion() -> None:
         np.testing.assert_allclose(tri.xyz_m[0], body[0], atol=1e-6)
 
 
-def test_unscented_covariance_matches_monte_carlo() -> None:
+@pytest.mark.parametrize("method", ["linear", "unscented"])
+def test_covariance_matches_monte_carlo(method: CovarianceMethod) -> None:
     cams = ring_cameras(3, distortion=True)
     body = standing_body()[None, :17]
     fs = _unshuffled_frameset(cams, body, noise_px=2.0)  # covariance says 2 px, plus the 1 px² floor
     det = stack_detections(fs, cams)
     members = np.arange(3, dtype=np.int64)[None, :]
-    tri = triangulate(det, members, reproj_gate=np.inf)
+    tri = triangulate(det, members, reproj_gate=np.inf, covariance=method)
 
     rng = np.random.default_rng(3)
     samples = []
@@ -57,10 +59,10 @@ def test_unscented_covariance_matches_monte_carlo() -> None:
     mc_cov = np.einsum("mja,mjb->jab", S - S.mean(0), S - S.mean(0)) / (len(S) - 1)
     for j in (0, 5, 9, 15):
         # Compare the covariances through their principal standard deviations (10 % tolerance:
-        # 3000 samples give ~2.6 % on a σ, the UT is exact only to second order).
-        ut = np.sqrt(np.linalg.eigvalsh(tri.cov_m2[0, j]))
+        # 3000 samples give ~2.6 % on a σ; both propagations are approximations of a nonlinear map).
+        est = np.sqrt(np.linalg.eigvalsh(tri.cov_m2[0, j]))
         mc = np.sqrt(np.linalg.eigvalsh(mc_cov[j]))
-        np.testing.assert_allclose(ut, mc, rtol=0.10)
+        np.testing.assert_allclose(est, mc, rtol=0.10)
 
 
 def test_leave_one_out_rejects_corrupted_view() -> None:
