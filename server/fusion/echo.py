@@ -15,8 +15,7 @@ age) is kept, since a sensor may use an older message than the newest one.
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Final
 
@@ -60,34 +59,45 @@ def echo_mask(uv_px: NDArray[np.float64], sent: NDArray[np.uint64]) -> NDArray[n
 class EchoFilter:
     """The feedback points recently sent to each sensor, and the mask of detections echoing them.
 
-    Per sensor a multiset of point keys (key → how many kept messages hold it) and the messages'
-    keys in time order, so recording and expiring a message cost its own size only (re-sorting a
-    second of history every frameset cost 0.9 ms on Shelf).
+    Per sensor a dict point key → the newest capture time it was sent for: a key is an echo while
+    that time is within `horizon_s` of the sensor's newest feedback. Recording is one C-level dict
+    update per sensor; entries past the horizon are dropped whenever the dict has doubled since the
+    last sweep (amortised O(1)). Measured on `bench sim` 16×6: 0.15 ms a frameset, was 0.9 ms with a
+    per-message multiset (which had replaced re-sorting a second of history, 0.9 ms on Shelf).
     """
 
     horizon_s: float = ECHO_HORIZON_S
-    _sent: dict[str, deque[tuple[float, list[int]]]] = field(default_factory=dict)
-    _count: dict[str, dict[int, int]] = field(default_factory=dict)
+    _sent: dict[str, dict[int, float]] = field(default_factory=dict)
+    _newest_s: dict[str, float] = field(default_factory=dict)
+    _sweep_at: dict[str, int] = field(default_factory=dict)
 
     def record(self, feedback: Mapping[str, Feedback]) -> None:
         """Remember the points of each sensor's feedback (uv of joints with confidence > 0)."""
         for sid, fb in feedback.items():
-            q = self._sent.setdefault(sid, deque())
-            count = self._count.setdefault(sid, {})
-            if fb.persons:
-                uv = np.array([p.uv_px for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO, 2)
-                conf = np.array([p.confidence for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO)
-                # A joint not sent (confidence 0, uv 0) must not match a detection at the origin.
-                keys = point_keys(uv)[conf > 0].tolist()
-                q.append((fb.capture_time_s, keys))
-                for k in keys:
-                    count[k] = count.get(k, 0) + 1
-            while q and q[0][0] < fb.capture_time_s - self.horizon_s:
-                for k in q.popleft()[1]:
-                    if (n := count[k]) > 1:
-                        count[k] = n - 1
-                    else:
-                        del count[k]
+            uv = np.array([p.uv_px for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO, 2)
+            conf = np.array([p.confidence for p in fb.persons], dtype=np.float64).reshape(-1, N_COCO)
+            self.record_points([sid], np.array([fb.capture_time_s]), uv[None], (conf > 0)[None])
+
+    def record_points(
+        self, sensor_ids: Sequence[str], capture_time_s: NDArray[np.float64], uv_px: NDArray[np.float64],
+        sent: NDArray[np.bool_],
+    ) -> None:
+        """Remember the points sent to S sensors: capture_time_s (S,) of each sensor's feedback,
+        uv_px (S, M, 17, 2) wire pixels and sent (S, M, 17) the joints the messages carry.
+
+        A joint not sent (confidence 0, uv 0) must not match a detection at the origin: only `sent`
+        joints are kept.
+        """
+        keys = point_keys(uv_px) if uv_px.size else np.zeros(sent.shape, np.uint64)
+        for s, sid in enumerate(sensor_ids):
+            t = float(capture_time_s[s])
+            last = self._sent.setdefault(sid, {})
+            last.update(dict.fromkeys(keys[s][sent[s]].tolist(), t))
+            newest = self._newest_s[sid] = max(self._newest_s.get(sid, t), t)
+            if len(last) > self._sweep_at.get(sid, 0):
+                cutoff = newest - self.horizon_s
+                last = self._sent[sid] = {k: ts for k, ts in last.items() if ts >= cutoff}
+                self._sweep_at[sid] = 2 * len(last) + 256
 
     def mask(self, det: Detections) -> NDArray[np.bool_]:
         """(N, 17) True where a detection's joint is a feedback point sent to its sensor."""
@@ -96,11 +106,13 @@ class EchoFilter:
             return out
         keys = point_keys(det.uv_px)
         for v, sid in enumerate(det.sensor_ids):
-            count = self._count.get(sid)
+            last = self._sent.get(sid)
             rows = np.flatnonzero(det.view == v)
-            if count and rows.size:
+            if last and rows.size:
+                cutoff = self._newest_s[sid] - self.horizon_s
                 k = keys[rows].ravel().tolist()
-                out[rows] = np.fromiter((x in count for x in k), dtype=bool, count=len(k)).reshape(-1, N_COCO)
+                out[rows] = np.fromiter((last.get(x, -np.inf) >= cutoff for x in k), dtype=bool,
+                                        count=len(k)).reshape(-1, N_COCO)
         return out
 
     def drop(self, det: Detections) -> Detections:

@@ -26,6 +26,17 @@ OcclusionTest = Callable[[str, NDArray[np.float64]], NDArray[np.bool_]]
 
 
 @dataclass(frozen=True)
+class FeedbackBatch:
+    """The feedback messages of one frameset by sensor id, and the points they carry as arrays:
+    uv_px (S, T, 17, 2) distorted pixels per sensor and track, sent (S, T, 17) joints in a message
+    (visible with confidence > 0) — what the echo filter remembers, without re-reading the messages."""
+
+    messages: dict[str, Feedback]
+    uv_px: NDArray[np.float64]
+    sent: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
 class ProjectedTracks:
     """Tracks in one sensor's image: uv_px (T, 17, 2), cov_px2 (T, 17, 2, 2), visible (T, 17)."""
 
@@ -43,12 +54,14 @@ def project_batch(
     z ≤ 1 cm.
     """
     S = len(cameras)
-    extra = (1,) * (xyz_world_m.ndim - 2)
-    R = np.stack([c.R_cw for c in cameras]).reshape(S, *extra, 3, 3)
-    t = np.stack([c.t_cw for c in cameras]).reshape(S, *extra, 3)
-    Kc = np.stack([c.K for c in cameras]).reshape(S, *extra, 3, 3)
-    k1, k2, p1, p2, k3 = np.moveaxis(np.stack([c.dist for c in cameras]).reshape(S, *extra, 5), -1, 0)
-    pc = np.einsum("...ij,...j->...i", R, xyz_world_m) + t
+    shape = xyz_world_m.shape[:-1]
+    R = np.stack([c.R_cw for c in cameras])
+    t = np.stack([c.t_cw for c in cameras])
+    # Intrinsics and distortion as (S, 1) columns against the (S, n) flattened points.
+    Kc = np.stack([c.K for c in cameras]).reshape(S, 9, 1)
+    k1, k2, p1, p2, k3 = np.moveaxis(np.stack([c.dist for c in cameras])[:, :5, None], 1, 0)
+    # One (n, 3) @ (3, 3) product per camera (a broadcast einsum was 3–4× slower here).
+    pc = np.matmul(xyz_world_m.reshape(S, -1, 3), np.swapaxes(R, 1, 2)) + t[:, None, :]
     z = pc[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         x, y = pc[..., 0] / z, pc[..., 1] / z
@@ -56,10 +69,10 @@ def project_batch(
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    u = Kc[..., 0, 0] * xd + Kc[..., 0, 1] * yd + Kc[..., 0, 2]
-    v = Kc[..., 1, 1] * yd + Kc[..., 1, 2]
+    u = Kc[:, 0] * xd + Kc[:, 1] * yd + Kc[:, 2]
+    v = Kc[:, 4] * yd + Kc[:, 5]
     uv = np.stack([u, v], axis=-1)
-    return np.where((z > 0.01)[..., None], uv, np.nan)
+    return np.where((z > 0.01)[..., None], uv, np.nan).reshape(*shape, 2)
 
 
 def project_unscented_multi(
@@ -133,7 +146,7 @@ def build_feedback_batch(
     xyz_m: NDArray[np.float64], cov_m2: NDArray[np.float64], conf: NDArray[np.float64], *,
     frameset_id: int, capture_time_s: Sequence[float], source_capture_time_s: Sequence[float], now_s: float,
     occlusion: OcclusionTest | None = None,
-) -> dict[str, Feedback]:
+) -> FeedbackBatch:
     """Feedback for S sensors from tracks predicted to each sensor's `capture_time_s`.
 
     xyz_m: (S, T, 17, 3), cov_m2: (S, T, 17, 3, 3) COCO joints of the T tracks as predicted for each
@@ -142,8 +155,10 @@ def build_feedback_batch(
     T = len(track_ids)
     S = len(sensor_ids)
     persons: list[list[FeedbackPerson]] = [[] for _ in range(S)]
+    uv_px, sent = np.zeros((S, T, N_COCO, 2)), np.zeros((S, T, N_COCO), bool)
     if T:
         proj = project_unscented_multi(cameras, xyz_m, cov_m2)
+        uv_px, sent = proj.uv_px, proj.visible & (conf > 0)
         occ = np.stack([occlusion(sid, xyz_m[s]) for s, sid in enumerate(sensor_ids)]) \
             if occlusion is not None else np.zeros((S, T, N_COCO), bool)
         boxes, uv, cov, c, any_vis = _person_rows(proj.uv_px, proj.cov_px2, proj.visible,
@@ -154,11 +169,12 @@ def build_feedback_batch(
             persons[s].append(FeedbackPerson.model_construct(
                 track_id=int(track_ids[t]), box_px=boxes[s][t], uv_px=uv[s][t], cov_px2=cov[s][t],
                 confidence=c[s][t], occluded=occ_l[s][t]))
-    return {sid: Feedback.model_construct(
+    messages = {sid: Feedback.model_construct(
                 frameset_id=int(frameset_id), capture_time_s=float(capture_time_s[s]),
                 source_capture_time_s=float(source_capture_time_s[s]), server_time_s=float(now_s),
                 persons=persons[s])
             for s, sid in enumerate(sensor_ids)}
+    return FeedbackBatch(messages, uv_px, sent)
 
 
 def build_feedback(
@@ -173,4 +189,4 @@ def build_feedback(
     return build_feedback_batch(
         [sensor_id], [camera], track_ids, xyz_m[None], cov_m2[None], conf, frameset_id=frameset_id,
         capture_time_s=[capture_time_s], source_capture_time_s=[source_capture_time_s], now_s=now_s,
-        occlusion=occlusion)[sensor_id]
+        occlusion=occlusion).messages[sensor_id]
