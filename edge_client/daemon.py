@@ -18,6 +18,7 @@ Local autonomy: nothing here waits for the backend. While it is away the sensor 
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import threading
@@ -171,6 +172,11 @@ class Sensor:
         capture = threading.Thread(target=self._capture, name="capture", daemon=True)
         link_task = asyncio.create_task(self.link.run(), name="link")
         status_task = asyncio.create_task(self._status_loop(), name="status")
+        # The start-up heap (modules, models, a replay's frames) lives as long as the process; out
+        # of the collector's generations, full collections stop scanning it. Measured on the live
+        # Shelf bench: 120-340 ms full collections, in phase across the sensor processes.
+        gc.collect()
+        gc.freeze()
         capture.start()
         try:
             perceive_task = asyncio.create_task(self._perceive_loop(executor), name="perceive")
