@@ -213,3 +213,9 @@ class CalibrationRunState(_Body):
     unconstrained: dict[str, str] = Field(default_factory=dict, description="camera → reason")
     applied_version: int | None = None
     error: str | None = None
+
+
+class ConsoleSession(_Body):
+    """What the web console learns once its admin token is accepted (GET /console/session)."""
+
+    viewer_url: str | None = Field(default=None, description="the 3D view, when the backend serves one")

@@ -11,8 +11,8 @@ from typing import Final
 
 from fastapi import APIRouter, HTTPException, status
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict
 
+from api.rest import ConsoleSession
 from server.deps import AdminDep, HubDep
 
 WEB_DIR: Final = Path(__file__).resolve().parents[2] / "web"
@@ -21,14 +21,6 @@ STATIC_FILES: Final = {"console.js": "text/javascript", "console.css": "text/css
 NO_CACHE: Final = {"Cache-Control": "no-cache"}
 
 router = APIRouter(tags=["console"])
-
-
-class ConsoleSession(BaseModel):
-    """What the console learns once its admin token is accepted."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    viewer_url: str | None = None  # the 3D view, when the backend serves one
 
 
 @router.get("/", include_in_schema=False)
