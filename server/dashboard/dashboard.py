@@ -71,7 +71,7 @@ class _Drawing:
         if map_source is not None:
             layers["voxel map"] = self.map.frame
         self.panel = Panel(server.gui, layers)
-        self.controls = ControlsPanel(server.gui, controls, can_record=record_dir is not None)
+        self.controls = ControlsPanel(server, controls, can_record=record_dir is not None)
         self.sensor_panel = SensorPanel(server.gui)
         self.record_dir = record_dir
         self.recording: SceneLog | None = None
@@ -91,7 +91,7 @@ class _Drawing:
 
     def follow_record_toggle(self) -> None:
         """Open or close the recording to match the checkbox (called on the drawing thread)."""
-        wanted = bool(self.controls.record.value)
+        wanted = self.controls.recording_wanted
         if wanted and self.recording is None and self.record_dir is not None:
             path = self.record_dir / f"view-{datetime.now(UTC):%Y%m%dT%H%M%SZ}.jsonl"
             self.recording = SceneLog(path)

@@ -1,4 +1,5 @@
-"""The 3D view's controls: feedback toggle, pause, record, and calibration actions over REST."""
+"""The 3D view's controls: feedback toggle, pause, record, calibration actions over REST, and the
+admin token each browser must enter before any of them acts."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ from api.rest import SceneState
 from server.dashboard import Dashboard
 from server.dashboard.controls import RestControls, run_summary
 from server.dashboard.synthetic import ring_cameras, walking_scene
+
+ADMIN_TOKEN = "admin-token-0123456789"
+LOCKED, UNLOCKED = 7, 8  # two browsers' client ids
 
 
 class FakeControls:
@@ -29,6 +33,9 @@ class FakeControls:
     def calibration(self, action: str) -> str:
         self.actions.append(action)
         return f"did {action}"
+
+    def authorised(self, token: str) -> bool:
+        return token == ADMIN_TOKEN
 
 
 @pytest.fixture
@@ -80,15 +87,60 @@ def test_without_controls_there_are_no_backend_buttons() -> None:
         dash.stop()
 
 
-def test_run_summary_reads_optional_fields() -> None:
-    assert run_summary({"id": 3, "state": "running", "cycles": 12, "residual_px": 1.234}) == \
-        "run 3 · running · 12 cycles · 1.23 px"
-    assert run_summary({"run_id": "a", "status": "done"}) == "run a · done"
+def run_state(run_id: int, status: str, cycles: int, reprojection_px: float | None = None) -> dict[str, object]:
+    return {"run_id": run_id, "status": status, "reference_camera": "cam_0", "elapsed_s": 1.0,
+            "framesets_seen": 10, "framesets_used": 8, "hypotheses_total": 4, "hypotheses_queued": 0,
+            "hypotheses_used": 3, "cycles": cycles, "reprojection_px": reprojection_px, "converged": False,
+            "cameras": []}
+
+
+def test_run_summary_reads_the_run_and_version_bodies() -> None:
+    assert run_summary(run_state(3, "running", 12, 1.234)) == "run 3 · running · 12 cycles · 1.23 px"
+    assert run_summary(run_state(4, "stopped", 0)) == "run 4 · stopped · 0 cycles"
+    assert run_summary({"version": 9, "source": "calibration_run"}) == "applied as calibration version 9"
+    assert run_summary({"detail": "odd"}) == "{'detail': 'odd'}"
+
+
+def test_every_control_waits_for_the_browsers_admin_token(dashboard: Dashboard, controls: FakeControls) -> None:
+    panel = dashboard.controls
+    assert panel.feedback is not None and panel.calibration_status is not None
+    assert not panel.unlock(LOCKED, "not-the-token") and panel.unlock(UNLOCKED, ADMIN_TOKEN)
+
+    # A locked browser's changes are put back and reach nothing.
+    panel.on_feedback(LOCKED, False)
+    panel.on_pause(LOCKED, True)
+    panel.on_record(LOCKED, True)
+    panel.on_calibration("start", LOCKED)
+    assert controls.enabled and controls.actions == []
+    assert (panel.feedback.value, panel.pause.value, panel.record.value) == (True, False, False)
+    assert not panel.paused and not panel.recording_wanted and panel.calibration_status.value == "–"
+
+    # The unlocked one acts.
+    panel.on_feedback(UNLOCKED, False)
+    panel.on_pause(UNLOCKED, True)
+    panel.on_calibration("start", UNLOCKED)
+    assert not controls.enabled and panel.paused and controls.actions == ["start"]
+    assert panel.calibration_status.value == "did start"
+
+    # A wrong token later locks that browser again.
+    assert not panel.unlock(UNLOCKED, "guess")
+    panel.on_calibration("stop", UNLOCKED)
+    assert controls.actions == ["start"]
+
+
+def test_without_backend_controls_the_view_controls_need_no_token() -> None:
+    dash = Dashboard(host="127.0.0.1", port=0)
+    dash.start()
+    try:
+        dash.controls.on_pause(LOCKED, True)
+        assert dash.controls.paused
+    finally:
+        dash.stop()
 
 
 def rest_controls(handler: httpx.MockTransport) -> RestControls:
     state = {"feedback": True}
-    return RestControls("http://backend:8000", "admin-token-0123456789", lambda: state["feedback"],
+    return RestControls("http://backend:8000", ADMIN_TOKEN, lambda: state["feedback"],
                         lambda on: state.update(feedback=on), transport=handler)
 
 
@@ -98,14 +150,16 @@ def test_rest_controls_start_stop_apply_with_the_admin_token() -> None:
     def handle(request: httpx.Request) -> httpx.Response:
         seen.append((request.method, request.url.path, request.headers["authorization"]))
         if request.url.path.endswith("/runs"):
-            return httpx.Response(201, json={"id": 5, "state": "running", "cycles": 0})
-        return httpx.Response(200, json={"id": 5, "state": request.url.path.rsplit("/", 1)[1]})
+            return httpx.Response(201, json=run_state(5, "running", 0))
+        if request.url.path.endswith("/apply"):
+            return httpx.Response(200, json={"version": 2})
+        return httpx.Response(200, json=run_state(5, "stopped", 3, 0.8))
 
     c = rest_controls(httpx.MockTransport(handle))
     assert c.calibration("stop") == "no run started from this view"
     assert c.calibration("start") == "run 5 · running · 0 cycles"
-    assert c.calibration("stop") == "run 5 · stop"
-    assert c.calibration("apply") == "run 5 · apply"
+    assert c.calibration("stop") == "run 5 · stopped · 3 cycles · 0.80 px"
+    assert c.calibration("apply") == "applied as calibration version 2"
     assert [p for _, p, _ in seen] == ["/api/v1/calibration/runs", "/api/v1/calibration/runs/5/stop",
                                       "/api/v1/calibration/runs/5/apply"]
     assert {a for _, _, a in seen} == {"Bearer admin-token-0123456789"}
@@ -118,3 +172,4 @@ def test_rest_controls_report_http_errors() -> None:
     assert c.calibration("start").startswith("start: HTTP 404")
     c.set_feedback_enabled(False)
     assert c.feedback_enabled() is False
+    assert c.authorised(ADMIN_TOKEN) and c.authorised(f" {ADMIN_TOKEN}\n") and not c.authorised("")
