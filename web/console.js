@@ -32,7 +32,15 @@ function cell(row, text, className) {
   return td;
 }
 const fixed = (x, digits) => (x === null || x === undefined ? "–" : Number(x).toFixed(digits));
-const pick = (obj, ...keys) => { for (const k of keys) if (obj?.[k] !== undefined && obj[k] !== null) return obj[k]; return null; };
+
+// Whether `body` already shows `data`; otherwise remembers it. Tables are redrawn only on change, so
+// a button is not replaced under the pointer by the next poll.
+function unchanged(body, data) {
+  const key = JSON.stringify(data);
+  if (body.dataset.shown === key) return true;
+  body.dataset.shown = key;
+  return false;
+}
 
 function button(label, onClick) {
   const b = document.createElement("button");
@@ -98,48 +106,91 @@ async function refreshSensors() {
   $("sensors-status").textContent = `${sensors.length} sensors · updated ${new Date().toLocaleTimeString()}`;
 }
 
-// Calibration runs: the current run is polled and its residual per poll plotted.
-let currentRun = null;
-let residualHistory = [];
+// ---- calibration runs ------------------------------------------------------------------------
+// Bodies: api.rest.CalibrationRunState / CameraCalibrationState / CalibrationVersionInfo. The page
+// polls GET /calibration/runs/{id} with the other requests (one authenticated path, nothing to
+// reconnect) and keeps one point per optimisation cycle for the plots.
+let currentRun = null;      // run_id shown in "run-current"
+let cycleHistory = [];      // [{cycle, reprojection_px, sigma_mm: {sensor_id: mm}}]
 
-function runId(run) { return pick(run, "id", "run_id"); }
+const PLOT_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
 
-function plotResiduals() {
-  const svg = $("run-plot");
+// One polyline per series (name → values, NaN for gaps), all on one y scale from 0 to the max.
+function plotSeries(svg, series) {
   svg.replaceChildren();
-  const values = residualHistory.filter((v) => Number.isFinite(v));
-  if (values.length < 1) return;
-  const max = Math.max(...values) || 1;
-  const points = values.map((v, i) => `${(i / Math.max(1, values.length - 1)) * 396 + 2},${118 - (v / max) * 110}`);
-  const line = document.createElementNS("http://www.w3.org/2000/svg", "polyline");
-  line.setAttribute("points", points.join(" "));
-  line.setAttribute("fill", "none");
-  line.setAttribute("stroke", "#1f77b4");
-  line.setAttribute("stroke-width", "2");
-  svg.append(line);
-  svg.dataset.points = String(values.length);
+  const all = Object.values(series).flat().filter(Number.isFinite);
+  svg.dataset.points = String(Math.max(0, ...Object.values(series).map((v) => v.filter(Number.isFinite).length)));
+  if (!all.length) return;
+  const max = Math.max(...all) || 1;
+  Object.entries(series).forEach(([name, values], k) => {
+    const points = values.map((v, i) => [i, v]).filter(([, v]) => Number.isFinite(v))
+      .map(([i, v]) => `${(i / Math.max(1, values.length - 1)) * 396 + 2},${118 - (v / max) * 104}`);
+    const line = document.createElementNS("http://www.w3.org/2000/svg", "polyline");
+    line.setAttribute("points", points.join(" "));
+    line.setAttribute("fill", "none");
+    line.setAttribute("stroke", PLOT_COLOURS[k % PLOT_COLOURS.length]);
+    line.setAttribute("stroke-width", "2");
+    const title = document.createElementNS("http://www.w3.org/2000/svg", "title");
+    title.textContent = name;
+    line.append(title);
+    svg.append(line);
+  });
+  const label = document.createElementNS("http://www.w3.org/2000/svg", "text");
+  label.setAttribute("x", "4"); label.setAttribute("y", "12"); label.setAttribute("font-size", "10");
+  label.textContent = `max ${max.toFixed(1)}`;
+  svg.append(label);
+}
+
+function recordCycle(run) {
+  const last = cycleHistory[cycleHistory.length - 1];
+  if (run.cycles === 0 || (last && last.cycle === run.cycles)) return;
+  const sigma = Object.fromEntries(run.cameras.filter((c) => c.constrained).map((c) => [c.sensor_id, c.sigma_position_m * 1e3]));
+  cycleHistory.push({ cycle: run.cycles, reprojection_px: run.reprojection_px ?? NaN, sigma_mm: sigma });
 }
 
 function showRun(run) {
   $("run-current").hidden = false;
-  $("run-id").textContent = runId(run);
-  $("run-state").textContent = pick(run, "state", "status") ?? "?";
-  $("run-cycles").textContent = pick(run, "cycles") ?? 0;
-  $("run-hypotheses").textContent = pick(run, "hypotheses_used", "hypotheses") ?? 0;
-  const residual = pick(run, "residual_px", "reprojection_error_px");
-  $("run-residual").textContent = fixed(residual, 2);
-  residualHistory.push(residual === null ? NaN : Number(residual));
-  plotResiduals();
+  $("run-id").textContent = run.run_id;
+  $("run-state").textContent = run.status + (run.error ? ` (${run.error})` : "");
+  $("run-cycles").textContent = run.cycles;
+  $("run-framesets").textContent = `${run.framesets_used} / ${run.framesets_seen}`;
+  $("run-hypotheses").textContent = run.hypotheses_used;
+  $("run-elapsed").textContent = fixed(run.elapsed_s, 0);
+  $("run-residual").textContent = fixed(run.reprojection_px, 2);
+  $("run-stop").disabled = run.status !== "running";
+  $("run-apply").disabled = run.status === "applied" || run.status === "failed" || run.cycles === 0;
+  recordCycle(run);
+  plotSeries($("run-plot"), { reprojection: cycleHistory.map((p) => p.reprojection_px) });
+  const cameraIds = run.cameras.map((c) => c.sensor_id);
+  plotSeries($("sigma-plot"), Object.fromEntries(cameraIds.map((id) => [id, cycleHistory.map((p) => p.sigma_mm[id] ?? NaN)])));
   const body = $("run-cameras").tBodies[0];
+  if (unchanged(body, run.cameras)) return;
   body.replaceChildren();
-  const cameras = pick(run, "cameras") ?? {};
-  const entries = Array.isArray(cameras) ? cameras.map((c) => [c.sensor_id, c]) : Object.entries(cameras);
-  for (const [sensorId, c] of entries) {
+  for (const c of run.cameras) {
     const row = body.insertRow();
-    cell(row, sensorId);
-    const sigmaM = pick(c, "sigma_position_m", "position_sigma_m");
-    cell(row, sigmaM === null ? "–" : fixed(sigmaM * 1e3, 1), "num");
-    cell(row, fixed(pick(c, "sigma_rotation_deg", "rotation_sigma_deg"), 2), "num");
+    row.dataset.sensorId = c.sensor_id;
+    row.style.color = PLOT_COLOURS[cameraIds.indexOf(c.sensor_id) % PLOT_COLOURS.length];
+    cell(row, c.sensor_id);
+    cell(row, c.constrained ? "yes" : "no");
+    cell(row, fixed(c.sigma_position_m * 1e3, 1), "num");
+    cell(row, fixed(c.sigma_rotation_deg, 2), "num");
+    cell(row, String(c.observations), "num");
+    cell(row, c.reason || "");
+  }
+}
+
+function selectRun(id) { currentRun = id; cycleHistory = []; }
+
+function renderRuns(runs) {
+  const body = $("runs-table").tBodies[0];
+  if (unchanged(body, runs.map((r) => [r.run_id, r.status, r.cycles, r.reprojection_px, r.applied_version]))) return;
+  body.replaceChildren();
+  for (const run of runs) {
+    const row = body.insertRow();
+    row.dataset.runId = run.run_id;
+    cell(row, run.run_id, "num"); cell(row, run.status); cell(row, run.cycles, "num");
+    cell(row, fixed(run.reprojection_px, 2), "num"); cell(row, run.applied_version ?? "", "num");
+    row.insertCell().append(button("show", () => { selectRun(run.run_id); showRun(run); }));
   }
 }
 
@@ -147,14 +198,8 @@ async function refreshCalibration() {
   try {
     const runs = await api(`${API}/calibration/runs`);
     $("calibration-unavailable").hidden = true;
-    const body = $("runs-table").tBodies[0];
-    body.replaceChildren();
-    for (const run of runs) {
-      const row = body.insertRow();
-      cell(row, runId(run)); cell(row, pick(run, "state", "status") ?? "?");
-      cell(row, pick(run, "cycles") ?? 0, "num"); cell(row, fixed(pick(run, "residual_px", "reprojection_error_px"), 2), "num");
-      row.insertCell().append(button("show", () => { currentRun = runId(run); residualHistory = []; }));
-    }
+    renderRuns(runs);
+    if (currentRun === null && runs.length) selectRun(runs[runs.length - 1].run_id);
     if (currentRun !== null) showRun(await api(`${API}/calibration/runs/${currentRun}`));
   } catch (e) {
     const note = $("calibration-unavailable");
@@ -164,31 +209,40 @@ async function refreshCalibration() {
   await refreshVersions();
 }
 
+// Rolling back is activating an earlier version: the history is every version ever stored.
 async function refreshVersions() {
   let versions;
   try { versions = await api(`${API}/calibrations`); } catch { return; }
   const body = $("versions-table").tBodies[0];
+  if (unchanged(body, versions.map((v) => [v.version, v.active]))) return;
   body.replaceChildren();
-  for (const v of versions) {
+  for (const v of [...versions].reverse()) {
     const row = body.insertRow();
-    cell(row, v.version, "num"); cell(row, v.source); cell(row, v.created_at);
-    cell(row, fixed(v.residual_px, 2), "num"); cell(row, v.active ? "active" : "");
+    row.dataset.version = v.version;
+    row.className = v.active ? "active" : "";
+    cell(row, v.version, "num"); cell(row, v.source); cell(row, new Date(v.created_at).toLocaleString());
+    cell(row, fixed(v.residual_px, 2), "num"); cell(row, v.active ? "active" : ""); cell(row, v.note || "");
     const td = row.insertCell();
-    if (!v.active) td.append(button("activate", () => runAction(`${API}/calibrations/${v.version}/activate`)));
+    if (!v.active) {
+      td.append(button("roll back to this", async () => {
+        const info = await runAction(`${API}/calibrations/${v.version}/activate`);
+        if (info) { $("run-message").textContent = `version ${info.version} is active`; refreshVersions(); }
+      }));
+    }
   }
 }
 
 async function runAction(path, body) {
   $("run-message").textContent = "";
   try {
-    const result = await api(path, { method: "POST", body: body === undefined ? undefined : JSON.stringify(body) });
-    return result;
+    return await api(path, { method: "POST", body: body === undefined ? undefined : JSON.stringify(body) });
   } catch (e) {
     $("run-message").textContent = e.message;
     return null;
   }
 }
 
+// api.rest.CalibrationRunCreate; empty fields are left to the backend's defaults.
 function runSettings(form) {
   const data = new FormData(form);
   const settings = { auto_stop: data.get("auto_stop") === "on" };
@@ -196,29 +250,41 @@ function runSettings(form) {
     const value = data.get(key);
     if (value !== null && value !== "") settings[key] = Number(value);
   }
+  const reference = String(data.get("reference_camera") || "").trim();
+  if (reference) settings.reference_camera = reference;
   return settings;
 }
 
-// ---- map snapshots ----------------------------------------------------------------------------
+// ---- map ------------------------------------------------------------------------------------
+// api.rest.MapInfo and MapSnapshotInfo. There is no route that returns a stored snapshot, so
+// "download" exports the live map as PLY.
 async function refreshMap() {
-  let snapshots;
+  let info, snapshots;
   try {
-    snapshots = await api(`${API}/map/snapshots`);
+    [info, snapshots] = await Promise.all([api(`${API}/map`), api(`${API}/map/snapshots`)]);
     $("map-unavailable").hidden = true;
   } catch (e) {
     $("map-unavailable").hidden = false;
-    $("map-unavailable").textContent = e.status === 404 ? "map snapshots are not available on this backend" : e.message;
+    $("map-unavailable").textContent = e.status === 404 ? "the map is not available on this backend" : e.message;
     return;
   }
+  $("map-summary").textContent = `live map: ${info.occupied} occupied of ${info.voxels} voxels` +
+    ` (${(info.voxel_m * 100).toFixed(0)} cm) · ${info.clouds_integrated} clouds integrated, ${info.clouds_dropped} dropped`;
   const body = $("snapshots-table").tBodies[0];
+  if (unchanged(body, snapshots)) return;
   body.replaceChildren();
   for (const s of snapshots) {
     const row = body.insertRow();
-    const id = pick(s, "id", "snapshot_id");
-    cell(row, id); cell(row, pick(s, "created_at") ?? ""); cell(row, pick(s, "voxels", "n_voxels") ?? "–", "num");
-    const bytes = pick(s, "size_bytes", "bytes");
-    cell(row, bytes === null ? "–" : fixed(bytes / 1e3, 1), "num");
-    row.insertCell().append(button("download", () => download(`${API}/map/snapshots/${id}`, `map-snapshot-${id}`)));
+    row.dataset.snapshotId = s.id;
+    cell(row, s.id, "num"); cell(row, s.name); cell(row, new Date(s.created_at).toLocaleString());
+    cell(row, s.meta.voxels ?? "–", "num"); cell(row, s.meta.occupied ?? "–", "num");
+    cell(row, typeof s.meta.bytes === "number" ? fixed(s.meta.bytes / 1e3, 1) : "–", "num");
+    row.insertCell().append(button("restore into the live map", async () => {
+      try {
+        const restored = await api(`${API}/map/snapshots/${s.id}/restore`, { method: "POST" });
+        $("map-message").textContent = `restored snapshot ${s.id}: ${restored.occupied} occupied voxels`;
+      } catch (e) { $("map-message").textContent = e.message; }
+    }));
   }
 }
 
@@ -228,8 +294,10 @@ async function download(path, filename) {
   if (!r.ok) { $("map-message").textContent = `download failed: HTTP ${r.status}`; return; }
   const url = URL.createObjectURL(await r.blob());
   const a = Object.assign(document.createElement("a"), { href: url, download: filename });
+  document.body.append(a);
   a.click();
-  URL.revokeObjectURL(url);
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10000);  // after the browser has taken the blob
 }
 
 // ---- wiring ---------------------------------------------------------------------------------
@@ -244,21 +312,24 @@ document.addEventListener("DOMContentLoaded", () => {
   $("run-form").addEventListener("submit", async (event) => {
     event.preventDefault();
     const run = await runAction(`${API}/calibration/runs`, runSettings(event.target));
-    if (run) { currentRun = runId(run); residualHistory = []; showRun(run); }
+    if (run) { selectRun(run.run_id); showRun(run); }
   });
   $("run-stop").addEventListener("click", () => currentRun !== null && runAction(`${API}/calibration/runs/${currentRun}/stop`));
   $("run-apply").addEventListener("click", async () => {
     if (currentRun === null) return;
-    const result = await runAction(`${API}/calibration/runs/${currentRun}/apply`);
-    if (result) $("run-message").textContent = `applied as calibration version ${pick(result, "version") ?? "?"}`;
+    const info = await runAction(`${API}/calibration/runs/${currentRun}/apply`);
+    if (info) { $("run-message").textContent = `applied as calibration version ${info.version}`; refreshVersions(); }
   });
   $("snapshot-save").addEventListener("click", async () => {
     try {
-      const s = await api(`${API}/map/snapshots`, { method: "POST" });
-      $("map-message").textContent = `saved snapshot ${pick(s, "id", "snapshot_id") ?? ""}`;
+      const name = $("snapshot-name").value.trim() || "console";
+      const s = await api(`${API}/map/snapshots`, { method: "POST", body: JSON.stringify({ name }) });
+      $("map-message").textContent = `saved snapshot ${s.id}`;
       refreshMap();
     } catch (e) { $("map-message").textContent = e.message; }
   });
+  $("map-download").addEventListener("click", () =>
+    download(`${API}/map/voxels?format=ply`, `smartedge-map-${new Date().toISOString().replace(/[:.]/g, "")}.ply`));
   window.addEventListener("hashchange", route);
   if (sessionStorage.getItem(TOKEN_KEY)) checkSession().catch((e) => logout(e.message));
 });

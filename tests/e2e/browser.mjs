@@ -1,6 +1,7 @@
 // Drives Debian's /usr/bin/chromium with playwright-core for the e2e tests; prints one JSON line.
 //   node browser.mjs console-sensors     '{"url": "...", "token": "...", "sensors": ["cam_0", ...], "shot": "..."}'
 //   node browser.mjs console-calibration '{"url": "...", "token": "...", "shot": "..."}'
+//   node browser.mjs console-map         '{"url": "...", "token": "...", "name": "...", "shot": "..."}'
 //   node browser.mjs viewer              '{"url": "...", "shot": "...", "settle_ms": 8000}'
 //   node browser.mjs hold                '{"url": "...", "hold_ms": 20000}'   (keeps a viewer tab open)
 // Exit code 0 with {"ok": true, ...} or 1 with {"ok": false, "error": "..."}; the Python tests assert.
@@ -44,21 +45,63 @@ async function consoleSensors(page, { url, token, sensors, shot }) {
   return { wrong, before, rows, viewerHref };
 }
 
+// Start a run, watch its cycles move, apply it, find the new version in the history, roll back.
 async function consoleCalibration(page, { url, token, shot }) {
   await login(page, url, token);
   await page.click('a[href="#calibration"]');
   await page.waitForSelector("#run-form", { state: "visible" });
+  // The demo's cameras hold a calibration version already (their poses, stored at start).
+  await page.waitForSelector("#versions-table tr.active", { timeout: 10000 });
+  const versionsBefore = await page.$$eval("#versions-table tbody tr", (trs) => trs.map((tr) => Number(tr.dataset.version)));
+  const activeBefore = await page.getAttribute("#versions-table tr.active", "data-version");
   await page.click("#run-start");
   await page.waitForSelector("#run-current", { state: "visible", timeout: 15000 });
-  const first = { cycles: await page.textContent("#run-cycles"), state: await page.textContent("#run-state") };
-  // Progress: the cycle count must move while the run works on the live streams.
-  await page.waitForFunction((c0) => document.querySelector("#run-cycles").textContent !== c0, first.cycles,
-    { timeout: 60000, polling: 500 });
+  const first = { runId: await page.textContent("#run-id"), cycles: await page.textContent("#run-cycles"),
+    state: await page.textContent("#run-state") };
+  // Progress: two optimisation cycles on the live streams, each a point in the plots.
+  await page.waitForFunction(() => Number(document.querySelector("#run-cycles").textContent) >= 2,
+    null, { timeout: 120000, polling: 500 });
   const later = { cycles: await page.textContent("#run-cycles"), state: await page.textContent("#run-state"),
-    plotPoints: await page.getAttribute("#run-plot", "data-points") };
+    residual: await page.textContent("#run-residual"),
+    plotPoints: Number(await page.getAttribute("#run-plot", "data-points")),
+    sigmaPoints: Number(await page.getAttribute("#sigma-plot", "data-points")),
+    cameras: await page.$$eval("#run-cameras tbody tr", (trs) => trs.map((tr) => [...tr.cells].map((td) => td.textContent))) };
+  await page.click("#run-apply");
+  await page.waitForFunction(() => /^applied as calibration version \d+$/.test(document.querySelector("#run-message").textContent),
+    null, { timeout: 20000 });
+  const applied = Number((await page.textContent("#run-message")).split(" ").pop());
+  await page.waitForSelector(`#versions-table tr.active[data-version="${applied}"]`, { timeout: 10000 });
+  await page.waitForFunction(() => document.querySelector("#run-state").textContent === "applied", null, { timeout: 10000 });
   await page.screenshot({ path: shot, fullPage: true });
-  await page.click("#run-stop");
-  return { first, later };
+  // Roll back to the version that was active before the run.
+  await page.click(`#versions-table tr[data-version="${activeBefore}"] button`);
+  await page.waitForSelector(`#versions-table tr.active[data-version="${activeBefore}"]`, { timeout: 10000 });
+  const versionsAfter = await page.$$eval("#versions-table tbody tr", (trs) => trs.map((tr) => Number(tr.dataset.version)));
+  return { first, later, versionsBefore, activeBefore: Number(activeBefore), applied, versionsAfter,
+    runsRow: await page.$$eval(`#runs-table tr[data-run-id="${first.runId}"] td`, (tds) => tds.map((td) => td.textContent)) };
+}
+
+// List snapshots, save one, download the live map as PLY.
+async function consoleMap(page, { url, token, name, shot }) {
+  await login(page, url, token);
+  await page.click('a[href="#map"]');
+  await page.waitForFunction(() => document.querySelector("#map-summary").textContent !== "", null, { timeout: 10000 });
+  const rowsBefore = await page.locator("#snapshots-table tbody tr").count();
+  await page.fill("#snapshot-name", name);
+  await page.click("#snapshot-save");
+  await page.waitForFunction((n) => document.querySelectorAll("#snapshots-table tbody tr").length === n + 1,
+    rowsBefore, { timeout: 15000 });
+  const message = await page.textContent("#map-message");
+  const rows = await page.$$eval("#snapshots-table tbody tr", (trs) => trs.map((tr) => ({
+    id: Number(tr.dataset.snapshotId), cells: [...tr.cells].map((td) => td.textContent) })));
+  const [download] = await Promise.all([page.waitForEvent("download", { timeout: 15000 }), page.click("#map-download")]);
+  const stream = await download.createReadStream();
+  const chunks = [];
+  for await (const chunk of stream) chunks.push(chunk);
+  const ply = Buffer.concat(chunks);
+  await page.screenshot({ path: shot, fullPage: true });
+  return { summary: await page.textContent("#map-summary"), rowsBefore, message, rows,
+    download: { filename: download.suggestedFilename(), bytes: ply.length, header: ply.subarray(0, 400).toString("latin1") } };
 }
 
 async function viewer(page, { url, shot, settle_ms }) {
@@ -76,7 +119,8 @@ async function hold(page, { url, hold_ms }) {
   return {};
 }
 
-const SCENARIOS = { "console-sensors": consoleSensors, "console-calibration": consoleCalibration, viewer, hold };
+const SCENARIOS = { "console-sensors": consoleSensors, "console-calibration": consoleCalibration, "console-map": consoleMap,
+  viewer, hold };
 
 const [name, json] = process.argv.slice(2);
 const browser = await chromium.launch({ executablePath: CHROMIUM, args: ARGS });
