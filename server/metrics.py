@@ -9,9 +9,10 @@ from __future__ import annotations
 import bisect
 import math
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Final, Protocol
 
 from api.rest import SceneState, SensorInfo
 
@@ -87,6 +88,26 @@ class MetricsSnapshot:
     viewer_connections: int
     fusion_s: HistogramSnapshot
     feedback_latency_s: HistogramSnapshot
+    process_cpu_s: float = 0.0
+    thread_cpu_s: Mapping[str, float] = field(default_factory=dict)
+
+
+# The backend's long-lived worker threads, by their thread names: CPU seconds of each show what
+# competes with fusion (e.g. the 3D view's feeder while a browser watches).
+WATCHED_THREADS: Final = ("pipeline", "dashboard-feeder", "mapper")
+
+
+def thread_cpu_seconds(names: Sequence[str] = WATCHED_THREADS) -> dict[str, float]:
+    """CPU seconds (user + system) each live thread of these names has used, read from its POSIX
+    CPU clock; threads that are not running are left out."""
+    out: dict[str, float] = {}
+    for thread in threading.enumerate():
+        if thread.name in names and thread.ident is not None:
+            try:
+                out[thread.name] = time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+            except OSError:  # exited between enumerate() and the read
+                continue
+    return out
 
 
 class MetricsSource(Protocol):
@@ -111,6 +132,7 @@ def snapshot(source: MetricsSource, sensors: Sequence[SensorInfo]) -> MetricsSna
         sensor_connections=source.connected_count, viewer_connections=source.viewer_connections,
         fusion_s=source.metrics.fusion_s.snapshot(),
         feedback_latency_s=source.metrics.feedback_latency_s.snapshot(),
+        process_cpu_s=time.process_time(), thread_cpu_s=thread_cpu_seconds(),
     )
 
 
@@ -165,6 +187,10 @@ def exposition(m: MetricsSnapshot) -> str:
                  [("", {"kind": "sensor"}, float(m.sensor_connections)),
                   ("", {"kind": "viewer"}, float(m.viewer_connections))]),
         *_histogram("smartedge_fusion_seconds", "Pipeline time per frameset.", m.fusion_s),
+        *_family("process_cpu_seconds_total", "counter", "CPU seconds of the backend process, all threads.",
+                 [("", {}, m.process_cpu_s)]),
+        *_family("smartedge_thread_cpu_seconds_total", "counter", "CPU seconds of the backend's worker threads.",
+                 [("", {"thread": name}, cpu_s) for name, cpu_s in sorted(m.thread_cpu_s.items())]),
         *_histogram("smartedge_feedback_latency_seconds",
                     "Capture to feedback sent, server clock, per feedback message.", m.feedback_latency_s),
     ]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 import math
 import re
+import threading
+import time
 
 import httpx
 import pytest
@@ -17,6 +19,7 @@ from server.metrics import (
     MetricsSnapshot,
     SensorSample,
     exposition,
+    thread_cpu_seconds,
 )
 from server.settings import Settings
 
@@ -58,8 +61,11 @@ def test_exposition_of_a_snapshot() -> None:
     text = exposition(MetricsSnapshot(
         sensors=[SensorSample('cam "1"', 29.5, 3, 1, True)], pipeline_dropped_total=2, active_tracks=4,
         sensor_connections=1, viewer_connections=2, fusion_s=m.fusion_s.snapshot(),
-        feedback_latency_s=m.feedback_latency_s.snapshot()))
+        feedback_latency_s=m.feedback_latency_s.snapshot(), process_cpu_s=1.5,
+        thread_cpu_s={"pipeline": 0.25}))
     samples = parse(text)
+    assert samples["process_cpu_seconds_total"] == 1.5
+    assert samples['smartedge_thread_cpu_seconds_total{thread="pipeline"}'] == 0.25
     assert samples['smartedge_percepts_per_second{sensor="cam \\"1\\""}'] == 29.5
     assert samples['smartedge_dropped_messages_total{source="sensor",sensor="cam \\"1\\""}'] == 3
     assert samples['smartedge_dropped_messages_total{source="pipeline"}'] == 2
@@ -94,3 +100,23 @@ def test_metrics_route(server_settings: Settings) -> None:
         assert samples['smartedge_fusion_seconds_bucket{le="0.033"}'] == 1
         assert samples['smartedge_websocket_connections{kind="sensor"}'] == 0
     asyncio.run(main())
+
+
+def test_thread_cpu_seconds_reads_a_busy_thread_by_name() -> None:
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            sum(range(1000))
+
+    thread = threading.Thread(target=spin, name="metrics-test-spin", daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.3)
+        cpu = thread_cpu_seconds(("metrics-test-spin", "not-running"))
+    finally:
+        stop.set()
+        thread.join()
+    assert set(cpu) == {"metrics-test-spin"}
+    assert 0.02 < cpu["metrics-test-spin"] < 0.4  # 0.3 s wall, sharing the GIL with this test
+    assert thread_cpu_seconds(("metrics-test-spin",)) == {}
