@@ -22,6 +22,8 @@ _HTTP_STATUS = {
 
 @router.get("")
 async def list_sensors(hub: HubDep, session: SessionDep) -> list[SensorInfo]:
+    """Open to read, like /scene, /cameras and /map: every read of the API is open and every write
+    needs the admin token; a token on this one list would hide nothing the others show."""
     return hub.sensor_infos(session)
 
 
