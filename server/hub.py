@@ -78,6 +78,8 @@ class Hub:
         self._worker = PipelineWorker(pipeline, self._from_worker, settings.pipeline_queue_len)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._ticker: asyncio.Task[None] | None = None
+        self._deadline: asyncio.TimerHandle | None = None  # poll when the open frameset times out
+        self._deadline_s: float | None = None
         self._scene_log = SceneLog(settings.scene_log_path) if settings.scene_log_path else None
         self._dashboard: Any = None
         self._feeder: Any = None
@@ -113,6 +115,8 @@ class Hub:
             self._ticker.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._ticker
+        if self._deadline is not None:
+            self._deadline.cancel()
         await asyncio.to_thread(self._worker.stop)
         await asyncio.to_thread(self.mapping.stop)
         if self._feeder is not None:
@@ -253,6 +257,7 @@ class Hub:
                     log.exception(kv("frameset_listener_failed", frameset_id=fs.frameset_id))
             delays = {sid: self.pipeline_delay_s(sid) for sid in fs.views}
             self._worker.submit(Job(fs, dict(self.cameras), delays))
+        self._arm_deadline()
 
     def _start_dashboard(self) -> None:
         from server.dashboard import Dashboard, DashboardFeeder
@@ -306,6 +311,12 @@ class Hub:
                 self._loop.call_soon_threadsafe(self._deliver, output)
 
     def _deliver(self, output: FusionOutput) -> None:
+        # Feedback first: it is what the sensors' latency waits for; the rest is bookkeeping.
+        if self.feedback_enabled:
+            for sid, feedback in output.feedback.items():
+                link = self._links.get(sid)
+                if link is not None:
+                    link.send(feedback)
         self.scene = output.scene.model_copy(update={"fusion_ms": output.fusion_ms})
         self.fusion_ms = output.fusion_ms
         self.metrics.fusion_s.observe(output.fusion_ms / 1e3)
@@ -314,16 +325,27 @@ class Hub:
             # Fresh dict copies: the feeder reads them later on its own thread.
             self._feeder.submit(dict(self.cameras), self.scene, self.camera_status(time.time()),
                                 dict(self._latest_percepts), dict(self._latest_feedback))
-        if not self.feedback_enabled:
+
+    def _arm_deadline(self) -> None:
+        """Poll the sync exactly when its open frameset times out. (A fixed tick of max_wait/4 added
+        up to 7.5 ms to every frameset that waited for a missing view.)"""
+        deadline_s = self.sync.deadline_s()
+        if deadline_s == self._deadline_s:
             return
-        for sid, feedback in output.feedback.items():
-            link = self._links.get(sid)
-            if link is not None:
-                link.send(feedback)
+        if self._deadline is not None:
+            self._deadline.cancel()
+            self._deadline = None
+        self._deadline_s = deadline_s
+        if deadline_s is not None and self._loop is not None and not self._loop.is_closed():
+            self._deadline = self._loop.call_later(max(0.0, deadline_s - time.time()), self._on_deadline)
+
+    def _on_deadline(self) -> None:
+        self._deadline, self._deadline_s = None, None
+        self._submit(self.sync.poll(time.time()))  # re-arms for whatever is open next
 
     async def _tick(self) -> None:
-        # Polls the sync often enough that a frameset waits at most ~max_wait + period/4.
-        period_s = max(0.002, self.settings.frameset_max_wait_s / 4)
+        # A safety net only: the deadline timer emits timed-out framesets on time; this catches a
+        # sensor going inactive while nothing else happens.
         while True:
-            await asyncio.sleep(period_s)
+            await asyncio.sleep(self.settings.frameset_max_wait_s)
             self._submit(self.sync.poll(time.time()))

@@ -127,6 +127,11 @@ class FrameSync:
             return [self._emit(now_s)]
         return []
 
+    def deadline_s(self) -> float | None:
+        """The time (server clock) by which `poll` emits the open frameset even if views are missing;
+        None when nothing is open. The hub polls exactly then instead of on a fixed tick."""
+        return None if self._open is None else self._open.first_arrival_s + self.max_wait_s
+
     def remove_sensor(self, sensor_id: str, now_s: float) -> list[Frameset]:
         """A sensor disconnected: stop waiting for it (its view already in the open frameset stays)."""
         self._tracks.pop(sensor_id, None)

@@ -99,6 +99,20 @@ def test_missing_sensor_times_out_after_max_wait() -> None:
     assert fs.late_sensor_ids == ("b",)
 
 
+def test_deadline_is_when_the_open_frameset_times_out() -> None:
+    sync = make_sync()
+    assert sync.sync.deadline_s() is None
+    streaming(sync, ["a", "b"], [0.0, 0.033])
+    assert sync.sync.deadline_s() is None  # both views came in: emitted, nothing open
+    sync.add(view("a", 0.067, 0.068), 0.068)
+    deadline = sync.sync.deadline_s()
+    assert deadline == pytest.approx(T0_S + 0.068 + WAIT_S)
+    assert sync.sync.poll(deadline - 1e-4) == []
+    (fs,) = sync.sync.poll(deadline)
+    assert sensors_of(fs) == ["a"]
+    assert sync.sync.deadline_s() is None
+
+
 def test_late_view_is_dropped_and_counted_without_revisions() -> None:
     sync = make_sync()
     sync.sync.revise_late = False
