@@ -82,7 +82,12 @@ def _undistort_jacobian(
     Jd[..., 0, 1] = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
     Jd[..., 1, 0] = Jd[..., 0, 1]
     Jd[..., 1, 1] = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
-    return np.linalg.inv(K[..., :2, :2] @ Jd)
+    A = K[..., :2, :2] @ Jd
+    # Closed-form 2×2 inverse (np.linalg.inv's per-matrix LAPACK call dominated at 17·N matrices).
+    inv = np.empty_like(A)
+    inv[..., 0, 0], inv[..., 1, 1] = A[..., 1, 1], A[..., 0, 0]
+    inv[..., 0, 1], inv[..., 1, 0] = -A[..., 0, 1], -A[..., 1, 0]
+    return inv / (A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0])[..., None, None]
 
 
 def _floats(rows: list[list[float]] | list[list[list[float]]], shape: tuple[int, ...]) -> NDArray[np.float64]:
@@ -106,9 +111,12 @@ def stack_detections(frameset: Frameset, cameras: Mapping[str, CameraModel]) -> 
     c = _floats([p.cov_px2 for _, p in persons], (N, N_COCO, 3))
     conf = _floats([p.confidence for _, p in persons], (N, N_COCO))
     zero = [0.0] * N_COCO
-    depth = _floats([p.depth_m if p.depth_m is not None else zero for _, p in persons], (N, N_COCO))
-    depth_sigma = _floats([p.depth_sigma_m if p.depth_sigma_m is not None else zero for _, p in persons],
-                          (N, N_COCO))
+    if any(p.depth_m is not None or p.depth_sigma_m is not None for _, p in persons):
+        depth = _floats([p.depth_m if p.depth_m is not None else zero for _, p in persons], (N, N_COCO))
+        depth_sigma = _floats([p.depth_sigma_m if p.depth_sigma_m is not None else zero
+                               for _, p in persons], (N, N_COCO))
+    else:  # no sensor sent depth (the common case): skip flattening N rows of zeros twice
+        depth, depth_sigma = np.zeros((N, N_COCO)), np.zeros((N, N_COCO))
     xn = np.empty_like(uv)
     for v, cam in enumerate(cams):  # one undistortion call per camera
         rows = view == v

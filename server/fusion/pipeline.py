@@ -202,7 +202,9 @@ class FusionPipeline:
         out = []
         for i, tr in enumerate(tracks):
             v = tr.v[PELVIS]
-            out.append(Person3D(
+            # model_construct: every field is built here from finite-checked arrays (ok masks, the
+            # velocity's isfinite); validating 19×3 nested floats per person cost ~0.1 ms on Shelf.
+            out.append(Person3D.model_construct(
                 track_id=tr.track_id,
                 joints_xyz_m=[xs[i][j] if oks[i][j] else None for j in range(N_BODY)],
                 joint_sigma_m=[sig[i][j] if oks[i][j] else None for j in range(N_BODY)],

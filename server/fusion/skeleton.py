@@ -19,7 +19,7 @@ default for that tail.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final, Literal
+from typing import Any, Final, Literal
 
 import gtsam
 import numpy as np
@@ -238,12 +238,16 @@ def _solve_numpy(
     mu = prior_xyz.reshape(K, n)
     gmask = np.repeat(in_graph, 3, axis=1).astype(np.float64)  # (K, 57)
 
+    def rows(a: NDArray[Any], ix: NDArray[np.int64]) -> NDArray[Any]:
+        """a[ix], without the copy when ix is everyone (a sorted subset of all K persons)."""
+        return a if ix.size == K else a[ix]
+
     def cost_terms(x: NDArray[np.float64], ix: NDArray[np.int64]) -> tuple[NDArray[np.float64], ...]:
         """Cost (k,), gradient (k, 57), bone residuals, directions and lengths of persons ix at x."""
-        e = (x - mu[ix]) * gmask[ix]
-        He = np.matmul(Hp[ix], e[..., None])[..., 0]
-        r, u, length, g_bone = _bone_terms(x.reshape(-1, N_BODY, 3), bone_mean[ix], bone_sigma[ix],
-                                           bone_ok[ix])
+        e = (x - rows(mu, ix)) * rows(gmask, ix)
+        He = np.matmul(rows(Hp, ix), e[..., None])[..., 0]
+        r, u, length, g_bone = _bone_terms(x.reshape(-1, N_BODY, 3), rows(bone_mean, ix),
+                                           rows(bone_sigma, ix), rows(bone_ok, ix))
         cost = 0.5 * (np.einsum("ki,ki->k", e, He) + np.einsum("kb,kb->k", r, r))
         return cost, He + g_bone, r, u, length
 
@@ -257,13 +261,14 @@ def _solve_numpy(
         ia = np.flatnonzero(active)  # persons still iterating: solve only those
         if ia.size == 0:
             break
-        H = Hp[ia] + _bone_hessian(u[ia], length[ia], r[ia], bone_sigma[ia], bone_ok[ia], curvature=True)
-        g = grad[ia]
+        H = rows(Hp, ia) + _bone_hessian(rows(u, ia), rows(length, ia), rows(r, ia), rows(bone_sigma, ia),
+                                         rows(bone_ok, ia), curvature=True)
+        g = rows(grad, ia)
         pending = np.arange(ia.size)  # positions in ia still looking for a cost-lowering step
         while pending.size:
             ip = ia[pending]
             Hk, gk = (H, g) if pending.size == ia.size else (H[pending], g[pending])
-            step = np.linalg.solve(Hk + lam[ip, None, None] * eye, -gk[..., None])[..., 0] * gmask[ip]
+            step = np.linalg.solve(Hk + lam[ip, None, None] * eye, -gk[..., None])[..., 0] * rows(gmask, ip)
             # Decrease the linearised model promises; below the absolute tolerance we are converged.
             promised = -np.einsum("ki,ki->k", gk, step) - 0.5 * np.einsum(
                 "ki,ki->k", step, np.matmul(Hk, step[..., None])[..., 0])

@@ -96,6 +96,19 @@ def cv_transition(dt: float, accel_psd: float) -> tuple[NDArray[np.float64], NDA
     return F, Q
 
 
+def cv_transitions(dt: NDArray[np.float64], accel_psd: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`cv_transition` for n time steps dt (n,) at once -> F (n, 6, 6), Q (n, 6, 6)."""
+    d = dt[:, None, None]
+    i3 = np.eye(3)
+    F = np.broadcast_to(np.eye(6), (dt.shape[0], 6, 6)).copy()
+    F[:, :3, 3:] = d * i3
+    Q = np.empty((dt.shape[0], 6, 6))
+    Q[:, :3, :3] = accel_psd * d**3 / 3 * i3
+    Q[:, :3, 3:] = Q[:, 3:, :3] = accel_psd * d**2 / 2 * i3
+    Q[:, 3:, 3:] = accel_psd * d * i3
+    return F, Q
+
+
 class Tracker:
     """Tracks persons across framesets (sequential by nature; vectorised over joints)."""
 
@@ -230,19 +243,20 @@ class Tracker:
         est = skel.valid[ks]
         x_old = np.stack([tr.x for tr in tracks])
         fresh = est & ~np.isfinite(x_old[..., 0])  # first estimate of a joint: initialise it
-        FQ = [cv_transition(t - tr.time_s, self.accel_psd) for tr in tracks]
-        F = np.stack([f for f, _ in FQ])[:, None]  # (n, 1, 6, 6)
-        Q = np.stack([q for _, q in FQ])[:, None]
+        F, Q = cv_transitions(t - np.array([tr.time_s for tr in tracks]), self.accel_psd)
+        F, Q = F[:, None], Q[:, None]  # (n, 1, 6, 6)
         state = np.concatenate([x_old, np.stack([tr.v for tr in tracks])], axis=-1)  # (n, 19, 6)
         x = np.matmul(F, state[..., None])[..., 0]
         P = F @ np.stack([tr.P for tr in tracks]) @ np.swapaxes(F, -1, -2) + Q  # (n, 19, 6, 6)
         upd = meas & ~fresh
         if np.any(upd):
-            S = P[upd][:, :3, :3] + R[upd]
-            Kg = P[upd][:, :, :3] @ np.linalg.inv(S)  # (m, 6, 3)
-            x[upd] += np.matmul(Kg, (z[upd] - x[upd][:, :3])[..., None])[..., 0]
-            Pu = P[upd] - Kg @ P[upd][:, :3, :]
-            P[upd] = 0.5 * (Pu + np.swapaxes(Pu, 1, 2))
+            # All joints at once, masked afterwards (n·19 small matrices: cheaper than gathering).
+            S = np.where(upd[..., None, None], P[..., :3, :3] + R, np.eye(3))
+            Kg = P[..., :, :3] @ np.linalg.inv(S)  # (n, 19, 6, 3)
+            innov = np.where(upd[..., None], z - x[..., :3], 0.0)
+            x = x + np.matmul(Kg, innov[..., None])[..., 0]
+            Pu = P - Kg @ P[..., :3, :]
+            P = np.where(upd[..., None, None], 0.5 * (Pu + np.swapaxes(Pu, -1, -2)), P)
         # Unmeasured joints follow the skeleton (prediction pulled by the bones); the
         # prediction–skeleton correlation is unknown, so the cross terms go (keeps P PSD).
         pos_only = est & ~meas & ~fresh

@@ -7,7 +7,7 @@ from fusion_synth import posed_body
 
 from api.joints import N_BODY
 from server.fusion.skeleton import SkeletonEstimate
-from server.fusion.track import Tracker
+from server.fusion.track import Tracker, cv_transition, cv_transitions
 
 
 def _skel(bodies: np.ndarray, rng: np.random.Generator, noise_m: float = 0.01) -> SkeletonEstimate:
@@ -96,3 +96,12 @@ def test_duplicates_merge_and_tentative_tracks_are_not_published() -> None:
     assert len(tr.tracks) == 1
     _step(tr, body, 2 / 30, rng)
     assert len(tr.published(2 / 30, 0.3)) == 1
+
+
+def test_batched_transitions_equal_the_single_ones() -> None:
+    dt = np.array([0.0, 1 / 30, 0.1, -0.02])
+    F, Q = cv_transitions(dt, 4.0)
+    for i, d in enumerate(dt):
+        f, q = cv_transition(float(d), 4.0)
+        np.testing.assert_allclose(F[i], f, atol=1e-15)
+        np.testing.assert_allclose(Q[i], q, atol=1e-15)
