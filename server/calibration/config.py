@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 from server.calibration.refine import INITIAL_SIGMA_DEG, INITIAL_SIGMA_M
+
+# Convergence σ bounds: not in the reference parameters (the paper stops after a fixed 180 s);
+# chosen from the simulated lab, where a camera measured over a few dozen cycles sits well below them
+# and an unmeasured one stays at the initial σ (0.025 m / 1.0°).
+CONVERGED_SIGMA_M: Final = 0.01
+CONVERGED_SIGMA_DEG: Final = 0.2
 
 
 @dataclass(frozen=True)
@@ -18,8 +25,9 @@ class CalibrationSettings:
     wait, `hypotheses_per_cycle` per graph spaced ≥ `min_spacing_m`;
     `robust_k` the narrowest Geman–McClure width, whitened units.
     Stop: after `duration_s` of capture time (None: until stopped), or on convergence when
-    `auto_stop` (no camera moved more than `converged_m` / `converged_deg` over the last
-    `converged_cycles` cycles).
+    `auto_stop`: every camera's posterior σ (largest axis) under `converged_sigma_m` /
+    `converged_sigma_deg` and no camera moved more than `converged_m` / `converged_deg` over the
+    last `converged_cycles` cycles (engine._settled).
     """
 
     max_span_s: float = 0.05
@@ -45,5 +53,7 @@ class CalibrationSettings:
     converged_m: float = 0.01
     converged_deg: float = 0.1
     converged_cycles: int = 60
+    converged_sigma_m: float = CONVERGED_SIGMA_M
+    converged_sigma_deg: float = CONVERGED_SIGMA_DEG
     min_cycles: int = 30
     seed: int = 0

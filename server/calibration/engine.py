@@ -89,6 +89,7 @@ class CalibrationEngine:
         self.framesets_seen = 0
         self.framesets_used = 0
         self.hypotheses_used = 0
+        self.mixed_total = 0  # hypotheses whose views carry different track ids (see Hypothesis.mixed)
         self.detections = np.zeros(C, dtype=np.int64)
         self.observations = np.zeros(C, dtype=np.int64)
         self.co_observed = np.zeros((C, C), dtype=bool)
@@ -111,7 +112,9 @@ class CalibrationEngine:
             self.framesets_used += 1
             self.detections += np.bincount(det.camera, minlength=len(self.camera_ids))
             groups = associate(det, self.T_world_camera, self.settings)
-            self.queue.extend(make_hypotheses(det, groups, self.T_world_camera))
+            hyps = make_hypotheses(det, groups, self.T_world_camera)
+            self.mixed_total += sum(h.mixed for h in hyps)
+            self.queue.extend(hyps)
         due = self._last_cycle_s is None or t - self._last_cycle_s >= self.settings.cycle_period_s
         if due and len(self.queue) >= self.settings.min_queued:
             self._last_cycle_s = t
@@ -171,10 +174,19 @@ class CalibrationEngine:
         self.P[index] = pose_covariance(1e-6, 1e-6)
 
     def _settled(self) -> bool:
-        """No camera moved more than converged_m / converged_deg over the last converged_cycles."""
+        """Converged: every camera's posterior σ is under converged_sigma_m / converged_sigma_deg and
+        no camera moved more than converged_m / converged_deg over the last converged_cycles.
+
+        Movement alone is not enough: a camera nobody has walked in front of yet does not move
+        either (the bench flagged 36.9 s at 0.14 m true error that way); its σ stays at the initial
+        one plus the process noise, so the σ bound waits for every camera to have been measured.
+        """
         s = self.settings
         n = s.converged_cycles
         if len(self._history) < max(s.min_cycles, n + 1):
+            return False
+        sig_m, sig_deg = self.sigma()
+        if np.max(sig_m) > s.converged_sigma_m or np.max(sig_deg) > s.converged_sigma_deg:
             return False
         d = invert(self._history[-n - 1]) @ self._history[-1]
         return bool(np.max(np.linalg.norm(d[:, :3, 3], axis=-1)) < s.converged_m

@@ -32,7 +32,8 @@ class CalibrationDetections:
 
     time_s: reference capture time of the frameset, s; camera: (N,) index into the run's camera
     order; xn: (N, 17, 2) undistorted normalised keypoints; conf: (N, 17), 0 = not usable;
-    cov_n: (N, 17, 2, 2) keypoint covariance in normalised coordinates.
+    cov_n: (N, 17, 2, 2) keypoint covariance in normalised coordinates; track_id: (N,) the sensor's
+    local track id (−1 = none; the simulator's person id in the bench, to measure association).
     """
 
     time_s: float
@@ -40,6 +41,7 @@ class CalibrationDetections:
     xn: NDArray[np.float64]
     conf: NDArray[np.float64]
     cov_n: NDArray[np.float64]
+    track_id: NDArray[np.int64]
 
     @property
     def n(self) -> int:
@@ -78,6 +80,8 @@ def filter_frameset(
         return None
     boxes = np.array([p.box_px for sid in det.sensor_ids for p in frameset.views[sid].percepts.persons],
                      dtype=np.float64).reshape(-1, 4)
+    track = np.array([p.local_track_id for sid in det.sensor_ids for p in frameset.views[sid].percepts.persons],
+                     dtype=np.int64)
     conf = np.where(det.conf >= settings.min_confidence, det.conf, 0.0)
     keep = np.all(conf[:, TORSO] > 0, axis=1)
     keep &= ~crowded(boxes, det.view, settings.crowd_gap_px)
@@ -88,5 +92,5 @@ def filter_frameset(
     cam_of_view = np.array([camera_index[s] for s in det.sensor_ids], dtype=np.int64)
     return CalibrationDetections(
         time_s=frameset.capture_time_s, camera=cam_of_view[det.view[keep]], xn=det.xn[keep],
-        conf=conf[keep], cov_n=det.cov_n[keep],
+        conf=conf[keep], cov_n=det.cov_n[keep], track_id=track[keep],
     )

@@ -20,7 +20,8 @@ class Hypothesis:
 
     camera: (V,) run camera indices; xn: (V, 17, 2) normalised keypoints; conf: (V, 17) (0 = none);
     cov_n: (V, 17, 2, 2); centre_world_m: (3,) torso centre triangulated with the estimate of the
-    time it was made; time_s: capture time, s.
+    time it was made; time_s: capture time, s; track_id: (V,) the detections' local track ids
+    (−1 = none).
     """
 
     time_s: float
@@ -29,6 +30,13 @@ class Hypothesis:
     conf: NDArray[np.float64]
     cov_n: NDArray[np.float64]
     centre_world_m: NDArray[np.float64]
+    track_id: NDArray[np.int64]
+
+    @property
+    def mixed(self) -> bool:
+        """Its views carry different known track ids (only meaningful where the source sets them)."""
+        ids = self.track_id[self.track_id >= 0]
+        return bool(ids.size and np.any(ids != ids[0]))
 
 
 def make_hypotheses(
@@ -50,7 +58,8 @@ def make_hypotheses(
         if not np.all(np.isfinite(centres[h])):
             continue
         r = np.asarray(rows)
-        out.append(Hypothesis(det.time_s, det.camera[r], det.xn[r], det.conf[r], det.cov_n[r], centres[h]))
+        out.append(Hypothesis(det.time_s, det.camera[r], det.xn[r], det.conf[r], det.cov_n[r], centres[h],
+                              det.track_id[r]))
     return out
 
 

@@ -39,3 +39,16 @@ def test_noise_free_people_are_grouped_without_mixing_persons() -> None:
             err = reprojection_norm(X, xn, projection_matrices(T))[conf > 0]
             assert np.max(err) < 1e-6, f"frame {f}: views of different persons grouped ({np.max(err):.3f})"
     assert n_groups >= 20
+
+
+def test_a_hypothesis_is_mixed_when_its_views_carry_different_track_ids() -> None:
+    from server.calibration.hypotheses import Hypothesis
+
+    def hyp(ids: list[int]) -> Hypothesis:
+        v = len(ids)
+        return Hypothesis(0.0, np.arange(v), np.zeros((v, 17, 2)), np.ones((v, 17)),
+                          np.broadcast_to(np.eye(2), (v, 17, 2, 2)), np.zeros(3), np.array(ids))
+
+    assert not hyp([3, 3, 3]).mixed
+    assert hyp([3, 4]).mixed
+    assert not hyp([-1, -1]).mixed and not hyp([-1, 2]).mixed  # unknown ids never count

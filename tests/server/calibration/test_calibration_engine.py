@@ -61,7 +61,8 @@ def test_cameras_without_people_are_reported_not_calibrated(world: World) -> Non
 def test_convergence_time_counts_from_the_first_frameset_at_time_zero(world: World) -> None:
     ids = sorted(world.cameras)
     settings = CalibrationSettings(min_queued=10, hypotheses_per_cycle=10, min_cycles=3, converged_cycles=2,
-                                   converged_m=1.0, converged_deg=90.0)
+                                   converged_m=1.0, converged_deg=90.0, converged_sigma_m=1.0,
+                                   converged_sigma_deg=90.0)
     engine = CalibrationEngine({c: world.cameras[c].model for c in ids},
                                {c: world.cameras[c].T_world_camera for c in ids}, settings)
     for f in range(int(12 * RATE_HZ)):
@@ -70,3 +71,19 @@ def test_convergence_time_counts_from_the_first_frameset_at_time_zero(world: Wor
             break
     assert engine.converged_at_s is not None
     assert engine.converged_at_s == pytest.approx(engine.cycles[-1].time_s) and engine.converged_at_s > 0
+
+
+def test_convergence_waits_for_every_camera_to_be_measured(world: World) -> None:
+    """A camera nobody walked past does not move either: the movement window alone would call the
+    run converged; the σ bound keeps it open while that camera's σ is still the initial one."""
+    ids = sorted(world.cameras)
+    T = {c: world.cameras[c].T_world_camera for c in ids}
+    settings = CalibrationSettings(min_cycles=2, converged_cycles=2)
+    engine = CalibrationEngine({c: world.cameras[c].model for c in ids}, T, settings, ids[0])
+    truth = np.stack([T[c] for c in engine.camera_ids])
+    engine._history = [truth.copy() for _ in range(3)]  # three cycles, nothing moved
+    assert not engine._settled()  # every σ at the initial 0.025 m / 1°
+    engine.P[:] = np.diag([np.radians(0.05) ** 2] * 3 + [0.003**2] * 3)
+    assert engine._settled()
+    engine.P[3] = np.diag([np.radians(0.5) ** 2] * 3 + [0.003**2] * 3)  # one camera still uncertain
+    assert not engine._settled()
