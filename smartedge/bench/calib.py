@@ -25,6 +25,7 @@ from server.calibration.lie import so3_exp
 from smartedge.bench.report import print_summary, print_table
 
 if TYPE_CHECKING:  # the simulator and GTSAM load when a benchmark runs, not for `smartedge --help`
+    from api.camera import CameraModel
     from edge_client.perception.topdown import TopDownPerception
     from edge_client.sim import World
     from server.fusion.types import Frameset
@@ -40,12 +41,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init-m", type=float, default=0.25)
     parser.add_argument("--init-deg", type=float, default=10.0)
     parser.add_argument("--large-init", action="store_true", help="also run 0.50 m / 20° (2 persons)")
+    parser.add_argument("--sweep", action="store_true",
+                        help="also the paper's init-error sweep 0.10/5, 0.35/15, 0.75/20 (2 persons)")
+    parser.add_argument("--seed-start", type=int, default=0, help="first seed (split seeds across processes)")
+    parser.add_argument("--reference", choices=("first", "auto"), default="first",
+                        help="first: cam_0 fixed and left unperturbed; auto: every camera perturbed, the "
+                             "engine's choice (the camera in most hypotheses) fixed")
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="frameset rate, Hz")
+    parser.add_argument("--shelf", action="store_true", help="also the real Shelf scenario (data/shelf/)")
+    parser.add_argument("--no-sim", action="store_true", help="skip the simulated lab (with --shelf)")
 
 
-def perturb(T_true: Mapping[str, NDArray[np.float64]], reference: str, pos_m: float, rot_deg: float,
+def perturb(T_true: Mapping[str, NDArray[np.float64]], reference: str | None, pos_m: float, rot_deg: float,
             rng: np.random.Generator) -> dict[str, NDArray[np.float64]]:
-    """Every pose but the reference moved pos_m in a random direction, rotated rot_deg about a random axis."""
+    """Every pose but the reference (None: every pose) moved pos_m in a random direction and rotated
+    rot_deg about a random axis."""
     out = {}
     for sid, T in T_true.items():
         Tp = np.array(T, dtype=np.float64, copy=True)
@@ -69,12 +79,15 @@ def sim_frameset(world: World, perception: TopDownPerception, camera_ids: Sequen
     for sid in camera_ids:
         obs = world.observe(sid, t, frame)
         persons = perception.perceive(SourceFrame(frame_index=frame, capture_time_s=t, payload=obs.candidates), None)
+        # The true person id as the track id: only to count mixed hypotheses (association ignores it).
+        persons = [p.model_copy(update={"local_track_id": int(i)})
+                   for p, i in zip(persons, obs.candidate_person_ids, strict=True)]
         views[sid] = View(sid, Percepts(frame_index=frame, capture_time_s=t, persons=persons), t)
     return Frameset(frame, t, views)
 
 
 def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg: float, rate_hz: float,
-             data_dir: Path | None) -> dict[str, float]:
+             data_dir: Path | None, reference: str = "first") -> dict[str, float]:
     from edge_client.perception.topdown import TopDownPerception
     from edge_client.sim import World
     from server.calibration.config import CalibrationSettings
@@ -84,29 +97,149 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
     world = World("lab", n_persons, seed, data_dir=data_dir)
     ids = sorted(world.cameras)
     T_true = {sid: world.cameras[sid].T_world_camera for sid in ids}
-    T0 = perturb(T_true, ids[0], pos_m, rot_deg, np.random.default_rng([seed, 0xCA1]))
+    fixed = ids[0] if reference == "first" else None
+    T0 = perturb(T_true, fixed, pos_m, rot_deg, np.random.default_rng([seed, 0xCA1]))
     run = CalibrationRun(0, {sid: world.cameras[sid].model for sid in ids}, T0,
-                         CalibrationSettings(seed=seed), reference_camera=ids[0])
+                         CalibrationSettings(seed=seed), reference_camera=fixed)
     perception = TopDownPerception()
     truth = np.stack([T_true[s] for s in run.engine.camera_ids])
     p0, r0 = rigid_alignment_errors(run.engine.T_world_camera, truth)
     t0 = time.perf_counter()
+    e = run.engine
+    at_converge: tuple[float, float] = (float("nan"), float("nan"))
     for f in range(int(duration_s * rate_hz)):
         run.process(sim_frameset(world, perception, ids, f, rate_hz))
-    e = run.engine
+        if e.converged_at_s is not None and not np.isfinite(at_converge[0]):
+            pc, rc = rigid_alignment_errors(e.T_world_camera, truth)  # validates the convergence test
+            at_converge = (float(pc.mean()), float(rc.mean()))
     pos, rot = rigid_alignment_errors(e.T_world_camera, truth)
     walls = [c.wall_s for c in e.cycles]
     return {"pos_err_m": float(pos.mean()), "rot_err_deg": float(rot.mean()), "pos_max_m": float(pos.max()),
             "init_pos_m": float(p0.mean()), "init_rot_deg": float(r0.mean()),
             "converge_s": float(e.converged_at_s) if e.converged_at_s is not None else float("nan"),
+            "pos_at_converge_m": at_converge[0], "rot_at_converge_deg": at_converge[1],
+            "mixed_rate": e.mixed_total / max(e.queue.added_total, 1),
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
             "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0}
+
+
+SHELF_CALIB_FRAMES = (300, 450)  # the issue: calibrate on these (inclusive) ...
+SHELF_EVAL_FRAMES = (451, 600)  # ... and report the keypoint reprojection error on these
+SHELF_PASSES = 10  # passes over the 151 calibration framesets (6 s at 25 Hz: 12 cycles per pass)
+
+
+def shelf_framesets(data_dir: Path, frames: tuple[int, int]) -> tuple[dict[str, CameraModel], list[Frameset]]:
+    """The real Shelf detections of frames[0]..frames[1] as framesets (BottomUpPerception per camera,
+    the live path's), and the official calibration's camera models."""
+    from api.camera import CameraModel
+    from api.messages import Percepts
+    from edge_client.perception.bottomup import BottomUpPerception
+    from edge_client.sources.base import SourceFrame
+    from edge_client.sources.shelf import SHELF_FIRST_FRAME, SHELF_FPS, load_calibration, parse_detections
+    from server.fusion.types import Frameset, View
+
+    calib = load_calibration(data_dir / "calibration.json")
+    cams = {sid: CameraModel(intr, np.asarray(extr.T_world_camera)) for sid, (intr, extr) in calib.items()}
+    perception = BottomUpPerception()
+    dets = {sid: parse_detections(data_dir / "detection" / f"{sid}.txt", c.width_px, c.height_px)
+            for sid, (c, _) in calib.items()}
+    out = []
+    for f in range(frames[0], frames[1] + 1):
+        t = (f - frames[0]) / SHELF_FPS
+        views = {}
+        for sid in sorted(cams):
+            frame = SourceFrame(frame_index=f, capture_time_s=t, payload=dets[sid][f - SHELF_FIRST_FRAME])
+            views[sid] = View(sid, Percepts(frame_index=f, capture_time_s=t,
+                                            persons=perception.perceive(frame, None)), t)
+        out.append(Frameset(f, t, views))
+    return cams, out
+
+
+def keypoint_reprojection_px(
+    cams: Mapping[str, CameraModel], framesets: Sequence[Frameset], T_assoc: NDArray[np.float64],
+    T_eval: NDArray[np.float64],
+) -> float:
+    """Median keypoint reprojection error (px) over held-out framesets: persons associated once with
+    T_assoc (C, 4, 4) — the same observations for every calibration compared — then each joint
+    triangulated (DLT) and reprojected with T_eval (C, 4, 4). The median: the bottom-up detections'
+    limb mix-ups and the remaining mixed hypotheses put a tail of 100+ px errors into the mean
+    (60.7 px with the official calibration)."""
+    from server.calibration.associate import associate
+    from server.calibration.config import CalibrationSettings
+    from server.calibration.filter import filter_frameset
+    from server.calibration.hypotheses import make_hypotheses
+    from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
+    from server.calibration.optimise import stack_observations
+
+    ids = sorted(cams)
+    index = {sid: i for i, sid in enumerate(ids)}
+    focal_px = np.array([0.5 * (cams[s].K[0, 0] + cams[s].K[1, 1]) for s in ids])
+    settings = CalibrationSettings()
+    errs = []
+    for fs in framesets:
+        det = filter_frameset(fs, cams, index, settings)
+        if det is None:
+            continue
+        hyps = make_hypotheses(det, associate(det, T_assoc, settings), T_assoc)
+        if not hyps:
+            continue
+        obs = stack_observations(hyps, len(ids))
+        P = projection_matrices(T_eval)
+        xyz = triangulate(obs.xn, obs.conf, P)
+        err = reprojection_norm(xyz, obs.xn, P) * focal_px[None, :, None]
+        used = (obs.conf > 0) & np.isfinite(err)
+        errs.append(err[used])
+    return float(np.median(np.concatenate(errs))) if errs else float("nan")
+
+
+def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float) -> dict[str, float]:
+    """Calibrate on Shelf frames 300–450 from the official calibration perturbed by pos_m / rot_deg
+    (every camera but the reference, the first); the reprojection error on frames 451–600 with the
+    official calibration and with ours, and our pose error against the official one."""
+    from server.calibration.config import CalibrationSettings
+    from server.calibration.refine import rigid_alignment_errors
+    from server.calibration.run import CalibrationRun
+    from server.fusion.types import Frameset
+
+    cams, calib_fs = shelf_framesets(data_dir, SHELF_CALIB_FRAMES)
+    _, eval_fs = shelf_framesets(data_dir, SHELF_EVAL_FRAMES)
+    ids = sorted(cams)
+    T_off = {sid: cams[sid].T_world_camera for sid in ids}
+    T0 = perturb(T_off, ids[0], pos_m, rot_deg, np.random.default_rng([seed, 0x5E1F]))
+    run = CalibrationRun(0, cams, T0, CalibrationSettings(seed=seed), reference_camera=ids[0])
+    span_s = calib_fs[-1].capture_time_s + 1.0 / 25.0
+    for k in range(SHELF_PASSES):  # replay: time keeps increasing across passes
+        for fs in calib_fs:
+            run.process(Frameset(fs.frameset_id + k * 1000, fs.capture_time_s + k * span_s, fs.views))
+    e = run.engine
+    official = np.stack([T_off[s] for s in e.camera_ids])
+    pos, rot = rigid_alignment_errors(e.T_world_camera, official)
+    p0, r0 = rigid_alignment_errors(np.stack([T0[s] for s in e.camera_ids]), official)
+    return {"reproj_px_official": keypoint_reprojection_px(cams, eval_fs, official, official),
+            "reproj_px_ours": keypoint_reprojection_px(cams, eval_fs, official, e.T_world_camera),
+            "reproj_px_initial": keypoint_reprojection_px(cams, eval_fs, official,
+                                                          np.stack([T0[s] for s in e.camera_ids])),
+            "pos_err_m": float(pos.mean()), "rot_err_deg": float(rot.mean()),
+            "init_pos_m": float(p0.mean()), "init_rot_deg": float(r0.mean()), "cycles": float(len(e.cycles))}
 
 
 def _mean(rows: list[dict[str, float]], key: str) -> float | None:
     """Mean over the runs where the figure exists (None if none: e.g. never converged)."""
     vals = [r[key] for r in rows if np.isfinite(r[key])]
     return round(float(np.mean(vals)), 4) if vals else None
+
+
+def _std(rows: list[dict[str, float]], key: str) -> float | None:
+    """Spread (population std) over the runs where the figure exists."""
+    vals = [r[key] for r in rows if np.isfinite(r[key])]
+    return round(float(np.std(vals)), 4) if vals else None
+
+
+def _stats(rows: list[dict[str, float]], keys: Sequence[str]) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for k in keys:
+        out[k], out[f"{k}_std"] = _mean(rows, k), _std(rows, k)
+    return out
 
 
 def _fmt(value: float | None, spec: str) -> str:
@@ -118,28 +251,58 @@ def main(args: argparse.Namespace) -> int:
     cases = [(n, args.init_m, args.init_deg) for n in args.persons]
     if args.large_init:
         cases.append((2, 0.50, 20.0))
+    if args.sweep:
+        cases += [(2, 0.10, 5.0), (2, 0.35, 15.0), (2, 0.75, 20.0)]
+    seeds = range(args.seed_start, args.seed_start + args.seeds)
     results: dict[tuple[int, float, float], list[dict[str, float]]] = {}
-    for n, pm, rd in cases:
-        results[(n, pm, rd)] = [run_case(n, s, args.duration, pm, rd, args.rate, data) for s in range(args.seeds)]
     rows = []
+    shelf: list[dict[str, float]] = []
+    if args.shelf:
+        from edge_client.sim.scenes import default_data_dir
+        shelf_dir = (data or default_data_dir()) / "shelf"
+        for seed in seeds:
+            r = run_shelf(shelf_dir, seed, args.init_m, args.init_deg)
+            shelf.append(r)
+            rows.append((f"  shelf seed {seed}",
+                         f"reproj {r['reproj_px_ours']:.2f} px ours vs {r['reproj_px_official']:.2f} official "
+                         f"({r['reproj_px_initial']:.2f} initial), pos {r['pos_err_m']:.3f} m / rot "
+                         f"{r['rot_err_deg']:.2f}° vs official (from {r['init_pos_m']:.3f} / {r['init_rot_deg']:.2f})"))
+    for n, pm, rd in ([] if args.no_sim else cases):
+        rs = results[(n, pm, rd)] = []
+        for seed in seeds:
+            r = run_case(n, seed, args.duration, pm, rd, args.rate, data, args.reference)
+            rs.append(r)
+            rows.append((f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
+                         f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}°, "
+                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m, "
+                         f"mixed {100 * r['mixed_rate']:.1f} %"))
     for (n, pm, rd), rs in results.items():
         rows.append((f"{n} person(s), init {pm:.2f} m / {rd:.0f}°",
-                     f"pos {_fmt(_mean(rs, 'pos_err_m'), '.3f')} m "
+                     f"pos {_fmt(_mean(rs, 'pos_err_m'), '.3f')} ± {_fmt(_std(rs, 'pos_err_m'), '.3f')} m "
                      f"(from {_fmt(_mean(rs, 'init_pos_m'), '.3f')}), "
-                     f"rot {_fmt(_mean(rs, 'rot_err_deg'), '.2f')}° "
+                     f"rot {_fmt(_mean(rs, 'rot_err_deg'), '.2f')} ± {_fmt(_std(rs, 'rot_err_deg'), '.2f')}° "
                      f"(from {_fmt(_mean(rs, 'init_rot_deg'), '.2f')}), "
-                     f"converged {_fmt(_mean(rs, 'converge_s'), '.1f')} s, "
+                     f"converged {_fmt(_mean(rs, 'converge_s'), '.1f')} s "
+                     f"({sum(np.isfinite(r['converge_s']) for r in rs)}/{len(rs)}, at "
+                     f"{_fmt(_mean(rs, 'pos_at_converge_m'), '.3f')} m), "
+                     f"mixed {_fmt(_mean(rs, 'mixed_rate'), '.3f')}, "
                      f"cycle {_fmt(_mean(rs, 'cycle_s'), '.3f')} s, "
                      f"{_fmt(_mean(rs, 'cycles'), '.0f')} cycles, "
                      f"{_fmt(_mean(rs, 'unconstrained'), '.1f')} unconstrained"))
-    print_table(rows, f"calibration, simulated 20-camera lab, {args.duration:.0f} s × {args.seeds} seed(s) "
+    print_table(rows, f"calibration, simulated 20-camera lab, {args.duration:.0f} s × seeds {list(seeds)}, "
+                      f"reference {args.reference} "
                       "(paper: 0.052 m / 0.44° at 0.25 m / 10°, 2 persons)")
-    main_rs = results.get((2, args.init_m, args.init_deg)) or next(iter(results.values()))
+    main_rs = results.get((2, args.init_m, args.init_deg)) or next(iter(results.values()), [])
     large = results.get((2, 0.50, 20.0))
     print_summary({
-        "sim": {k: _mean(main_rs, k) for k in ("pos_err_m", "rot_err_deg", "converge_s", "cycle_s")},
-        "sim_large_init": {k: _mean(large, k) for k in ("pos_err_m", "rot_err_deg")} if large else None,
-        "shelf": None,
-        "duration_s": args.duration, "seeds": args.seeds,
+        "sim": _stats(main_rs, ("pos_err_m", "rot_err_deg", "converge_s", "cycle_s", "pos_at_converge_m",
+                                "mixed_rate")),
+        "sim_large_init": _stats(large, ("pos_err_m", "rot_err_deg", "mixed_rate")) if large else None,
+        "cases": {f"{n}p_{pm:.2f}m_{rd:.0f}deg": _stats(rs, ("pos_err_m", "rot_err_deg", "converge_s",
+                                                              "pos_at_converge_m", "mixed_rate"))
+                  for (n, pm, rd), rs in results.items()},
+        "shelf": _stats(shelf, ("reproj_px_official", "reproj_px_ours", "reproj_px_initial", "pos_err_m",
+                                "rot_err_deg")) if shelf else None,
+        "duration_s": args.duration, "seeds": list(seeds), "reference": args.reference,
     })
     return 0
