@@ -14,9 +14,10 @@ from numpy.typing import NDArray
 
 from server.dashboard.geometry import VIEWER_FOV_RAD
 
-# viser's own widgets at 1280×800 (x0, y0, x1, y1): the software-WebGL notice, the GUI panel, the
+# viser's own widgets at 1280×800 (x0, y0, x1, y1): the software-WebGL notice, the GUI panel (with the
+# token field and the controls it reaches the bottom), the
 # axes gizmo — they carry coloured pixels of their own.
-WIDGET_BOXES_PX: Final = ((0, 0, 330, 170), (930, 0, 1280, 720), (0, 730, 80, 800))
+WIDGET_BOXES_PX: Final = ((0, 0, 330, 170), (930, 0, 1280, 800), (0, 730, 80, 800))
 # Grid, labels and the floor are grey; drawn cameras and skeletons are saturated colours.
 MIN_SATURATION: Final = 80
 MIN_VALUE: Final = 60

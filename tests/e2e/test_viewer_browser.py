@@ -4,6 +4,7 @@ and fusion time with and without a connected browser."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
 from pathlib import Path
@@ -63,34 +64,61 @@ def test_screenshot_shows_cameras_and_skeletons_where_the_scene_has_them(demo: D
     assert mask[600:720, 100:300].sum() == 0
 
 
-def fusion_totals(demo: Demo) -> tuple[float, float]:
+def metric(text: str, name: str) -> float:
+    found = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
+    assert found, f"{name} missing from /metrics"
+    return float(found.group(1))
+
+
+def machine_busy_s() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine since boot, all cores (/proc/stat)."""
+    fields = [float(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    idle = fields[3] + fields[4]  # idle + iowait
+    hz = os.sysconf("SC_CLK_TCK")
+    return (sum(fields) - idle) / hz, sum(fields) / hz
+
+
+def totals(demo: Demo) -> dict[str, float]:
     text = demo.get("/metrics").text
-    total_s = float(re.search(r"^smartedge_fusion_seconds_sum (\S+)$", text, re.M).group(1))
-    count = float(re.search(r"^smartedge_fusion_seconds_count (\S+)$", text, re.M).group(1))
-    return total_s, count
+    busy_s, all_s = machine_busy_s()
+    return {"wall_s": time.monotonic(), "fusion_s": metric(text, "smartedge_fusion_seconds_sum"),
+            "framesets": metric(text, "smartedge_fusion_seconds_count"),
+            "pipeline_cpu_s": metric(text, 'smartedge_thread_cpu_seconds_total{thread="pipeline"}'),
+            "feeder_cpu_s": metric(text, 'smartedge_thread_cpu_seconds_total{thread="dashboard-feeder"}'),
+            "backend_cpu_s": metric(text, "process_cpu_seconds_total"),
+            "machine_busy_s": busy_s, "machine_s": all_s}
 
 
-def mean_fusion_ms(demo: Demo, during: float, hold: dict[str, object] | None) -> tuple[float, int]:
-    s0, n0 = fusion_totals(demo)
+def measure(demo: Demo, during: float, hold: dict[str, object] | None) -> dict[str, float]:
+    """One window of the running demo (same sensors, persons and rate each time): fusion wall time per
+    frameset, the pipeline thread's CPU time per frameset, and who used the CPU."""
+    t0 = totals(demo)
     if hold is None:
         time.sleep(during)
     else:
         result = run_browser("hold", hold)
         assert result["ok"], result.get("error")
-    s1, n1 = fusion_totals(demo)
-    assert n1 > n0, "fusion stopped"
-    return 1e3 * (s1 - s0) / (n1 - n0), int(n1 - n0)
+    t1 = totals(demo)
+    d = {k: t1[k] - t0[k] for k in t0}
+    assert d["framesets"] > 0, "fusion stopped"
+    return {"framesets": int(d["framesets"]), "wall_s": round(d["wall_s"], 1),
+            "fusion_wall_ms": round(1e3 * d["fusion_s"] / d["framesets"], 2),
+            "pipeline_cpu_ms": round(1e3 * d["pipeline_cpu_s"] / d["framesets"], 2),
+            "feeder_cpu_cores": round(d["feeder_cpu_s"] / d["wall_s"], 3),
+            "backend_cpu_cores": round(d["backend_cpu_s"] / d["wall_s"], 2),
+            "machine_busy_cores": round(d["machine_busy_s"] / d["wall_s"], 2),
+            "machine_cores": round(d["machine_s"] / d["wall_s"], 1)}
 
 
 def test_fusion_time_with_and_without_a_browser(demo: Demo, artifacts: Path) -> None:
-    """Reported, not gated: on a shared 2-core box the browser's software WebGL competes for CPU."""
-    without_ms, n_without = mean_fusion_ms(demo, MEASURE_S, None)
-    with_ms, n_with = mean_fusion_ms(demo, MEASURE_S, {"url": demo.viewer_url, "hold_ms": MEASURE_S * 1e3})
-    viewer_line = r'^smartedge_websocket_connections\{kind="viewer"\} (\S+)$'
-    viewers = re.search(viewer_line, demo.get("/metrics").text, re.M)
-    summary = {"without_browser_ms": round(without_ms, 2), "framesets_without": n_without,
-               "with_browser_ms": round(with_ms, 2), "framesets_with": n_with,
-               "viewers_after": float(viewers.group(1)) if viewers else None}
+    """Reported, not gated on speed: on a small shared box the browser's software WebGL competes for
+    the CPU. Fusion wall time per frameset against the pipeline thread's CPU time per frameset tells
+    the two apart: the fusion work is the same, waiting for a core (or the GIL) is what grows."""
+    without = measure(demo, MEASURE_S, None)
+    with_browser = measure(demo, MEASURE_S, {"url": demo.viewer_url, "hold_ms": MEASURE_S * 1e3})
+    summary = {"without_browser": without, "with_browser": with_browser}
     (artifacts / "fusion-time.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"fusion time: {summary}")
-    assert n_with > 0.5 * n_without, "fusion rate collapsed while a browser watched"
+    assert with_browser["framesets"] > 0.5 * without["framesets"], "fusion rate collapsed while a browser watched"
+    # The browser's tab is not the backend: the backend's own CPU must not be what doubled.
+    assert with_browser["pipeline_cpu_ms"] < 2 * without["pipeline_cpu_ms"] + 1.0
