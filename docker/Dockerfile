@@ -8,7 +8,9 @@ COPY edge_client edge_client
 COPY smartedge smartedge
 COPY migrations migrations
 COPY web web
-RUN pip install --no-cache-dir .
+COPY models models
+# Editable: the sensor's ONNX models (models/) and the console (web/) are read from the source tree.
+RUN pip install --no-cache-dir -e .
 ENV SMARTEDGE_DATA_DIR=/data
 VOLUME /data
 EXPOSE 8000 8080
