@@ -11,7 +11,8 @@ COPY web web
 COPY models models
 # Editable: the sensor's ONNX models (models/) and the console (web/) are read from the source tree.
 RUN pip install --no-cache-dir -e .
-ENV SMARTEDGE_DATA_DIR=/data
+ENV SMARTEDGE_DATA_DIR=/data \
+    SMARTEDGE_DASHBOARD_HOST=0.0.0.0
 VOLUME /data
 EXPOSE 8000 8080
 CMD ["smartedge", "server", "--host", "0.0.0.0", "--port", "8000", "--dashboard-port", "8080"]
