@@ -62,8 +62,9 @@ class EchoFilter:
     Per sensor a dict point key → the newest capture time it was sent for: a key is an echo while
     that time is within `horizon_s` of the sensor's newest feedback. Recording is one C-level dict
     update per sensor; entries past the horizon are dropped whenever the dict has doubled since the
-    last sweep (amortised O(1)). Measured on `bench sim` 16×6: 0.15 ms a frameset, was 0.9 ms with a
-    per-message multiset (which had replaced re-sorting a second of history, 0.9 ms on Shelf).
+    last sweep (amortised O(1)). Measured on the 16-camera, 6-person simulation (100 framesets, CPU
+    time, one run): 0.35 ms a frameset from the wire arrays, 1.8 ms with the per-message multiset it
+    replaces (which had replaced re-sorting a second of history, 0.9 ms on Shelf).
     """
 
     horizon_s: float = ECHO_HORIZON_S
