@@ -83,7 +83,7 @@ def _undistort_jacobian(
     Jd[..., 1, 0] = Jd[..., 0, 1]
     Jd[..., 1, 1] = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
     A = K[..., :2, :2] @ Jd
-    # Closed-form 2×2 inverse (np.linalg.inv's per-matrix LAPACK call dominated at 17·N matrices).
+    # Closed-form 2×2 inverse: a few vectorised expressions instead of a batched LAPACK call.
     inv = np.empty_like(A)
     inv[..., 0, 0], inv[..., 1, 1] = A[..., 1, 1], A[..., 0, 0]
     inv[..., 0, 1], inv[..., 1, 0] = -A[..., 0, 1], -A[..., 1, 0]

@@ -62,7 +62,7 @@ class FusionSettings:
     seed_gate: float = 0.05
     reproj_gate: float = 0.05
     loo_improvement: float = 0.9
-    # First-order propagation is nearer Monte Carlo than the UT and 3–6× cheaper (triangulate.py).
+    # First-order propagation is nearer Monte Carlo than the UT and cheaper (triangulate.py).
     triangulation_covariance: CovarianceMethod = "linear"
     max_joint_root_dist_m: float = sanity.MAX_JOINT_ROOT_DIST_M
     floor_z_m: float | None = None  # world z-up floor height; None = unknown (no feet check)
@@ -203,7 +203,7 @@ class FusionPipeline:
         for i, tr in enumerate(tracks):
             v = tr.v[PELVIS]
             # model_construct: every field is built here from finite-checked arrays (ok masks, the
-            # velocity's isfinite); validating 19×3 nested floats per person cost ~0.1 ms on Shelf.
+            # velocity's isfinite), so validation only repeats those checks.
             out.append(Person3D.model_construct(
                 track_id=tr.track_id,
                 joints_xyz_m=[xs[i][j] if oks[i][j] else None for j in range(N_BODY)],

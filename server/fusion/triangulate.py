@@ -10,7 +10,7 @@ transform ("unscented", 4 sigma points per view). Against Monte Carlo of the sam
 (300 joints each, 2000 samples, |log σ/σ_MC| over the principal σ): 16-camera simulation linear
 median 0.012 / p90 0.033, UT 0.025 / 0.103 (its sigma points sit √(2V+κ) σ out, where 2D σ of
 ~100 px make the DLT visibly nonlinear); Shelf linear 0.011 / 0.027, UT 0.013 / 0.030. The linear
-one is also 3–6× cheaper (sim 16×6: 0.6 vs 3–4 ms a frameset).
+one is also cheaper (sim 16×6, one run: 0.6 vs 4.1 ms for the covariance step).
 """
 
 from __future__ import annotations
