@@ -48,6 +48,7 @@ class CalibrationSettings:
     initial_sigma_m: float = INITIAL_SIGMA_M
     initial_sigma_deg: float = INITIAL_SIGMA_DEG
     max_iterations: int = 20
+    inflation_max: float = 16.0  # per-cycle cap of the covariance-matching inflation (1: off)
     duration_s: float | None = None
     auto_stop: bool = False
     converged_m: float = 0.01

@@ -26,6 +26,7 @@ from server.calibration.optimise import solve_cycle
 from server.calibration.refine import (
     PROCESS_SIGMA_DEG,
     PROCESS_SIGMA_M,
+    consistency_inflation,
     information_update,
     match_initial_scale,
     pose_covariance,
@@ -89,6 +90,7 @@ class CalibrationEngine:
         self.framesets_seen = 0
         self.framesets_used = 0
         self.hypotheses_used = 0
+        self.inflations = 0  # camera-cycles whose covariance was inflated (refine.consistency_inflation)
         self.mixed_total = 0  # hypotheses whose views carry different track ids (see Hypothesis.mixed)
         self.detections = np.zeros(C, dtype=np.int64)
         self.observations = np.zeros(C, dtype=np.int64)
@@ -147,6 +149,10 @@ class CalibrationEngine:
             nu_post = se3_log(invert(self.T_world_camera[upd]) @ res.T_world_camera[upd])
             T_new[upd], P_new[upd], _ = information_update(self.T_world_camera[upd], P_prior[upd], nu_post,
                                                            res.cov[upd])
+            if s.inflation_max > 1.0:
+                alpha = consistency_inflation(P_prior[upd], nu_post, res.cov[upd], s.inflation_max)
+                P_new[upd] *= alpha[:, None, None]
+                self.inflations += int(np.sum(alpha > 1.0))
         T_new, scale = match_initial_scale(T_new, self.T_initial, self.ref_index)
         step = invert(self.T_world_camera) @ T_new
         self.T_world_camera, self.P = T_new, P_new

@@ -3,6 +3,10 @@
 The filter state of camera c is (T̂_world_camera[c], P[c]) with P the 6×6 covariance of the right
 tangent perturbation xi = [ω, v] (lie.py). Each optimisation cycle is a measurement: the cycle's
 pose and its GTSAM marginal covariance. Constants: reference parameters, "Calibration / filter".
+The initial σ (0.025 m / 1°) stays the reference's, but a camera whose cycle lands many σ away has
+its covariance inflated (consistency_inflation): measured on the simulated lab, seed 0, 0.50 m /
+20° initial error, 90 s: 0.231 m / 1.13° with it, 0.44 m / 12.5° (60 s) and 0.352 m / 5.68° (180 s)
+without.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ INITIAL_SIGMA_M: Final = 0.025
 INITIAL_SIGMA_DEG: Final = 1.0
 PROCESS_SIGMA_M: Final = 0.00125
 PROCESS_SIGMA_DEG: Final = 0.05
+# χ² 99 % quantiles for 0..6 degrees of freedom (index = dof; 0 unused).
+CHI2_99: Final = np.array([np.inf, 6.635, 9.210, 11.345, 13.277, 15.086, 16.812])
 
 
 def pose_covariance(sigma_m: float, sigma_deg: float) -> NDArray[np.float64]:
@@ -76,6 +82,30 @@ def information_update(
     P_new = np.linalg.inv(lam_pred + lam_data)
     dx = (P_new @ b_data[..., None])[..., 0]
     return T_pred @ se3_exp(dx), 0.5 * (P_new + np.swapaxes(P_new, -1, -2)), dx
+
+
+def consistency_inflation(
+    P_pred: NDArray[np.float64], nu_posterior: NDArray[np.float64], cov_posterior: NDArray[np.float64],
+    max_factor: float, rel_eps: float = 1e-6,
+) -> NDArray[np.float64]:
+    """Factor (C,) ≥ 1 by which each camera's covariance understates its error (covariance matching).
+
+    If the prediction (P_pred (C, 6, 6)) were right, the cycle's posterior offset nu_posterior (C, 6)
+    would be distributed N(0, P_pred − cov_posterior): the part of the prior the data replaced.
+    Its normalised square d² over the directions the data informed (dof of them) is then ≈ dof; a
+    camera whose d² exceeds CHI2_99 of its dof was overconfident by ≈ d² / dof (capped at max_factor
+    per cycle). This is what lets a 0.50 m / 20° guess converge from the reference initial σ
+    (0.025 m / 1°): every cycle that reuses queued hypotheses shrinks P as if their information
+    were new, and a collapsed P pins the graph's prior where the estimate is.
+    """
+    D = P_pred - cov_posterior
+    w, U = np.linalg.eigh(0.5 * (D + np.swapaxes(D, -1, -2)))
+    keep = w > rel_eps * np.maximum(np.max(w, axis=-1, keepdims=True), 1e-300)
+    proj = np.einsum("cij,ci->cj", U, nu_posterior)
+    d2 = np.sum(np.where(keep, proj**2 / np.where(keep, w, 1.0), 0.0), axis=-1)
+    dof = keep.sum(axis=-1)
+    chi2 = CHI2_99[dof]
+    return np.where((dof > 0) & (d2 > chi2), np.clip(d2 / np.maximum(dof, 1), 1.0, max_factor), 1.0)
 
 
 def umeyama(

@@ -13,6 +13,7 @@ Last line JSON: {"sim": {pos_err_m, rot_err_deg, converge_s, cycle_s}, "sim_larg
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -48,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="first: cam_0 fixed and left unperturbed; auto: every camera perturbed, the "
                              "engine's choice (the camera in most hypotheses) fixed")
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="frameset rate, Hz")
+    parser.add_argument("--trace", default=None,
+                        help="write per-cycle [t_s, max σ m, max σ deg, mean pos err m, mean rot err deg, "
+                             "max pos err m] of every run to this JSON file (to validate the convergence test)")
     parser.add_argument("--shelf", action="store_true", help="also the real Shelf scenario (data/shelf/)")
     parser.add_argument("--no-sim", action="store_true", help="skip the simulated lab (with --shelf)")
 
@@ -107,8 +111,14 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
     t0 = time.perf_counter()
     e = run.engine
     at_converge: tuple[float, float] = (float("nan"), float("nan"))
+    trace: list[list[float]] = []
     for f in range(int(duration_s * rate_hz)):
-        run.process(sim_frameset(world, perception, ids, f, rate_hz))
+        stats = run.process(sim_frameset(world, perception, ids, f, rate_hz))
+        if stats is not None:  # the convergence test's inputs beside the true error, per cycle
+            sig_m, sig_deg = e.sigma()
+            pc, rc = rigid_alignment_errors(e.T_world_camera, truth)
+            trace.append([stats.time_s, float(sig_m.max()), float(sig_deg.max()), float(pc.mean()),
+                          float(rc.mean()), float(pc.max())])
         if e.converged_at_s is not None and not np.isfinite(at_converge[0]):
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)  # validates the convergence test
             at_converge = (float(pc.mean()), float(rc.mean()))
@@ -120,7 +130,9 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "pos_at_converge_m": at_converge[0], "rot_at_converge_deg": at_converge[1],
             "mixed_rate": e.mixed_total / max(e.queue.added_total, 1),
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
-            "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0}
+            "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0,
+            "sigma_max_m": float(e.sigma()[0].max()), "sigma_max_deg": float(e.sigma()[1].max()),
+            "trace": trace}  # type: ignore[dict-item]
 
 
 SHELF_CALIB_FRAMES = (300, 450)  # the issue: calibrate on these (inclusive) ...
@@ -275,7 +287,8 @@ def main(args: argparse.Namespace) -> int:
             rows.append((f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
                          f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}°, "
                          f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m, "
-                         f"mixed {100 * r['mixed_rate']:.1f} %"))
+                         f"mixed {100 * r['mixed_rate']:.1f} %, final max σ {r['sigma_max_m']:.3f} m / "
+                         f"{r['sigma_max_deg']:.2f}°"))
     for (n, pm, rd), rs in results.items():
         rows.append((f"{n} person(s), init {pm:.2f} m / {rd:.0f}°",
                      f"pos {_fmt(_mean(rs, 'pos_err_m'), '.3f')} ± {_fmt(_std(rs, 'pos_err_m'), '.3f')} m "
@@ -289,6 +302,10 @@ def main(args: argparse.Namespace) -> int:
                      f"cycle {_fmt(_mean(rs, 'cycle_s'), '.3f')} s, "
                      f"{_fmt(_mean(rs, 'cycles'), '.0f')} cycles, "
                      f"{_fmt(_mean(rs, 'unconstrained'), '.1f')} unconstrained"))
+    if args.trace:
+        Path(args.trace).write_text(json.dumps({f"{n}p_{pm:.2f}m_{rd:.0f}deg_seed{seeds[i]}": r["trace"]
+                                                for (n, pm, rd), rs in results.items()
+                                                for i, r in enumerate(rs)}))
     print_table(rows, f"calibration, simulated 20-camera lab, {args.duration:.0f} s × seeds {list(seeds)}, "
                       f"reference {args.reference} "
                       "(paper: 0.052 m / 0.44° at 0.25 m / 10°, 2 persons)")

@@ -8,6 +8,7 @@ from server.calibration.associate import depth_interval, segment_distance
 from server.calibration.checks import components, unconstrained_cameras
 from server.calibration.lie import se3_exp, se3_log, so3_exp
 from server.calibration.refine import (
+    consistency_inflation,
     information_update,
     kalman_update,
     match_initial_scale,
@@ -105,3 +106,27 @@ def test_disconnected_camera_graph_names_the_cameras_and_why() -> None:
     assert set(bad) == {"c", "d", "e"}
     assert "disconnected" in bad["c"] and "'a'" not in bad["c"] and "reference camera a" in bad["c"]
     assert bad["e"].startswith("no person seen")
+
+
+def test_consistency_inflation_leaves_a_consistent_filter_and_scales_an_overconfident_one() -> None:
+    """Linear-Gaussian check: prior P, data R; the posterior offset's spread is P − P_post. Offsets
+    drawn from the right prior are not inflated (≥ 99 % of the time); offsets drawn from a prior 9×
+    wider (σ 3× the filter's) are, by ≈ 9 on average."""
+    rng = np.random.default_rng(3)
+    n = 2000
+    P = np.broadcast_to(pose_covariance(0.025, 1.0), (n, 6, 6))
+    R = np.broadcast_to(pose_covariance(0.01, 0.3), (n, 6, 6))
+    post = np.linalg.inv(np.linalg.inv(P) + np.linalg.inv(R))
+    gain = post @ np.linalg.inv(R)  # posterior offset = gain · (data − prior mean)
+
+    def offsets(scale: float) -> np.ndarray:
+        err = rng.multivariate_normal(np.zeros(6), scale**2 * P[0], size=n)  # true − estimate
+        data = err + rng.multivariate_normal(np.zeros(6), R[0], size=n)
+        return np.einsum("nij,nj->ni", gain, data)
+
+    ok = consistency_inflation(P, offsets(1.0), post, 100.0)
+    assert np.mean(ok > 1.0) < 0.02 and np.all(ok >= 1.0)
+    wide = consistency_inflation(P, offsets(3.0), post, 100.0)
+    assert np.mean(wide > 1.0) > 0.8
+    assert 5.0 < np.median(wide[wide > 1.0]) < 15.0
+    assert np.max(consistency_inflation(P, 100 * offsets(3.0), post, 16.0)) == 16.0  # capped
