@@ -1,13 +1,26 @@
-"""`smartedge bench calib`: online extrinsic calibration on the simulated 20-camera lab.
+"""`smartedge bench calib`: online extrinsic calibration on the simulated 20-camera lab and on Shelf.
 
-Framesets are built in-process from the simulated detector (edge_client.sim World "lab" +
-TopDownPerception) and fed to the same CalibrationRun the server uses. Initial guess: the true
-poses with every camera but the reference moved by `--init-m` in a random direction and rotated
-by `--init-deg` about a random axis (per seed). Errors: after the rigid (no scale) alignment of the
-estimated camera centres onto the true ones. The issue's full protocol is
-`--duration 180 --seeds 10`; the default is shorter to fit a shared 2-core machine.
-Last line JSON: {"sim": {pos_err_m, rot_err_deg, converge_s, cycle_s}, "sim_large_init":
-{pos_err_m, rot_err_deg}, "shelf": null (not implemented yet)}.
+Simulated lab: framesets are built in-process from the simulated detector (edge_client.sim World
+"lab" + TopDownPerception) and fed to the same CalibrationRun the server uses; the simulator's
+person id rides as each percept's track id, only to count mixed hypotheses (association ignores
+it). Initial guess: the true poses with every camera but the reference (cam_0, fixed) moved by
+`--init-m` in a random direction and rotated by `--init-deg` about a random axis (per seed).
+Errors: after the rigid (no scale) alignment of the estimated camera centres onto the true ones;
+the true error is also taken when the convergence test fires. The issue's full protocol is
+`--duration 180 --seeds 10 --persons 1 2 --large-init`; the default is shorter to fit a shared
+2-core machine. Note the floor the protocol sets: the scale is the one that best matches the
+perturbed guess (refine.match_initial_scale), which alone costs ≈ 0.024 m (0.25 m guesses) and
+≈ 0.048 m (0.50 m guesses) of mean position error over seeds 0–9, with the shape exact.
+
+Shelf (`--shelf`): the real OpenPose detections (edge_client.sources.shelf + BottomUpPerception,
+the live path) with the official calibration perturbed by `--init-m` / `--init-deg` (all cameras
+but the first); frames 300–450 are replayed SHELF_PASSES times, then the median keypoint
+reprojection error on frames 451–600 with the official calibration and with ours (same
+associations for both), and our pose error against the official one.
+
+Last line JSON: {"sim": {pos_err_m, rot_err_deg, converge_s, cycle_s, … and *_std over seeds},
+"sim_large_init": {pos_err_m, rot_err_deg, …}, "shelf": {reproj_px_official, reproj_px_ours,
+pos_err_m, rot_err_deg, …}, "cases": every case, "seeds": [...]}.
 """
 
 from __future__ import annotations
@@ -53,6 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write per-cycle [t_s, max σ m, max σ deg, mean pos err m, mean rot err deg, "
                              "max pos err m] of every run to this JSON file (to validate the convergence test)")
     parser.add_argument("--shelf", action="store_true", help="also the real Shelf scenario (data/shelf/)")
+    parser.add_argument("--shelf-passes", type=int, default=SHELF_PASSES,
+                        help="replays of Shelf frames 300-450 (each 6 s of capture time, 12 cycles)")
     parser.add_argument("--no-sim", action="store_true", help="skip the simulated lab (with --shelf)")
 
 
@@ -137,7 +152,11 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
 
 SHELF_CALIB_FRAMES = (300, 450)  # the issue: calibrate on these (inclusive) ...
 SHELF_EVAL_FRAMES = (451, 600)  # ... and report the keypoint reprojection error on these
-SHELF_PASSES = 10  # passes over the 151 calibration framesets (6 s at 25 Hz: 12 cycles per pass)
+SHELF_PASSES = 30  # passes over the 151 calibration framesets (6 s at 25 Hz: 12 cycles per pass)
+# Shelf's people stand closer than the reference's 100 px crowd gap in its 1032×776 images: with it,
+# 2 of 19 persons of frame 451 pass the filter and the official calibration's held-out hypotheses
+# (19 in frames 451–500) reproject at a 50 px median (mostly mixed); with none, 105 at 2.9 px.
+SHELF_CROWD_GAP_PX = 0.0
 
 
 def shelf_framesets(data_dir: Path, frames: tuple[int, int]) -> tuple[dict[str, CameraModel], list[Frameset]]:
@@ -186,7 +205,7 @@ def keypoint_reprojection_px(
     ids = sorted(cams)
     index = {sid: i for i, sid in enumerate(ids)}
     focal_px = np.array([0.5 * (cams[s].K[0, 0] + cams[s].K[1, 1]) for s in ids])
-    settings = CalibrationSettings()
+    settings = CalibrationSettings(crowd_gap_px=SHELF_CROWD_GAP_PX)
     errs = []
     for fs in framesets:
         det = filter_frameset(fs, cams, index, settings)
@@ -204,7 +223,8 @@ def keypoint_reprojection_px(
     return float(np.median(np.concatenate(errs))) if errs else float("nan")
 
 
-def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float) -> dict[str, float]:
+def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float, passes: int = SHELF_PASSES,
+              ) -> dict[str, float]:
     """Calibrate on Shelf frames 300–450 from the official calibration perturbed by pos_m / rot_deg
     (every camera but the reference, the first); the reprojection error on frames 451–600 with the
     official calibration and with ours, and our pose error against the official one."""
@@ -218,9 +238,10 @@ def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float) -> dict[s
     ids = sorted(cams)
     T_off = {sid: cams[sid].T_world_camera for sid in ids}
     T0 = perturb(T_off, ids[0], pos_m, rot_deg, np.random.default_rng([seed, 0x5E1F]))
-    run = CalibrationRun(0, cams, T0, CalibrationSettings(seed=seed), reference_camera=ids[0])
+    run = CalibrationRun(0, cams, T0, CalibrationSettings(seed=seed, crowd_gap_px=SHELF_CROWD_GAP_PX),
+                         reference_camera=ids[0])
     span_s = calib_fs[-1].capture_time_s + 1.0 / 25.0
-    for k in range(SHELF_PASSES):  # replay: time keeps increasing across passes
+    for k in range(passes):  # replay: time keeps increasing across passes
         for fs in calib_fs:
             run.process(Frameset(fs.frameset_id + k * 1000, fs.capture_time_s + k * span_s, fs.views))
     e = run.engine
@@ -273,7 +294,7 @@ def main(args: argparse.Namespace) -> int:
         from edge_client.sim.scenes import default_data_dir
         shelf_dir = (data or default_data_dir()) / "shelf"
         for seed in seeds:
-            r = run_shelf(shelf_dir, seed, args.init_m, args.init_deg)
+            r = run_shelf(shelf_dir, seed, args.init_m, args.init_deg, args.shelf_passes)
             shelf.append(r)
             rows.append((f"  shelf seed {seed}",
                          f"reproj {r['reproj_px_ours']:.2f} px ours vs {r['reproj_px_official']:.2f} official "
