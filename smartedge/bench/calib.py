@@ -152,7 +152,7 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
 
 SHELF_CALIB_FRAMES = (300, 450)  # the issue: calibrate on these (inclusive) ...
 SHELF_EVAL_FRAMES = (451, 600)  # ... and report the keypoint reprojection error on these
-SHELF_PASSES = 30  # passes over the 151 calibration framesets (6 s at 25 Hz: 12 cycles per pass)
+SHELF_PASSES = 10  # replays of the 151 calibration framesets (6 s at 25 Hz, 12 cycles each); 30 did no better
 # Shelf's people stand closer than the reference's 100 px crowd gap in its 1032×776 images: with it,
 # 2 of 19 persons of frame 451 pass the filter and the official calibration's held-out hypotheses
 # (19 in frames 451–500) reproject at a 50 px median (mostly mixed); with none, 105 at 2.9 px.
