@@ -41,6 +41,7 @@ class RunStats:
     matched_persons: int = 0
     id_switches: int = 0
     fusion_s: float = 0.0
+    fusion_cpu_s: float = 0.0  # this thread's CPU time: what fusion costs without contention
     framesets: int = 0
     err2d_px: list[float] = field(default_factory=list)
     joints_in_image: int = 0
@@ -114,9 +115,10 @@ def run(world: World, frames: int, rate_hz: float, feedback: bool) -> RunStats:
             persons = perception[cid].perceive(frame, last_feedback.get(cid) if feedback else None)
             _score_2d(persons, obs.gt_uv_px, obs.gt_in_image, stats)
             views[cid] = View(cid, Percepts(frame_index=k, capture_time_s=t_s, persons=persons), t_s)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = pipeline.process(Frameset(k, t_s, views), cameras, delays, t_s)
         stats.fusion_s += time.perf_counter() - t0
+        stats.fusion_cpu_s += time.thread_time() - c0
         stats.framesets += 1
         last_feedback = out.feedback
         _score_3d(out.scene, world.joints_world_m(t_s), stats)
@@ -140,6 +142,7 @@ def main(args: argparse.Namespace) -> int:
         return round(100.0 * s.joints_within_pck / max(1, s.joints_in_image), 1)
 
     fps = on.framesets / on.fusion_s if on.fusion_s else 0.0
+    fps_cpu = on.framesets / on.fusion_cpu_s if on.fusion_cpu_s else 0.0
     print_table([
         ("scene", f"{args.scene}, {len(world.cameras)} cameras, {args.persons} persons, "
                   f"{args.frames} frames"),
@@ -147,13 +150,14 @@ def main(args: argparse.Namespace) -> int:
         ("persons matched %", f"{100 * on.matched_persons / max(1, on.gt_persons):.1f} / "
                               f"{100 * off.matched_persons / max(1, off.gt_persons):.1f}"),
         ("ID switches", f"{on.id_switches} / {off.id_switches}"),
-        ("framesets/s (fusion only)", f"{fps:.1f} (target ≥ 30; {1e3 / max(fps, 1e-9):.1f} ms each)"),
+        ("framesets/s (fusion only)", f"{fps:.1f} wall (target ≥ 30; {1e3 / max(fps, 1e-9):.1f} ms each); "
+                                      f"{fps_cpu:.1f} by CPU time (without contention)"),
         ("2D keypoint error px", f"{px(on)} with feedback / {px(off)} without"),
         ("2D joints detected % (PCK 0.1)", f"{jdr(on)} with feedback / {jdr(off)} without"),
     ], "smartedge bench sim")
     print_summary({
         "mpjpe_mm": mm(on), "mpjpe_mm_no_feedback": mm(off), "id_switches": on.id_switches,
-        "framesets_per_s": round(fps, 1),
+        "framesets_per_s": round(fps, 1), "framesets_per_cpu_s": round(fps_cpu, 1),
         "kp2d_err_px": {"no_feedback": px(off), "feedback": px(on)},
         "kp2d_detected_pct": {"no_feedback": jdr(off), "feedback": jdr(on)},
         "cameras": len(world.cameras), "persons": args.persons, "frames": args.frames,
