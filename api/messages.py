@@ -284,6 +284,23 @@ class Notice(_Msg):
     calibration_version: int | None = None
 
 
+class FeedbackGains(_Msg):
+    """The feedback fusion gains every sensor should use from now on (3D view control); sent to each
+    sensor on connect too, once an operator has set them. Sensors apply them to their perception's
+    FeedbackSettings (edge_client.perception.feedback_fusion: α, β ≥ 0, α+β < 1)."""
+
+    type: Literal["feedback_gains"] = "feedback_gains"
+    alpha: Annotated[float, Field(ge=0.0, lt=1.0, allow_inf_nan=False)]
+    beta: Annotated[float, Field(ge=0.0, lt=1.0, allow_inf_nan=False)]
+    enabled: bool = True
+
+    @model_validator(mode="after")
+    def _sum(self) -> FeedbackGains:
+        if self.alpha + self.beta >= 1.0:
+            raise ValueError("alpha + beta must be below 1")
+        return self
+
+
 class Bye(_Msg):
     """Either side closes the session cleanly."""
 
@@ -292,12 +309,14 @@ class Bye(_Msg):
 
 
 SensorToServer = Annotated[Hello | Percepts | SemanticCloud | SensorStatus | Bye, Field(discriminator="type")]
-ServerToSensor = Annotated[HelloAck | Feedback | Error | Notice | Bye, Field(discriminator="type")]
+ServerToSensor = Annotated[HelloAck | Feedback | FeedbackGains | Error | Notice | Bye,
+                           Field(discriminator="type")]
 Message = Annotated[
-    Hello | HelloAck | Percepts | SemanticCloud | Feedback | SensorStatus | Error | Notice | Bye,
+    Hello | HelloAck | Percepts | SemanticCloud | Feedback | FeedbackGains | SensorStatus | Error | Notice
+    | Bye,
     Field(discriminator="type"),
 ]
 
 ALL_MESSAGES: tuple[type[_Msg], ...] = (
-    Hello, HelloAck, Percepts, SemanticCloud, Feedback, SensorStatus, Error, Notice, Bye)
+    Hello, HelloAck, Percepts, SemanticCloud, Feedback, FeedbackGains, SensorStatus, Error, Notice, Bye)
 MESSAGE_BY_TYPE: dict[str, type[_Msg]] = {m.model_fields["type"].default: m for m in ALL_MESSAGES}

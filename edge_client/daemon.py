@@ -25,14 +25,15 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
 from api.camera import Extrinsics, Intrinsics
-from api.messages import Capability, Feedback, Hello, Percepts, SensorStatus
+from api.messages import Capability, Feedback, FeedbackGains, Hello, Percepts, SensorStatus
 from edge_client.link import SensorLink
 from edge_client.perception.cloud import CloudMaker
+from edge_client.perception.feedback_fusion import FeedbackSettings
 from edge_client.recording import PerceptRecorder, RecordingHeader
 from edge_client.settings import Settings
 from edge_client.sources.base import Perception, Source, SourceFrame
@@ -54,6 +55,29 @@ class MovingAverage:
         self.value += self.weight * (sample - self.value)
         self.samples += 1
         return self.value
+
+
+def apply_feedback_gains(perception: object, gains: FeedbackGains) -> bool:
+    """Give `perception` the backend's feedback gains: its `settings.feedback` (a FeedbackSettings,
+    as in the top-down, bottom-up and image perceptions) is replaced in one attribute swap, which the
+    perception thread picks up on its next frame. False when the perception has no such settings
+    (a replay of recorded percepts) or rejects the gains (ValueError, logged)."""
+    settings = getattr(perception, "settings", None)
+    current = getattr(settings, "feedback", None)
+    if not isinstance(current, FeedbackSettings):
+        log.info("feedback gains α %.3g β %.3g ignored: this perception has no feedback settings",
+                 gains.alpha, gains.beta)
+        return False
+    try:
+        feedback = replace(current, alpha=gains.alpha, beta=gains.beta, enabled=gains.enabled)
+        new_settings = replace(settings, feedback=feedback)  # type: ignore[type-var]
+    except (TypeError, ValueError) as e:
+        log.warning("feedback gains from the backend refused: %s", e)
+        return False
+    perception.settings = new_settings  # type: ignore[attr-defined]
+    log.info("feedback gains now α %.3g β %.3g (feedback %s)", gains.alpha, gains.beta,
+             "on" if gains.enabled else "off")
+    return True
 
 
 class FeedbackLog:
@@ -126,7 +150,8 @@ class Sensor:
             extrinsics_guess=extrinsics, capabilities=capabilities, encoding=settings.encoding,
             nominal_rate_hz=min(1000.0, max(1e-3, source.nominal_rate_hz)),
         )
-        self.link = SensorLink(settings, self.hello, on_feedback=self._on_feedback, clock=clock)
+        self.link = SensorLink(settings, self.hello, on_feedback=self._on_feedback, clock=clock,
+                               on_gains=self._on_feedback_gains)
         self.duration_s = duration_s
         self.max_frames = max_frames
         self._clock = clock
@@ -280,6 +305,9 @@ class Sensor:
             self.latest_feedback = feedback
         if self._feedback_log is not None:
             self._feedback_log.write(feedback, arrival_time_s)
+
+    def _on_feedback_gains(self, gains: FeedbackGains) -> None:
+        apply_feedback_gains(self.perception, gains)
 
     async def _perceive_loop(self, executor: ThreadPoolExecutor) -> None:
         loop = asyncio.get_running_loop()

@@ -5,7 +5,7 @@ One `SensorLink` per sensor process, driven by `run()` on the daemon's event loo
 - connect to `ws(s)://host/api/v1/sensors/{id}/stream` with `Authorization: Bearer <token>`;
 - send the Hello as a JSON text frame (it asks for the configured encoding), wait for HelloAck;
 - then, concurrently: send percepts and status in the negotiated encoding, receive Feedback,
-  Error, Notice and Bye;
+  FeedbackGains, Error, Notice and Bye;
 - semantic clouds (about 1 Hz, large) go last: only when no status or percept waits, one cloud
   slot (a newer cloud replaces an unsent one), and none while disconnected or backlogged — a
   cloud is dropped rather than a percept delayed;
@@ -36,6 +36,7 @@ from api.messages import (
     Error,
     ErrorCode,
     Feedback,
+    FeedbackGains,
     Hello,
     HelloAck,
     Notice,
@@ -56,6 +57,7 @@ _BYE_TIMEOUT_S = 1.0
 
 FeedbackCallback = Callable[[Feedback, float], None]  # (feedback, arrival_time_s)
 NoticeCallback = Callable[[Notice], None]
+GainsCallback = Callable[[FeedbackGains], None]
 
 
 @dataclass
@@ -71,6 +73,7 @@ class LinkStats:
     statuses_sent: int = 0
     feedback_received: int = 0
     notices_received: int = 0
+    gains_received: int = 0
     errors_received: int = 0
     errors_by_code: dict[str, int] = field(default_factory=dict)
     undecodable_received: int = 0
@@ -105,11 +108,13 @@ class SensorLink:
         on_notice: NoticeCallback | None = None,
         clock: Callable[[], float] = time.time,
         rng: random.Random | None = None,
+        on_gains: GainsCallback | None = None,
     ) -> None:
         self._settings = settings
         self._hello = hello.model_copy(update={"encoding": settings.encoding})
         self._on_feedback = on_feedback
         self._on_notice = on_notice
+        self._on_gains = on_gains
         self._clock = clock
         self._rng = rng or random.Random()
         self._outbox: deque[Percepts] = deque()
@@ -386,6 +391,10 @@ class SensorLink:
             log.log(logging.WARNING if msg.level == "warning" else logging.INFO, "backend: %s", msg.text)
             if self._on_notice is not None:
                 self._on_notice(msg)
+        elif isinstance(msg, FeedbackGains):
+            self.stats.gains_received += 1
+            if self._on_gains is not None:
+                self._on_gains(msg)
         elif isinstance(msg, Bye):
             log.info("backend said bye: %s", msg.reason or "(no reason)")
         else:

@@ -21,6 +21,7 @@ from api.messages import (
     Capability,
     Encoding,
     Feedback,
+    FeedbackGains,
     Notice,
     Percepts,
     SemanticCloud,
@@ -28,7 +29,7 @@ from api.messages import (
     SensorStatus,
     _Msg,
 )
-from api.rest import SceneState, SensorInfo
+from api.rest import CalibrationRunState, SceneState, SensorInfo
 from server.auth import SensorTokenCache
 from server.fusion.types import Frameset, FusionOutput, Pipeline, View
 from server.ingest.framesets import FrameSync
@@ -92,6 +93,9 @@ class Hub:
         self.metrics = HubMetrics()
         # Switchable at run time (3D view control); starts from the setting.
         self.feedback_enabled = settings.feedback_enabled
+        # The sensors' feedback fusion gains once an operator set them (3D view); None: each sensor
+        # keeps its own configuration. Sent to every sensor on change and to each on connect.
+        self.feedback_gains: FeedbackGains | None = None
         # Each sensor's latest percepts and feedback, for the 3D view's per-sensor 2D panel.
         self._latest_percepts: dict[str, Percepts] = {}
         self._latest_feedback: dict[str, Feedback] = {}
@@ -139,6 +143,8 @@ class Hub:
         stats.connected = True
         stats.encoding, stats.capabilities = encoding, list(capabilities)
         self.sync.expect(sensor_id, time.time())
+        if self.feedback_gains is not None:  # attach runs after the HelloAck went out
+            link.send(self.feedback_gains)
         log.info(kv("sensor_connected", sensor=sensor_id))
 
     def detach(self, sensor_id: str, link: SensorLink) -> None:
@@ -216,6 +222,32 @@ class Hub:
         for link in self._links.values():
             link.send(message)
 
+    def set_feedback_gains(self, alpha: float, beta: float) -> FeedbackGains:
+        """Have every sensor (now and on later connects) fuse feedback with gains α, β; raises
+        pydantic.ValidationError unless α, β ≥ 0 and α+β < 1. Call on the event loop."""
+        self.feedback_gains = FeedbackGains(alpha=alpha, beta=beta, enabled=self.feedback_enabled)
+        self.broadcast(self.feedback_gains)
+        log.info(kv("feedback_gains_set", alpha=alpha, beta=beta, sensors=len(self._links)))
+        return self.feedback_gains
+
+    def set_feedback_enabled(self, enabled: bool) -> None:
+        """Switch feedback on or off; once gains were set, sensors are told too. Call on the event loop."""
+        self.feedback_enabled = enabled
+        if self.feedback_gains is not None and self.feedback_gains.enabled != enabled:
+            self.feedback_gains = self.feedback_gains.model_copy(update={"enabled": enabled})
+            self.broadcast(self.feedback_gains)
+
+    def running_calibration(self) -> CalibrationRunState | None:
+        """The state of the calibration run now running (it is a frameset listener), else None.
+        Safe from any thread; waits for the run's lock (at most one optimisation cycle)."""
+        from server.calibration.run import CalibrationRun
+
+        for listener in list(self._frameset_listeners):
+            run = getattr(listener, "__self__", None)
+            if isinstance(run, CalibrationRun) and run.status == "running":
+                return run.state()
+        return None
+
     def calibration_changed(self) -> None:
         self.reload_cameras()
         self.broadcast(Notice(text="calibration changed", calibration_version=self.calibration_version))
@@ -263,14 +295,32 @@ class Hub:
         from server.dashboard import Dashboard, DashboardFeeder
         from server.dashboard.controls import RestControls
 
+        loop = self._loop
+
+        def on_loop(fn: Callable[..., object], *args: object) -> None:
+            # Controls act from viser's threads; sending to sensors belongs on the event loop.
+            if loop is not None and not loop.is_closed():
+                with contextlib.suppress(RuntimeError):  # loop closing during shutdown
+                    loop.call_soon_threadsafe(fn, *args)
+
         def set_feedback(enabled: bool) -> None:
-            self.feedback_enabled = enabled  # a plain attribute swap, safe from viser's threads
+            self.feedback_enabled = enabled  # a plain attribute swap: takes effect at once
+            on_loop(self.set_feedback_enabled, enabled)
+
+        def get_gains() -> tuple[float, float] | None:
+            gains = self.feedback_gains
+            return None if gains is None else (gains.alpha, gains.beta)
+
+        def set_gains(alpha: float, beta: float) -> None:
+            FeedbackGains(alpha=alpha, beta=beta)  # refuse bad gains in the caller's thread
+            on_loop(self.set_feedback_gains, alpha, beta)
 
         controls = RestControls(f"http://{self.settings.host}:{self.settings.port}",
-                                self.settings.admin_token or "", lambda: self.feedback_enabled, set_feedback)
+                                self.settings.admin_token or "", lambda: self.feedback_enabled, set_feedback,
+                                get_gains=get_gains, set_gains=set_gains)
         self._dashboard = Dashboard(self.settings.dashboard_host, self.settings.dashboard_port,
                                     controls=controls, record_dir=self.settings.data_dir / "recordings",
-                                    map_source=self.mapping)
+                                    map_source=self.mapping, calibration_source=self.running_calibration)
         self._dashboard.start()
         self._feeder = DashboardFeeder(self._dashboard, max_rate_hz=self.settings.dashboard_rate_hz)
         self._feeder.start()

@@ -1,4 +1,5 @@
-"""The 3D view's controls: feedback on/off, pause, record, and a calibration run's start/stop/apply.
+"""The 3D view's controls: feedback on/off and its gains (α, β), pause, record, and a calibration
+run's start/stop/apply.
 
 Calibration goes through the backend's own REST API (loopback, admin token) rather than into the
 calibration code, so the view depends only on the HTTP contract and every action is authorised and
@@ -30,6 +31,11 @@ log = logging.getLogger(__name__)
 
 CALIBRATION_RUNS_PATH: Final = "/api/v1/calibration/runs"
 HTTP_TIMEOUT_S: Final = 10.0
+# What the sliders show before anyone set gains: the sensors' default, the paper's α, β
+# (edge_client.perception.feedback_fusion.ALPHA_PAPER / BETA_PAPER; the server does not import the
+# sensor package).
+DEFAULT_GAINS: Final = (0.15, 0.75)
+GAIN_STEP: Final = 0.01
 
 
 class Controls(Protocol):
@@ -43,6 +49,28 @@ class Controls(Protocol):
     def authorised(self, token: str) -> bool:
         """Whether `token` unlocks the controls (the admin token)."""
         ...
+
+
+class GainControls(Protocol):
+    """Optional part of Controls: the sensors' feedback fusion gains (sliders shown when present)."""
+
+    def feedback_gains(self) -> tuple[float, float] | None:
+        """(α, β) last sent to the sensors; None while each sensor keeps its own."""
+        ...
+    def set_feedback_gains(self, alpha: float, beta: float) -> None:
+        """Send α, β to every sensor (α, β ≥ 0, α+β < 1; raises ValueError otherwise)."""
+        ...
+
+
+def has_gain_controls(controls: object) -> bool:
+    return callable(getattr(controls, "feedback_gains", None)) and callable(
+        getattr(controls, "set_feedback_gains", None))
+
+
+def check_gains(alpha: float, beta: float) -> None:
+    """The sensors' rule (edge_client.perception.feedback_fusion.check_gains), checked up front."""
+    if not (alpha >= 0 and beta >= 0 and alpha + beta < 1):
+        raise ValueError(f"gains must be α, β ≥ 0 with α+β < 1 (got α {alpha:g}, β {beta:g})")
 
 
 def run_summary(body: Any) -> str:
@@ -69,6 +97,18 @@ class RestControls:
     set_feedback: Callable[[bool], None]
     run_id: int | str | None = None
     transport: httpx.BaseTransport | None = None  # tests inject a mock; None = real sockets
+    get_gains: Callable[[], tuple[float, float] | None] = lambda: None
+    set_gains: Callable[[float, float], None] | None = None  # None: no gain sliders
+
+    def feedback_gains(self) -> tuple[float, float] | None:
+        return self.get_gains()
+
+    def set_feedback_gains(self, alpha: float, beta: float) -> None:
+        if self.set_gains is None:
+            raise RuntimeError("these controls cannot set feedback gains")
+        check_gains(alpha, beta)
+        self.set_gains(alpha, beta)
+        log.info(kv("feedback_gains_changed", alpha=alpha, beta=beta, by="3d_view"))
 
     def feedback_enabled(self) -> bool:
         return self.get_feedback()
@@ -102,6 +142,12 @@ class RestControls:
         return run_summary(body)
 
 
+def _gains_text(gains: tuple[float, float] | None) -> str:
+    if gains is None:
+        return "each sensor's own"
+    return f"α {gains[0]:.2f} · β {gains[1]:.2f} sent to the sensors"
+
+
 class ControlsPanel:
     """GUI folder "Controls", and per browser an "admin token" field that unlocks them.
 
@@ -116,12 +162,16 @@ class ControlsPanel:
         self._client_status: dict[int, viser.GuiTextHandle] = {}
         self._paused = False
         self._recording_wanted = False
+        self._putting_back = False
         with gui.add_folder("Controls"):
             self.pause = gui.add_checkbox("pause view", initial_value=False)
             self.record = gui.add_checkbox("record", initial_value=False, visible=can_record,
                                            hint="append the scenes this view draws to a JSON-lines file")
             self.record_path = gui.add_text("recording", "–", disabled=True, visible=can_record)
             self.feedback: viser.GuiCheckboxHandle | None = None
+            self.alpha: viser.GuiSliderHandle[float] | None = None
+            self.beta: viser.GuiSliderHandle[float] | None = None
+            self.gains_status: viser.GuiTextHandle | None = None
             self.calibration_status: viser.GuiTextHandle | None = None
             if controls is not None:
                 self._add_backend_controls(gui, controls)
@@ -135,10 +185,25 @@ class ControlsPanel:
         self.feedback = gui.add_checkbox("feedback", initial_value=controls.feedback_enabled())
         feedback = self.feedback
         feedback.on_update(lambda e: self.on_feedback(e.client_id, feedback.value))
+        if has_gain_controls(controls) and getattr(controls, "set_gains", True) is not None:
+            self._add_gain_sliders(gui, controls)  # type: ignore[arg-type]
         self.calibration_status = gui.add_text("calibration run", "–", disabled=True)
         for action in ("start", "stop", "apply"):
             button = gui.add_button(f"{action} calibration run")
             button.on_click(lambda e, action=action: self.on_calibration(action, e.client_id))
+
+    def _add_gain_sliders(self, gui: viser.GuiApi, controls: GainControls) -> None:
+        current = controls.feedback_gains()
+        alpha0, beta0 = current if current is not None else DEFAULT_GAINS
+        hint = "feedback fusion gain the sensors use; α+β must stay below 1"
+        self.alpha = gui.add_slider("feedback α", min=0.0, max=1.0 - GAIN_STEP, step=GAIN_STEP,
+                                    initial_value=alpha0, hint=hint)
+        self.beta = gui.add_slider("feedback β", min=0.0, max=1.0 - GAIN_STEP, step=GAIN_STEP,
+                                   initial_value=beta0, hint=hint)
+        self.gains_status = gui.add_text("gains", _gains_text(current), disabled=True)
+        alpha, beta = self.alpha, self.beta
+        alpha.on_update(lambda e: self.on_gains(e.client_id, alpha.value, beta.value))
+        beta.on_update(lambda e: self.on_gains(e.client_id, alpha.value, beta.value))
 
     def _add_token_field(self, client: viser.ClientHandle) -> None:
         """This browser's own token field and status line (not shared with other browsers)."""
@@ -200,6 +265,31 @@ class ControlsPanel:
             self.feedback.value = current
         elif requested != current:
             self._controls.set_feedback_enabled(requested)
+
+    def on_gains(self, client_id: int | None, alpha: float, beta: float) -> None:
+        """A slider moved: send α, β to the sensors, or put the sliders back (locked, α+β ≥ 1)."""
+        assert self.alpha is not None and self.beta is not None and self.gains_status is not None
+        controls: GainControls = self._controls  # type: ignore[assignment]
+        if self._putting_back:
+            return
+        current = controls.feedback_gains()
+        shown = current if current is not None else DEFAULT_GAINS
+        alpha, beta = round(float(alpha), 6), round(float(beta), 6)
+        if (alpha, beta) == tuple(shown):
+            return
+        if not self._refuse(client_id, "change the feedback gains"):
+            try:
+                controls.set_feedback_gains(alpha, beta)
+            except ValueError as e:
+                self.gains_status.value = f"refused: {e}"
+            else:
+                self.gains_status.value = _gains_text((alpha, beta))
+                return
+        self._putting_back = True  # the sets below call back here; they must not send anything
+        try:
+            self.alpha.value, self.beta.value = shown
+        finally:
+            self._putting_back = False
 
     def on_calibration(self, action: str, client_id: int | None) -> None:
         assert self._controls is not None and self.calibration_status is not None

@@ -1,6 +1,6 @@
 """The live 3D view: a viser server showing cameras, fused skeletons, trails, joint uncertainty, the
-semantic voxel map and a per-sensor 2D panel (detections beside feedback), with controls (feedback,
-pause, record, calibration).
+semantic voxel map, a running calibration run's estimates and a per-sensor 2D panel (detections
+beside feedback), with controls (feedback and its gains, pause, record, calibration).
 
 Threading: viser's scene and GUI calls are meant to be made from ordinary (non-asyncio) threads —
 every outgoing message goes through a locked buffer and wakes viser's own event loop with
@@ -24,6 +24,7 @@ import viser
 from api.camera import CameraModel
 from api.messages import Feedback, Percepts
 from api.rest import SceneState
+from server.dashboard.calibration_layer import CalibrationLayer, RunSource
 from server.dashboard.camera_layer import CameraLayer
 from server.dashboard.controls import Controls, ControlsPanel
 from server.dashboard.geometry import initial_view
@@ -50,7 +51,8 @@ class _Drawing:
     """Everything that exists only while the viser server runs."""
 
     def __init__(self, server: viser.ViserServer, trail_window_s: float, controls: Controls | None,
-                 record_dir: Path | None, map_source: MapSource | None = None) -> None:
+                 record_dir: Path | None, map_source: MapSource | None = None,
+                 calibration_source: RunSource | None = None) -> None:
         self.server = server
         server.scene.set_up_direction("+z")
         server.initial_camera.position = INITIAL_CAMERA_POSITION_M
@@ -62,6 +64,7 @@ class _Drawing:
         self.persons = PersonLayer(server.scene, trail_window_s=trail_window_s)
         self.uncertainty = UncertaintyLayer(server.scene)
         self.map = MapLayer(server.scene, map_source)
+        self.calibration = CalibrationLayer(server.scene, calibration_source)
         layers = {
             "cameras": self.cameras.frame,
             "skeletons": self.persons.skeleton_frame,
@@ -70,6 +73,8 @@ class _Drawing:
         }
         if map_source is not None:
             layers["voxel map"] = self.map.frame
+        if calibration_source is not None:
+            layers["calibration run"] = self.calibration.frame
         self.panel = Panel(server.gui, layers)
         self.controls = ControlsPanel(server, controls, can_record=record_dir is not None)
         self.sensor_panel = SensorPanel(server.gui)
@@ -114,18 +119,20 @@ class Dashboard:
     def __init__(
         self, host: str = "127.0.0.1", port: int = 8081, trail_window_s: float = DEFAULT_TRAIL_WINDOW_S,
         controls: Controls | None = None, record_dir: Path | None = None,
-        map_source: MapSource | None = None,
+        map_source: MapSource | None = None, calibration_source: RunSource | None = None,
     ) -> None:
         """`controls`: what the feedback and calibration controls act on (none: those are not shown);
         `record_dir`: where the record control writes (none: no record control); `map_source`:
         the semantic voxel map (server.mapping.service.MappingService) for the voxel-map layer
-        (none: no such layer)."""
+        (none: no such layer); `calibration_source`: the running calibration run's state, None when
+        none runs (server.hub.Hub.running_calibration), read ≤ 1 Hz (none: no such layer)."""
         self.host = host
         self._requested_port = port
         self._trail_window_s = trail_window_s
         self._controls = controls
         self._record_dir = record_dir
         self._map_source = map_source
+        self._calibration_source = calibration_source
         self._lock = threading.Lock()
         self._drawing: _Drawing | None = None
 
@@ -163,6 +170,10 @@ class Dashboard:
         return self._require().map
 
     @property
+    def calibration(self) -> CalibrationLayer:
+        return self._require().calibration
+
+    @property
     def controls(self) -> ControlsPanel:
         return self._require().controls
 
@@ -185,7 +196,7 @@ class Dashboard:
             )
             try:
                 self._drawing = _Drawing(server, self._trail_window_s, self._controls, self._record_dir,
-                                         self._map_source)
+                                         self._map_source, self._calibration_source)
             except BaseException:
                 server.stop()
                 raise
@@ -224,11 +235,15 @@ class Dashboard:
             drawing.frame_cameras(cameras)
             time_s = scene.capture_time_s if scene.capture_time_s is not None else time.monotonic()
             new_frame = scene.frameset_id != drawing.last_frameset_id
+            # Read before the batch: it may wait for the run's lock (≤ 1 Hz, this thread only).
+            run_due, run = drawing.calibration.poll()
             # One atomic batch per update, so a browser never shows half a frame.
             with drawing.server.atomic():
                 drawing.cameras.update(cameras, sensor_status)
                 drawing.persons.update(scene.persons, time_s, new_frame)
                 drawing.uncertainty.update(scene.persons)
+                if run_due:
+                    drawing.calibration.draw(run, cameras)
                 drawing.panel.update(scene, sensor_status)
                 drawing.sensor_panel.update(
                     {sid: (c.intrinsics.width_px, c.intrinsics.height_px) for sid, c in cameras.items()},

@@ -17,6 +17,7 @@ from api.messages import (
     Error,
     ErrorCode,
     Feedback,
+    FeedbackGains,
     FeedbackPerson,
     Hello,
     HelloAck,
@@ -77,6 +78,7 @@ def examples() -> list:
         SensorStatus(fps=29.5, latency_ms=3.2, dropped_frames=1, buffered=0, feedback_delay_s=0.04),
         Error(code=ErrorCode.invalid, detail="bad", field="persons.0.uv_px", message_type="percepts"),
         Notice(text="calibration 3 active", calibration_version=3),
+        FeedbackGains(alpha=0.2, beta=0.7, enabled=False),
         Bye(reason="shutdown"),
     ]
 
@@ -190,3 +192,10 @@ def test_extrinsics_must_be_rigid() -> None:
     T[0, 0] = 2.0
     with pytest.raises(ValidationError):
         Extrinsics(T_world_camera=T.tolist())
+
+
+def test_feedback_gains_are_checked() -> None:
+    FeedbackGains(alpha=0.0, beta=0.0)
+    for alpha, beta in ((-0.1, 0.5), (0.5, -0.1), (0.5, 0.5), (0.6, 0.5), (math.nan, 0.1)):
+        with pytest.raises(ValidationError):
+            FeedbackGains(alpha=alpha, beta=beta)
