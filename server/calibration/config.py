@@ -48,7 +48,12 @@ class CalibrationSettings:
     initial_sigma_m: float = INITIAL_SIGMA_M
     initial_sigma_deg: float = INITIAL_SIGMA_DEG
     max_iterations: int = 20
-    inflation_max: float = 16.0  # per-cycle cap of the covariance-matching inflation (1: off)
+    # Covariance-matching inflation (refine.consistency_inflation), off by default (1.0): at 0.50 m /
+    # 20° it took seeds 0, 1, 3 to 0.12–0.23 m / < 1° but let seeds 2, 4, 5 run away (0.6–1.1 m),
+    # also with the σ ceiling below (seed 2: 0.57 m vs 0.43 m without).
+    inflation_max: float = 1.0  # per-cycle cap of the factor (1: off)
+    inflation_ceiling_m: float = 0.10  # inflation never takes a σ above these
+    inflation_ceiling_deg: float = 4.0
     duration_s: float | None = None
     auto_stop: bool = False
     converged_m: float = 0.01

@@ -26,6 +26,7 @@ from server.calibration.optimise import solve_cycle
 from server.calibration.refine import (
     PROCESS_SIGMA_DEG,
     PROCESS_SIGMA_M,
+    ceiling_factor,
     consistency_inflation,
     information_update,
     match_initial_scale,
@@ -151,6 +152,9 @@ class CalibrationEngine:
                                                            res.cov[upd])
             if s.inflation_max > 1.0:
                 alpha = consistency_inflation(P_prior[upd], nu_post, res.cov[upd], s.inflation_max)
+                # Inflated without bound, a camera fed mixed hypotheses ran away (4.5 m in 3 of 6 seeds).
+                alpha = np.clip(alpha, 1.0, np.maximum(1.0, ceiling_factor(
+                    P_new[upd], s.inflation_ceiling_m, s.inflation_ceiling_deg)))
                 P_new[upd] *= alpha[:, None, None]
                 self.inflations += int(np.sum(alpha > 1.0))
         T_new, scale = match_initial_scale(T_new, self.T_initial, self.ref_index)

@@ -3,10 +3,10 @@
 The filter state of camera c is (T̂_world_camera[c], P[c]) with P the 6×6 covariance of the right
 tangent perturbation xi = [ω, v] (lie.py). Each optimisation cycle is a measurement: the cycle's
 pose and its GTSAM marginal covariance. Constants: reference parameters, "Calibration / filter".
-The initial σ (0.025 m / 1°) stays the reference's, but a camera whose cycle lands many σ away has
-its covariance inflated (consistency_inflation): measured on the simulated lab, seed 0, 0.50 m /
-20° initial error, 90 s: 0.231 m / 1.13° with it, 0.44 m / 12.5° (60 s) and 0.352 m / 5.68° (180 s)
-without.
+The initial σ (0.025 m / 1°) stays the reference's. Optionally (settings.inflation_max > 1) a camera
+whose cycle lands many σ away has its covariance inflated (consistency_inflation). Measured on the
+simulated lab, 0.50 m / 20°, 180 s: seeds 0, 1, 3 reach 0.23 / 0.12 / 0.15 m and < 1° with it (0.35 /
+0.30 m and 5–6° without), but seeds 2, 4, 5 run away to 0.6–1.1 m — so it is off by default.
 """
 
 from __future__ import annotations
@@ -106,6 +106,15 @@ def consistency_inflation(
     dof = keep.sum(axis=-1)
     chi2 = CHI2_99[dof]
     return np.where((dof > 0) & (d2 > chi2), np.clip(d2 / np.maximum(dof, 1), 1.0, max_factor), 1.0)
+
+
+def ceiling_factor(P: NDArray[np.float64], ceiling_m: float, ceiling_deg: float) -> NDArray[np.float64]:
+    """Largest factor (C,) P (C, 6, 6) may be scaled by before a position or rotation σ (largest
+    axis) exceeds the ceiling (m, degrees); ≥ 1 only where P is under it."""
+    ev_rot = np.linalg.eigvalsh(P[:, :3, :3])[:, -1]
+    ev_pos = np.linalg.eigvalsh(P[:, 3:, 3:])[:, -1]
+    return np.minimum(np.radians(ceiling_deg) ** 2 / np.maximum(ev_rot, 1e-300),
+                      ceiling_m**2 / np.maximum(ev_pos, 1e-300))
 
 
 def umeyama(

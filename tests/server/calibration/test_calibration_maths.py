@@ -8,6 +8,7 @@ from server.calibration.associate import depth_interval, segment_distance
 from server.calibration.checks import components, unconstrained_cameras
 from server.calibration.lie import se3_exp, se3_log, so3_exp
 from server.calibration.refine import (
+    ceiling_factor,
     consistency_inflation,
     information_update,
     kalman_update,
@@ -130,3 +131,13 @@ def test_consistency_inflation_leaves_a_consistent_filter_and_scales_an_overconf
     assert np.mean(wide > 1.0) > 0.8
     assert 5.0 < np.median(wide[wide > 1.0]) < 15.0
     assert np.max(consistency_inflation(P, 100 * offsets(3.0), post, 16.0)) == 16.0  # capped
+
+
+def test_ceiling_factor_is_the_scale_that_brings_the_largest_sigma_to_the_ceiling() -> None:
+    P = np.stack([pose_covariance(0.025, 1.0), pose_covariance(0.2, 1.0), pose_covariance(0.01, 8.0)])
+    f = ceiling_factor(P, 0.10, 4.0)
+    assert f == pytest.approx([16.0, 0.25, 0.25])
+    for c in range(3):  # after scaling, the binding σ sits exactly at its ceiling
+        sig_m = np.sqrt(np.max(np.linalg.eigvalsh(f[c] * P[c, 3:, 3:])))
+        sig_deg = np.degrees(np.sqrt(np.max(np.linalg.eigvalsh(f[c] * P[c, :3, :3]))))
+        assert max(sig_m / 0.10, sig_deg / 4.0) == pytest.approx(1.0)
