@@ -170,8 +170,9 @@ class CalibrationRunCreate(_Body):
     duration_s: Annotated[float | None, Field(gt=0, le=86400)] = Field(
         default=None, description="stop after this much capture time, s; null: until stopped or converged")
     auto_stop: bool = Field(
-        default=False, description="stop by itself once no camera moved > 1 cm / 0.1° over 60 cycles (30 s); "
-                                   "off by default: with one person the estimate can stall and resume")
+        default=False, description="stop by itself once every camera's posterior σ is under 1 cm / 0.2° and no "
+                                   "camera moved > 1 cm / 0.1° over 60 cycles (30 s); off by default: in "
+                                   "180 s simulated runs it never fired, the estimate was still improving")
     reference_camera: SensorId | None = Field(
         default=None, description="camera kept fixed (the gauge); default: at the first cycle, the camera in most "
                     "person hypotheses")
