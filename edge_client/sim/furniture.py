@@ -20,7 +20,6 @@ from numpy.typing import NDArray
 from api.semantics import CHAIR, SHELF, TABLE, WALL
 from edge_client.sim.bodies import sample_bones
 from edge_client.sim.motion import MotionPlans
-from edge_client.sim.observe import SimObservation, observe_frame
 from edge_client.sim.scenes import BODY_CLEARANCE_M, GRID_CELL_M, _rasterise_free
 from edge_client.sim.world import World
 
@@ -164,14 +163,6 @@ class FurnishedLab(World):
         return (np.concatenate([self.furniture.boxes_at(t_s), walls]),
                 np.concatenate([self.furniture.class_ids, np.full(len(walls), WALL)]))
 
-    def observe(self, camera_id: str, t_s: float, frame_index: int) -> SimObservation:
-        cam = self._camera(camera_id)
-        if frame_index < 0:
-            raise ValueError("frame_index must be ≥ 0")
-        from edge_client.sim.bodies import pose_joints  # noqa: PLC0415
-
-        P = self.n_persons
-        both = pose_joints(np.tile(self.bone_lengths_m, (2, 1)),
-                           self.pose_params([t_s, t_s - self.noise.exposure_s]))
-        return observe_frame(cam, t_s, frame_index, both[:P], both[P:], self.person_ids,
-                             self.static_boxes_at(t_s)[0], self.seed, self.noise)
+    def occluders_at(self, t_s: float) -> NDArray[np.float64]:
+        """Furniture where it stands at t_s, and the walls (World.observe uses these)."""
+        return self.static_boxes_at(t_s)[0]

@@ -104,8 +104,12 @@ class World:
                            self.pose_params([t_s, t_s - self.noise.exposure_s]))
         X, X_prev = both[:P], both[P:]
         return observe_frame(
-            cam, t_s, frame_index, X, X_prev, self.person_ids, self.scene.boxes_m, self.seed, self.noise
+            cam, t_s, frame_index, X, X_prev, self.person_ids, self.occluders_at(t_s), self.seed, self.noise
         )
+
+    def occluders_at(self, t_s: float) -> NDArray[np.float64]:
+        """Boxes (B, 6) that hide people from the cameras at t_s (static here; moving in subclasses)."""
+        return self.scene.boxes_m
 
     def camera_file_dict(self, camera_id: str) -> dict[str, Any]:
         """Content of a camera file for `camera_id`: {"intrinsics": …, "T_world_camera": 4×4 list}."""
