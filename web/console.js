@@ -256,8 +256,8 @@ function runSettings(form) {
 }
 
 // ---- map ------------------------------------------------------------------------------------
-// api.rest.MapInfo and MapSnapshotInfo. There is no route that returns a stored snapshot, so
-// "download" exports the live map as PLY.
+// api.rest.MapInfo and MapSnapshotInfo. "download" on the page exports the live map as PLY; each
+// snapshot row downloads that stored snapshot as PLY.
 async function refreshMap() {
   let info, snapshots;
   try {
@@ -279,7 +279,9 @@ async function refreshMap() {
     cell(row, s.id, "num"); cell(row, s.name); cell(row, new Date(s.created_at).toLocaleString());
     cell(row, s.meta.voxels ?? "–", "num"); cell(row, s.meta.occupied ?? "–", "num");
     cell(row, typeof s.meta.bytes === "number" ? fixed(s.meta.bytes / 1e3, 1) : "–", "num");
-    row.insertCell().append(button("restore into the live map", async () => {
+    row.insertCell().append(button("download", () =>
+      download(`${API}/map/snapshots/${s.id}/voxels.ply`, `smartedge-map-snapshot-${s.id}.ply`)),
+    button("restore into the live map", async () => {
       try {
         const restored = await api(`${API}/map/snapshots/${s.id}/restore`, { method: "POST" });
         $("map-message").textContent = `restored snapshot ${s.id}: ${restored.occupied} occupied voxels`;

@@ -58,6 +58,18 @@ class MapStats:
     last_cloud_time_s: float | None = None
 
 
+def occupied_voxels(vmap: SemanticVoxelMap) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float32]]:
+    """Centres (N, 3) m, most likely class (N,) and its probability (N,) of a map's occupied voxels."""
+    occ = np.flatnonzero(vmap.occupied())
+    lp = vmap.logp[occ]
+    return vmap.centers_m(occ), lp.argmax(axis=1), np.exp(lp.max(axis=1))
+
+
+def ply_of(centers_m: NDArray[np.float64], cls: NDArray[np.int64]) -> bytes:
+    """Voxel centres coloured by class (api.semantics colours) as a binary PLY."""
+    return write_ply(centers_m, np.asarray(CLASS_COLORS, np.uint8)[cls], cls)
+
+
 class MappingService:
     """Owns the map. `submit` from the event loop; `occlusion` from the fusion thread."""
 
@@ -191,14 +203,17 @@ class MappingService:
     def occupied_voxels(self) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float32]]:
         """Centres (N, 3) m, classes (N,) and class confidence (N,) of the occupied voxels."""
         with self.lock:
-            occ = np.flatnonzero(self.map.occupied())
-            centers = self.map.centers_m(occ)
-            lp = self.map.logp[occ]
-        return centers, lp.argmax(axis=1), np.exp(lp.max(axis=1))
+            return occupied_voxels(self.map)
 
     def export_ply(self) -> bytes:
-        centers, cls, _ = self.occupied_voxels()
-        return write_ply(centers, np.asarray(CLASS_COLORS, np.uint8)[cls], cls)
+        return ply_of(*self.occupied_voxels()[:2])
+
+    def snapshot_ply(self, snapshot_id: int) -> bytes | None:
+        """A stored snapshot's occupied voxels as PLY (the live map is untouched); None if unknown."""
+        if self._factory is None:
+            return None
+        loaded = persist.load_snapshot(self._factory, snapshot_id)
+        return None if loaded is None else ply_of(*occupied_voxels(loaded)[:2])
 
     def class_counts(self) -> dict[str, int]:
         _, cls, _ = self.occupied_voxels()

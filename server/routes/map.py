@@ -75,6 +75,17 @@ def get_snapshots(session: SessionDep) -> list[MapSnapshotInfo]:
     return [_info(r) for r in list_map_snapshots(session)]
 
 
+@router.get("/snapshots/{snapshot_id}/voxels.ply", responses={
+    200: {"content": {"application/x-ply": {}}}, 404: {"description": "unknown snapshot"}})
+async def download_snapshot(snapshot_id: int, hub: HubDep) -> Response:
+    """One stored snapshot's occupied voxels as PLY (coloured by class), without restoring it."""
+    ply = await run_in_threadpool(hub.mapping.snapshot_ply, snapshot_id)
+    if ply is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"unknown map snapshot {snapshot_id}")
+    return Response(ply, media_type="application/x-ply",
+                    headers={"Content-Disposition": f'attachment; filename="map-snapshot-{snapshot_id}.ply"'})
+
+
 @router.post("/snapshots/{snapshot_id}/restore", responses={404: {"description": "unknown snapshot"}})
 async def restore_snapshot(snapshot_id: int, hub: HubDep, _: AdminDep) -> MapInfo:
     if not await run_in_threadpool(hub.mapping.restore, snapshot_id):

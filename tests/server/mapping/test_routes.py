@@ -55,6 +55,9 @@ def test_map_endpoints(server_settings: Settings) -> None:
                 assert snap.status_code == 201 and snap.json()["meta"]["occupied"] == info["occupied"]
                 listed = (await c.get("/map/snapshots")).json()
                 assert [s["name"] for s in listed] == ["x"]
+                snap_ply = await c.get(f"/map/snapshots/{snap.json()['id']}/voxels.ply")
+                assert snap_ply.status_code == 200 and snap_ply.content == ply  # the snapshot is the map
+                assert (await c.get("/map/snapshots/999/voxels.ply")).status_code == 404
                 if LAB_MAP.is_file():
                     r = await c.post("/map/prior/floor_map", headers=headers,
                                      json={"map_yaml_path": str(LAB_MAP), "wall_height_m": 3.2, "with_floor": False})
