@@ -58,8 +58,11 @@ async function consoleCalibration(page, { url, token, shot }) {
   await page.waitForSelector("#run-current", { state: "visible", timeout: 15000 });
   const first = { runId: await page.textContent("#run-id"), cycles: await page.textContent("#run-cycles"),
     state: await page.textContent("#run-state") };
-  // Progress: two optimisation cycles on the live streams, each a point in the plots.
-  await page.waitForFunction(() => Number(document.querySelector("#run-cycles").textContent) >= 2,
+  // Progress: the page polls once a second and plots one point per cycle it saw, so two cycles can
+  // land in one poll; wait until it has seen two (at least two cycles, two points in both plots).
+  await page.waitForFunction(() => Number(document.querySelector("#run-cycles").textContent) >= 2
+      && Number(document.querySelector("#run-plot").dataset.points) >= 2
+      && Number(document.querySelector("#sigma-plot").dataset.points) >= 2,
     null, { timeout: 120000, polling: 500 });
   const later = { cycles: await page.textContent("#run-cycles"), state: await page.textContent("#run-state"),
     residual: await page.textContent("#run-residual"),
