@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
+from api.covariance import from_wire as cov_matrix
 from api.joints import N_COCO
 from api.messages import Feedback, FeedbackPerson, PersonPercept
 
@@ -128,12 +129,7 @@ def regularised_cov(
     The floor is added to the diagonal; the eigenvalues are then clipped to [1e-6, σ_cap²] so the
     Gaussian is never wider than the cap along any axis (and never singular).
     """
-    c = np.asarray(cov_px2, dtype=np.float64)
-    S = np.empty((*c.shape[:-1], 2, 2))
-    S[..., 0, 0] = c[..., 0] + floor_px2
-    S[..., 0, 1] = S[..., 1, 0] = c[..., 1]
-    S[..., 1, 1] = c[..., 2] + floor_px2
-    w, V = np.linalg.eigh(S)
+    w, V = np.linalg.eigh(cov_matrix(cov_px2, floor_px2))
     w = np.clip(w, 1e-6, sigma_cap_px**2)
     return (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
 

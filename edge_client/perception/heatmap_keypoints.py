@@ -164,6 +164,3 @@ def invert_affine(A: F64) -> F64:
     return np.concatenate([Linv, t[..., None]], axis=-1)
 
 
-def cov_to_xxxyyy(cov: F64) -> F64:
-    """2×2 covariances (..., 2, 2) → the wire's (xx, xy, yy) (..., 3)."""
-    return np.stack([cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]], axis=-1)

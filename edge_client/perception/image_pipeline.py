@@ -22,6 +22,8 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
+from api.covariance import from_wire as cov_matrix
+from api.covariance import to_wire as cov_wire
 from api.messages import Feedback, PersonPercept
 from edge_client.perception.depth import joint_depths
 from edge_client.perception.detector import (
@@ -46,7 +48,6 @@ from edge_client.perception.feedback_fusion import (
 )
 from edge_client.perception.heatmap_keypoints import (
     apply_affine,
-    cov_to_xxxyyy,
     heatmap_affines,
     heatmap_covariance,
     invert_affine,
@@ -161,7 +162,7 @@ class ImagePerception:
         mm) adds per-joint depth and σ (edge_client/perception/depth.py)."""
         persons = self.process(np.asarray(frame.payload), frame.capture_time_s, feedback)
         out = [make_percept(persons.box_px[i], float(persons.score[i]), persons.uv_px[i],
-                            persons.conf[i], cov_to_xxxyyy(persons.cov_px2[i])) for i in range(persons.n)]
+                            persons.conf[i], cov_wire(persons.cov_px2[i])) for i in range(persons.n)]
         depth_mm = frame.extra.get("depth_mm")
         if depth_mm is not None and persons.n:
             z, sz = joint_depths(depth_mm, persons.uv_px, persons.conf)
@@ -270,8 +271,7 @@ class ImagePerception:
         A_hm_img = invert_affine(A_img_hm[pairs[:, 0]])
         uv_hm = apply_affine(A_hm_img, fb.uv_px[pairs[:, 1]])
         c = fb.cov_px2[pairs[:, 1]]
-        S = np.stack([np.stack([c[..., 0], c[..., 1]], -1), np.stack([c[..., 1], c[..., 2]], -1)], -2)
-        cov_hm = cov_to_xxxyyy(transform_covariance(A_hm_img, S))
+        cov_hm = cov_wire(transform_covariance(A_hm_img, cov_matrix(c)))
         fs = self.settings.feedback
         for k, (d, f) in enumerate(pairs):
             H_fb = render_feedback_heatmaps(uv_hm[k], cov_hm[k], (HEATMAP_SIZE, HEATMAP_SIZE),

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from api.covariance import to_wire as cov_wire
 from api.joints import N_COCO
 from api.messages import Feedback, PersonPercept
 from edge_client.perception.candidate_fusion import CandidateSigmaModel, fuse_candidates
@@ -69,9 +70,6 @@ def heatmap_px(box_px: NDArray[np.float64], crop_scale: float = CROP_SCALE) -> f
     return crop_scale * max(w / HEATMAP_W, h / HEATMAP_H)
 
 
-def _cov_matrix_to_xxxyyy(S: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(..., 2, 2) → (..., 3) as (xx, xy, yy)."""
-    return np.stack([S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]], axis=-1)
 
 
 def topdown_joints(
@@ -123,7 +121,7 @@ def topdown_joints(
         # carries the prediction's projected covariance, not that of a confident detection.
         from_fb = best == K
         c_own = np.concatenate([conf, np.zeros((N_COCO, 1))], axis=1)[j, best]
-        fb_cov = _cov_matrix_to_xxxyyy(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
+        fb_cov = cov_wire(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
         cov = np.where(from_fb[:, None], fb_cov, cov_iso(model.sigma(c_own)))
         if fs.occlusion:
             occ = fb.occluded[p] & fb.valid[p]

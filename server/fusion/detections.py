@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.camera import CameraModel
+from api.covariance import from_wire as cov_matrix
 from api.joints import N_COCO
 from server.fusion.types import Frameset
 
@@ -122,10 +123,7 @@ def stack_detections(frameset: Frameset, cameras: Mapping[str, CameraModel]) -> 
         rows = view == v
         if np.any(rows):
             xn[rows] = cam.undistort_to_normalised(uv[rows])
-    cov_px = np.empty((N, N_COCO, 2, 2))
-    cov_px[..., 0, 0] = c[..., 0] + MIN_KEYPOINT_VAR_PX2
-    cov_px[..., 0, 1] = cov_px[..., 1, 0] = c[..., 1]
-    cov_px[..., 1, 1] = c[..., 2] + MIN_KEYPOINT_VAR_PX2
+    cov_px = cov_matrix(c, MIN_KEYPOINT_VAR_PX2)
     if N:
         K = np.stack([c.K for c in cams])[view][:, None]
         dist = np.stack([c.dist[:5] for c in cams])[view][:, None]
