@@ -110,13 +110,17 @@ def test_thread_cpu_seconds_reads_a_busy_thread_by_name() -> None:
             sum(range(1000))
 
     thread = threading.Thread(target=spin, name="metrics-test-spin", daemon=True)
+    started_s = time.monotonic()
     thread.start()
     try:
         time.sleep(0.3)
         cpu = thread_cpu_seconds(("metrics-test-spin", "not-running"))
+        wall_s = time.monotonic() - started_s
     finally:
         stop.set()
         thread.join()
     assert set(cpu) == {"metrics-test-spin"}
-    assert 0.02 < cpu["metrics-test-spin"] < 0.4  # 0.3 s wall, sharing the GIL with this test
+    # It is that thread's own clock: it ran, and a thread cannot use more CPU than the wall time it
+    # lived (a loaded machine may stretch the 0.3 s sleep, so the bound is the measured wall time).
+    assert 0.02 < cpu["metrics-test-spin"] <= wall_s + 0.01
     assert thread_cpu_seconds(("metrics-test-spin",)) == {}
