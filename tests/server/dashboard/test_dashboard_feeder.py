@@ -88,7 +88,9 @@ def test_submit_never_waits_for_a_slow_sink(cameras: dict[str, CameraModel]) -> 
             feeder.submit(cameras, walking_scene(k, 0.0), {})
             worst_s = max(worst_s, time.perf_counter() - t)
         wait_until(lambda: sink.frameset_ids[-1:] == [199])
-    assert worst_s < 0.05
+    # A submit that waited for the sink would take the rest of its 0.3 s draw; half of that leaves
+    # room for a loaded machine's scheduling without letting a wait through.
+    assert worst_s < 0.15
     assert sink.frameset_ids == [0, 199]
 
 
