@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -15,16 +14,6 @@ from server.dashboard.palette import STATUS_RGB, track_rgb
 from server.dashboard.synthetic import SYNTHETIC_INTRINSICS, person_at, ring_cameras, walking_scene
 
 STATUS = {"cam0": "live", "cam1": "stale", "cam2": "error"}
-
-
-@pytest.fixture
-def dashboard() -> Iterator[Dashboard]:
-    dash = Dashboard(host="127.0.0.1", port=0)
-    dash.start()
-    try:
-        yield dash
-    finally:
-        dash.stop()
 
 
 def viser_nodes(dash: Dashboard) -> set[str]:

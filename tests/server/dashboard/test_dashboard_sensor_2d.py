@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
-import pytest
 
 from api.messages import Feedback, FeedbackPerson, Percepts, PersonPercept
 from server.dashboard import Dashboard
@@ -63,16 +60,6 @@ def test_undetected_joints_are_not_drawn() -> None:
     p = percepts(1, 320.0)
     p.persons[0].confidence = [0.0] * 17
     assert not columns_with(render_sensor_2d(p, None, WIDTH_PX, HEIGHT_PX), DETECTED_RGB)
-
-
-@pytest.fixture
-def dashboard() -> Iterator[Dashboard]:
-    dash = Dashboard(host="127.0.0.1", port=0)
-    dash.start()
-    try:
-        yield dash
-    finally:
-        dash.stop()
 
 
 def test_panel_offers_cameras_and_redraws_only_on_new_messages(dashboard: Dashboard) -> None:

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
-import pytest
 
 from server.dashboard import Dashboard
 from server.dashboard.palette import track_rgb
@@ -42,16 +39,6 @@ def test_spheres_follow_sigma_and_skip_unknown_joints() -> None:
 def test_no_persons_no_spheres() -> None:
     centres, radii, rgb = joint_spheres([])
     assert centres.shape == (0, 3) and radii.shape == (0,) and rgb.shape == (0, 3)
-
-
-@pytest.fixture
-def dashboard() -> Iterator[Dashboard]:
-    dash = Dashboard(host="127.0.0.1", port=0)
-    dash.start()
-    try:
-        yield dash
-    finally:
-        dash.stop()
 
 
 def test_layer_draws_only_when_shown(dashboard: Dashboard) -> None:
