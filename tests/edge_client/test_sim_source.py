@@ -71,7 +71,14 @@ def test_two_sensors_of_one_world_capture_the_same_instants() -> None:
     epoch_s = time.time() - 10.0
     source_a = SimSource("room", "cam_0", rate_hz=30.0, world_epoch_s=epoch_s, world=FakeWorld())
     source_b = SimSource("room", "cam_1", rate_hz=30.0, world_epoch_s=epoch_s, world=FakeWorld())
-    a, b = take(source_a, 3), take(source_b, 3)
+    # Step both sources in lock-step, so they run side by side as two sensor processes would.
+    frames_a, frames_b = source_a.frames(), source_b.frames()
+    a, b = [], []
+    for _ in range(3):
+        a.append(next(frames_a))
+        b.append(next(frames_b))
+    source_a.close()
+    source_b.close()
     shared = {f.frame_index: f.capture_time_s for f in a}
     common = [f for f in b if f.frame_index in shared]
     assert common, "started within one frame period of each other"
