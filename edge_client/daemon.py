@@ -115,6 +115,10 @@ class SensorSummary:
     clouds_skipped: int = 0  # due but the previous cloud was still being made, or the link busy/down
     cloud_errors: int = 0
     feedback_delay_s: float = 0.0
+    # Process CPU over run() (all threads: capture, perception, loop), and per perceived frame: the
+    # figure that decides how many sensors share a core (wall latency on a loaded machine is noise).
+    cpu_s: float = 0.0
+    cpu_ms_per_frame: float | None = None
     link: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
@@ -185,6 +189,7 @@ class Sensor:
 
     async def run(self) -> SensorSummary:
         self._loop = asyncio.get_running_loop()
+        cpu_start_s = time.process_time()
         if self._record_path is not None:
             header = RecordingHeader(self.settings.sensor_id, self.hello.intrinsics,
                                      self.hello.extrinsics_guess)
@@ -228,6 +233,9 @@ class Sensor:
             if self._feedback_log is not None:
                 self._feedback_log.close()
         self.summary.feedback_delay_s = self.feedback_delay.value
+        self.summary.cpu_s = time.process_time() - cpu_start_s
+        if self.summary.frames_perceived:
+            self.summary.cpu_ms_per_frame = 1e3 * self.summary.cpu_s / self.summary.frames_perceived
         self.summary.link = asdict(self.link.stats)
         return self.summary
 

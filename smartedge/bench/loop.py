@@ -63,6 +63,28 @@ def _latencies_ms(logs: list[Path], after_capture_s: float) -> list[float]:
     return out
 
 
+def _sensor_summaries(logs: list[Path]) -> list[dict[str, object]]:
+    """The JSON summary each sensor process prints as its last line (edge_client.daemon)."""
+    out = []
+    for path in logs:
+        lines = path.read_text(errors="replace").splitlines() if path.exists() else []
+        for line in reversed(lines):
+            if line.startswith("{"):
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    pass
+                break
+    return out
+
+
+def _cpu_ms_per_frame(summaries: list[dict[str, object]]) -> dict[str, float | None]:
+    values = [float(v) for s in summaries if isinstance(v := s.get("cpu_ms_per_frame"), int | float)]
+    if not values:
+        return {"mean": None, "max": None}
+    return {"mean": round(sum(values) / len(values), 3), "max": round(max(values), 3)}
+
+
 def main(args: argparse.Namespace) -> int:
     from edge_client.sim.world import World
 
@@ -120,6 +142,10 @@ def main(args: argparse.Namespace) -> int:
     latency = percentiles(_latencies_ms([work / f"{cid}.fb.jsonl" for cid in camera_ids],
                                         started_s + WARMUP_S))
     bpp = _bytes_per_person(recordings)
+    sensor_summaries = _sensor_summaries([work / "logs" / f"sensor-{cid}.log" for cid in camera_ids])
+    sensor_cpu = _cpu_ms_per_frame(sensor_summaries)
+    feedback_received = sum(int(s.get("link", {}).get("feedback_received", 0))  # type: ignore[union-attr]
+                            for s in sensor_summaries)
     summary = {
         "sensors": args.sensors, "rate_hz": args.rate, "persons": args.persons, "duration_s": args.duration,
         "pipeline": args.pipeline, "percepts_sent": produced, "percepts_accepted": accepted,
@@ -127,6 +153,10 @@ def main(args: argparse.Namespace) -> int:
         "bytes_per_person_frame": bpp,
         "feedback_latency_ms": latency,
         "server_cpu_percent": round(cpu_percent, 1),
+        # CPU of one sensor process per perceived frame (all its threads): what 16 × 30 Hz costs.
+        "sensor_cpu_ms_per_frame": sensor_cpu,
+        # Feedback messages that reached the sensors per percept they sent (1.0: every view fused).
+        "feedback_per_percept": round(feedback_received / produced, 4) if produced else None,
         "sensors_failed": len(failed),
     }
     print_table([
@@ -136,6 +166,8 @@ def main(args: argparse.Namespace) -> int:
         ("bytes per person-frame msgpack", f"{bpp['binary']} (target ≤ 400)"),
         ("feedback latency p50 / p95 ms", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 20)"),
         ("server CPU %", f"{cpu_percent:.1f} over {cpu_window_s:.1f} s (100 % = one core)"),
+        ("sensor CPU ms/frame mean / max", f"{sensor_cpu['mean']} / {sensor_cpu['max']}"),
+        ("feedback per percept sent", f"{summary['feedback_per_percept']}"),
         ("sensor processes failed", str(len(failed))),
     ], "smartedge bench loop")
     print_summary(summary)
