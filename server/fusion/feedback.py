@@ -29,11 +29,13 @@ OcclusionTest = Callable[[str, NDArray[np.float64]], NDArray[np.bool_]]
 class FeedbackBatch:
     """The feedback messages of one frameset by sensor id, and the points they carry as arrays:
     uv_px (S, T, 17, 2) distorted pixels per sensor and track, sent (S, T, 17) joints in a message
-    (visible with confidence > 0) — what the echo filter remembers, without re-reading the messages."""
+    (visible with confidence > 0) — what the echo filter remembers, without re-reading the messages —
+    and occluded (S, T, 17), the flags the messages carry (what occluded.py remembers)."""
 
     messages: dict[str, Feedback]
     uv_px: NDArray[np.float64]
     sent: NDArray[np.bool_]
+    occluded: NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -156,11 +158,12 @@ def build_feedback_batch(
     S = len(sensor_ids)
     persons: list[list[FeedbackPerson]] = [[] for _ in range(S)]
     uv_px, sent = np.zeros((S, T, N_COCO, 2)), np.zeros((S, T, N_COCO), bool)
+    occ = np.zeros((S, T, N_COCO), bool)
     if T:
         proj = project_unscented_multi(cameras, xyz_m, cov_m2)
         uv_px, sent = proj.uv_px, proj.visible & (conf > 0)
-        occ = np.stack([occlusion(sid, xyz_m[s]) for s, sid in enumerate(sensor_ids)]) \
-            if occlusion is not None else np.zeros((S, T, N_COCO), bool)
+        if occlusion is not None:
+            occ = np.stack([occlusion(sid, xyz_m[s]) for s, sid in enumerate(sensor_ids)])
         boxes, uv, cov, c, any_vis = _person_rows(proj.uv_px, proj.cov_px2, proj.visible,
                                                   np.broadcast_to(conf, (S, T, N_COCO)))
         occ_l = occ.tolist()
@@ -174,7 +177,7 @@ def build_feedback_batch(
                 source_capture_time_s=float(source_capture_time_s[s]), server_time_s=float(now_s),
                 persons=persons[s])
             for s, sid in enumerate(sensor_ids)}
-    return FeedbackBatch(messages, uv_px, sent)
+    return FeedbackBatch(messages, uv_px, sent, occ)
 
 
 def build_feedback(

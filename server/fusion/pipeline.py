@@ -1,8 +1,9 @@
 """The fusion pipeline: one frameset of 2D percepts in, the tracked 3D scene and per-sensor
 feedback out. The stages live in their own modules; this file only composes them.
 
-    detections → associate → triangulate → sanity → assign to tracks → skeleton graph → track
-               → feedback (per sensor, predicted by its pipeline delay)
+    detections → drop echoes and joints flagged occluded last time → associate → triangulate
+               → sanity → assign to tracks → skeleton graph → track
+               → feedback (per sensor, predicted by its pipeline delay, occlusion flags)
 
 Measured choices (Shelf 300–450 with the edge's bottom-up assembly, no feedback; synthetic walkers
 from tests/server/fusion/fusion_synth.py):
@@ -42,6 +43,7 @@ from server.fusion.associate import associate
 from server.fusion.detections import stack_detections
 from server.fusion.echo import EchoFilter
 from server.fusion.feedback import OcclusionTest, build_feedback_batch
+from server.fusion.occluded import OccludedJoints
 from server.fusion.skeleton import SkeletonInput, SkeletonSolver, body_from_coco, default_bones, refine
 from server.fusion.track import DEATH_S, GATE_M, GATE_SIGMA_V_MPS, KF_ACCEL_PSD, Track, Tracker, VelocityModel
 from server.fusion.triangulate import CovarianceMethod, triangulate
@@ -85,6 +87,9 @@ class FusionSettings:
     # 2D joints equal to feedback sent to their sensor are the backend's own prediction coming
     # back, not measurements: ignored (echo.py has the measurement).
     ignore_echo: bool = True
+    # Joints the feedback flagged occluded in a view (the map's ray test) are left out of that
+    # view's association and triangulation in the next frameset (occluded.py).
+    drop_occluded: bool = True
 
 
 class FusionPipeline:
@@ -97,6 +102,7 @@ class FusionPipeline:
         self.occlusion = occlusion
         self.echo = EchoFilter()
         s = self.settings
+        self.occluded = OccludedJoints(min_conf=s.min_joint_conf)
         self.tracker = Tracker(
             velocity_model=s.velocity_model, accel_psd=s.accel_psd, death_s=s.death_s,
             tentative_death_s=s.tentative_death_s, min_hits_to_publish=s.min_hits_to_publish,
@@ -115,6 +121,8 @@ class FusionPipeline:
         det = stack_detections(frameset, cameras)
         if s.ignore_echo:
             det = self.echo.drop(det)
+        if s.drop_occluded:
+            det = self.occluded.drop(det)
 
         # 1. association, seeded by the tracks' predictions
         pred, pred_cov = self.tracker.predict(t)
@@ -166,6 +174,8 @@ class FusionPipeline:
             feedback = batch.messages
             if s.ignore_echo:
                 self.echo.record_points(det.sensor_ids, t_fb, batch.uv_px, batch.sent)
+            if s.drop_occluded:
+                self.occluded.record(det.sensor_ids, t_fb, batch.uv_px, batch.sent, batch.occluded)
         fusion_ms = (time.perf_counter() - t_start) * 1e3
         scene.fusion_ms = fusion_ms
         return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms)
