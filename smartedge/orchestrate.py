@@ -28,7 +28,15 @@ def free_port() -> int:
 
 
 def smartedge_command(*args: str) -> list[str]:
-    """The `smartedge` CLI run by this interpreter (works without the console script on PATH)."""
+    """The `smartedge` CLI run by this interpreter (works without the console script on PATH).
+
+    `sensor` runs `python -m edge_client.cli` — the same command line and code — because the
+    `smartedge` parser imports every benchmark to build its help (the map bench pulls in numba):
+    1.4 vs 0.5 s CPU per start, measured; 16 sensors starting together kept both cores busy for
+    seconds into `bench loop`'s measurement.
+    """
+    if args and args[0] == "sensor":
+        return [sys.executable, "-m", "edge_client.cli", *args[1:]]
     return [sys.executable, "-m", "smartedge.cli", *args]
 
 
@@ -43,7 +51,8 @@ class ProcessGroup:
               env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        # One BLAS thread per child (as `smartedge` sets for itself): the maths is tiny matrices.
+        full_env = {"OPENBLAS_NUM_THREADS": "1", **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         proc = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, env=full_env,
                                 start_new_session=True)
         log.close()

@@ -12,6 +12,8 @@ import argparse
 import json
 import math
 import secrets
+import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -33,7 +35,8 @@ from smartedge.orchestrate import (
     start_server,
 )
 
-WARMUP_S = 2.0  # all sensors connect and the first framesets settle before latency counts
+STARTUP_TIMEOUT_S = 90.0  # for every sensor to connect and stream
+SETTLE_S = 1.0  # after that, before latency and CPU count (the last start-ups finish)
 
 
 def _bytes_per_person(recordings: list[Path]) -> dict[str, float | None]:
@@ -51,16 +54,34 @@ def _bytes_per_person(recordings: list[Path]) -> dict[str, float | None]:
             "binary": round(sizes[Encoding.msgpack] / persons, 1) if persons else None}
 
 
-def _latencies_ms(logs: list[Path], after_capture_s: float) -> list[float]:
+def _latencies_ms(logs: list[Path], from_capture_s: float, to_capture_s: float) -> list[float]:
+    """Round trips of the percepts captured in [from_capture_s, to_capture_s)."""
     out = []
     for path in logs:
         if not path.exists():
             continue
         for line in path.read_text().splitlines():
             rec = json.loads(line)
-            if rec["source_capture_time_s"] >= after_capture_s:
+            if from_capture_s <= rec["source_capture_time_s"] < to_capture_s:
                 out.append(rec["round_trip_ms"])
     return out
+
+
+def _wait_streaming(base_url: str, admin: str, sensor_ids: list[str], group: ProcessGroup,
+                    sensors_timeout_s: float) -> None:
+    """Until the backend has percepts from every sensor (a sensor process that died raises)."""
+    deadline = time.monotonic() + sensors_timeout_s
+    waiting = set(sensor_ids)
+    while waiting:
+        dead = [n for n, p in group.procs.items() if n.startswith("sensor-") and p.poll() is not None]
+        if dead:
+            raise RuntimeError(f"{dead[0]} exited before streaming:\n{group.tail(dead[0])}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"sensors not streaming after {sensors_timeout_s:.0f} s: {sorted(waiting)}")
+        infos = httpx.get(f"{base_url}{API}/sensors", headers={"Authorization": f"Bearer {admin}"},
+                          timeout=10).json()
+        waiting -= {i["sensor_id"] for i in infos if i["connected"] and i["percepts_total"] > 0}
+        time.sleep(0.2)
 
 
 def _sensor_summaries(logs: list[Path]) -> list[dict[str, object]]:
@@ -109,26 +130,31 @@ def main(args: argparse.Namespace) -> int:
                 "sensor", "--server", base_url, "--id", cid, "--camera", str(cam_file),
                 "--source", f"sim:room?persons={args.persons}&seed=1&cameras={args.sensors}",
                 "--rate", str(args.rate), "--sim-epoch", str(epoch_s), "--encoding", args.encoding,
-                "--duration", str(args.duration + WARMUP_S), "--record", str(work / f"{cid}.rec.jsonl"),
+                "--duration", str(args.duration + STARTUP_TIMEOUT_S + 30.0), "--record", str(work / f"{cid}.rec.jsonl"),
                 "--feedback-log", str(work / f"{cid}.fb.jsonl")),
                 env={"SMARTEDGE_SENSOR_TOKEN": tokens[cid]})
+        # Measure only once every sensor streams: 16 processes starting (imports, world, connect)
+        # take seconds of CPU on two cores, and a fixed warm-up counted that start-up as latency.
+        _wait_streaming(base_url, admin, camera_ids, group, sensors_timeout_s=STARTUP_TIMEOUT_S)
+        time.sleep(SETTLE_S)
         started_s = time.time()
-        time.sleep(WARMUP_S)
         server_proc.cpu_percent(None)
         cpu_t0 = time.monotonic()
-        deadline = time.monotonic() + args.duration + 30.0
         sensors = [n for n in group.procs if n.startswith("sensor-")]
-        cpu_percent: float | None = None
-        cpu_window_s = 0.0
-        while any(group.procs[n].poll() is None for n in sensors) and time.monotonic() < deadline:
-            time.sleep(0.25)
-            # CPU over the streaming window only, not the shutdown of the sensors.
-            if cpu_percent is None and time.monotonic() - cpu_t0 >= args.duration - 0.5:
-                cpu_percent = server_proc.cpu_percent(None)
-                cpu_window_s = time.monotonic() - cpu_t0
-        if cpu_percent is None:
-            cpu_percent = server_proc.cpu_percent(None)
-            cpu_window_s = time.monotonic() - cpu_t0
+        while time.monotonic() - cpu_t0 < args.duration and any(group.procs[n].poll() is None for n in sensors):
+            time.sleep(0.1)
+        cpu_percent = server_proc.cpu_percent(None)
+        cpu_window_s = time.monotonic() - cpu_t0
+        stopped_s = time.time()
+        for n in sensors:  # all at once, so they shut down in parallel
+            if group.procs[n].poll() is None:
+                group.procs[n].send_signal(signal.SIGINT)
+        for n in sensors:
+            try:
+                group.procs[n].wait(15.0)
+            except subprocess.TimeoutExpired:
+                group.procs[n].kill()
+                group.procs[n].wait()
         failed = [n for n in sensors if group.procs[n].returncode not in (0, None)]
         time.sleep(0.5)  # let the last percepts land
         infos = httpx.get(f"{base_url}{API}/sensors", headers={"Authorization": f"Bearer {admin}"},
@@ -138,9 +164,11 @@ def main(args: argparse.Namespace) -> int:
             print(f"{name} failed:\n{group.tail(name)}", file=sys.stderr)
     accepted = sum(i["percepts_total"] for i in infos if i["sensor_id"] in tokens)
     recordings = [work / f"{cid}.rec.jsonl" for cid in camera_ids]
-    produced = sum(sum(1 for _ in iter_percepts(p)) for p in recordings if p.exists())
+    captures = [pc.capture_time_s for p in recordings if p.exists() for pc in iter_percepts(p)]
+    produced = len(captures)
+    sent_window = sum(1 for t in captures if started_s <= t < stopped_s)
     latency = percentiles(_latencies_ms([work / f"{cid}.fb.jsonl" for cid in camera_ids],
-                                        started_s + WARMUP_S))
+                                        started_s, stopped_s))
     bpp = _bytes_per_person(recordings)
     sensor_summaries = _sensor_summaries([work / "logs" / f"sensor-{cid}.log" for cid in camera_ids])
     sensor_cpu = _cpu_ms_per_frame(sensor_summaries)
@@ -161,7 +189,7 @@ def main(args: argparse.Namespace) -> int:
     }
     print_table([
         ("percepts sent / accepted", f"{produced} / {accepted} ({summary['accepted_ratio']})"),
-        ("percepts/s accepted", f"{accepted / (args.duration + WARMUP_S):.0f}"),
+        ("percepts/s sent in the window", f"{sent_window / max(stopped_s - started_s, 1e-9):.0f}"),
         ("bytes per person-frame json", f"{bpp['json']}"),
         ("bytes per person-frame msgpack", f"{bpp['binary']} (target ≤ 400)"),
         ("feedback latency p50 / p95 ms", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 20)"),
