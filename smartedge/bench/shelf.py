@@ -11,25 +11,32 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import secrets
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 
 from api.joints import N_COCO
 from api.rest import SceneState
 from smartedge.bench.pcp import load_ground_truth, pcp, pose_line
 from smartedge.bench.report import percentiles, print_summary, print_table
-from smartedge.orchestrate import ProcessGroup, free_port, register_sensor, smartedge_command, start_server
+from smartedge.orchestrate import API, ProcessGroup, free_port, register_sensor, smartedge_command, start_server
 
 N_CAMERAS = 5
 # Sensors connect (and the server learns their cameras) before frame 300 plays. Measured on the
-# loaded 2-core machine (load 3–4): a sensor process needs 4.6–5.4 s from launch to connected, so a
-# 4 s delay lost frames 300–335 (missing or single-view framesets, PCP 83 instead of 98).
+# loaded 2-core machine: a sensor process needs 4.6–5.4 s from launch to connected at load 3–4,
+# and more than 20 s at load 9–14 (every frame then played before any sensor was connected:
+# 1 frameset, PCP 0). So the first attempt waits START_DELAY_S and, when not all sensors are
+# connected 1 s before the first frame, the sensors are stopped and started again with twice
+# the delay (at most START_ATTEMPTS times).
 START_DELAY_S = 8.0
+START_ATTEMPTS = 3
+START_MARGIN_S = 1.0
 GT_FILE = "gt_dev_frames_300_450.txt"
 FIRST_FRAME, LAST_FRAME = 300, 600  # the standard test range
 SHELF_FPS = 25.0
@@ -74,6 +81,15 @@ def feedback_latencies_ms(logs: list[Path]) -> list[float]:
     return out
 
 
+def sensors_connected(base_url: str) -> int:
+    """How many sensors the server has a live socket from (its /health), 0 when it does not answer."""
+    try:
+        r = httpx.get(f"{base_url}{API}/health", timeout=1.0)
+        return int(r.json().get("sensors_connected", 0)) if r.status_code == 200 else 0
+    except (httpx.HTTPError, ValueError):
+        return 0
+
+
 def run_live(
     data: Path, work: Path, feedback: bool, first_frame: int = FIRST_FRAME, last_frame: int = LAST_FRAME
 ) -> tuple[Path, list[Path]]:
@@ -87,19 +103,35 @@ def run_live(
                                 # PCP is scored per frame: a birth delay only loses frames.
                                 pipeline="fusion", publish_after=1,
                                 extra_env={"SMARTEDGE_SCENE_LOG_PATH": str(scene_log)})
-        t0 = time.time() + START_DELAY_S
-        fb_logs = []
+        tokens = {}
         for cam in range(N_CAMERAS):
-            sid, token = f"shelf_{cam}", secrets.token_urlsafe(24)
-            register_sensor(base_url, admin, sid, token)
-            fb_logs.append(work / f"{sid}.fb.jsonl")
-            source = f"shelf:{data}:{cam}?start={first_frame}&end={last_frame}"
-            cmd = ["sensor", "--server", base_url, "--id", sid, "--source", source,
-                   "--t0", f"{t0:.6f}", "--feedback-log", str(fb_logs[-1])]
-            group.start(f"sensor-{sid}", smartedge_command(*cmd, *([] if feedback else ["--no-feedback"])),
-                        env={"SMARTEDGE_SENSOR_TOKEN": token})
+            sid = f"shelf_{cam}"
+            tokens[sid] = secrets.token_urlsafe(24)
+            register_sensor(base_url, admin, sid, tokens[sid])
+        fb_logs = [work / f"{sid}.fb.jsonl" for sid in tokens]
+        delay_s = START_DELAY_S
+        for attempt in range(START_ATTEMPTS):
+            t0 = time.time() + delay_s
+            for cam, (sid, token) in enumerate(tokens.items()):
+                fb_logs[cam].unlink(missing_ok=True)
+                source = f"shelf:{data}:{cam}?start={first_frame}&end={last_frame}"
+                cmd = ["sensor", "--server", base_url, "--id", sid, "--source", source,
+                       "--t0", f"{t0:.6f}", "--feedback-log", str(fb_logs[cam])]
+                group.start(f"sensor-{sid}", smartedge_command(*cmd, *([] if feedback else ["--no-feedback"])),
+                            env={"SMARTEDGE_SENSOR_TOKEN": token})
+            while time.time() < t0 - START_MARGIN_S and sensors_connected(base_url) < N_CAMERAS:
+                time.sleep(0.2)
+            if sensors_connected(base_url) >= N_CAMERAS or attempt == START_ATTEMPTS - 1:
+                break
+            print(f"bench shelf: sensors not connected {delay_s:.0f} s after launch (machine load "
+                  f"{_load():.1f}); starting them again", file=sys.stderr, flush=True)
+            for sid in tokens:
+                group.stop(f"sensor-{sid}")
+            while sensors_connected(base_url) > 0:  # the server has seen the old sockets close
+                time.sleep(0.2)
+            delay_s *= 2
         sensors = [n for n in group.procs if n.startswith("sensor-")]
-        deadline = time.monotonic() + START_DELAY_S + (last_frame - first_frame + 1) / SHELF_FPS + 60
+        deadline = time.monotonic() + max(0.0, t0 - time.time()) + (last_frame - first_frame + 1) / SHELF_FPS + 60
         while any(group.procs[n].poll() is None for n in sensors):
             if time.monotonic() > deadline:
                 raise RuntimeError("Shelf sensors did not finish in time")
@@ -109,6 +141,10 @@ def run_live(
             raise RuntimeError("\n".join(f"{n} failed:\n{group.tail(n)}" for n in failed))
         time.sleep(0.5)  # the last framesets reach the log
     return scene_log, fb_logs
+
+
+def _load() -> float:
+    return os.getloadavg()[0]
 
 
 def main(args: argparse.Namespace) -> int:
@@ -121,6 +157,7 @@ def main(args: argparse.Namespace) -> int:
     if not args.json:
         print(f"bench shelf: 5 sensor processes replaying frames 300–600, feedback "
               f"{'on' if feedback else 'off'}, work dir {work}", file=sys.stderr, flush=True)
+    load_start = _load()
     scene_log, fb_logs = run_live(data, work, feedback)
     predictions = scene_predictions(scene_log)
     if args.out:
@@ -132,8 +169,10 @@ def main(args: argparse.Namespace) -> int:
         {"actor1": None, "actor2": None, "actor3": None, "avg": None}
     fusion = percentiles(fusion_times_ms(scene_log))
     latency = percentiles(feedback_latencies_ms(fb_logs))
+    # The machine's 1-minute load average before and after: live figures from a machine loaded far
+    # beyond its 2 cores (lost framesets, late views) are told apart from regressions by it.
     summary = {"pcp": scores, "fusion_ms": fusion, "feedback_latency_ms": latency, "feedback": feedback,
-               "framesets": len(predictions)}
+               "framesets": len(predictions), "load_avg": [round(load_start, 1), round(_load(), 1)]}
     if not args.json:
         def fmt(v: float | None) -> str:
             return "—" if v is None else f"{v:.1f}"
