@@ -113,6 +113,8 @@ class KeyTable:
         self.table: NDArray[np.int64] = np.full(size, EMPTY, np.int64)
         self.row_keys: NDArray[np.int64] = np.empty(capacity, np.int64)
         self.n_rows = 0
+        self._presence: tuple[NDArray[np.int64], NDArray[np.uint64]] | None = None
+        self._presence_rows = 0  # rows the cached presence grid holds
 
     def find(self, keys: NDArray[np.int64]) -> NDArray[np.int64]:
         """Rows (N,) of keys (N,), EMPTY where absent."""
@@ -125,6 +127,21 @@ class KeyTable:
         rows = np.empty(keys.size, np.int64)
         self.n_rows = int(_insert_many(self.table, self.row_keys, np.int64(self.n_rows), keys, rows))
         return rows
+
+    def presence(self) -> tuple[NDArray[np.int64], NDArray[np.uint64]]:
+        """presence_grid of the table's keys, kept between calls: rows added inside its box only set
+        their bits; a row outside it rebuilds the grid."""
+        if self._presence is not None and self._presence_rows < self.n_rows:
+            meta, bits = self._presence
+            ijk = unpack(self.row_keys[self._presence_rows: self.n_rows])
+            if np.all((ijk >= meta[:3]) & (ijk < meta[:3] + meta[3:6])):
+                _set_bits(meta, bits, ijk)
+            else:
+                self._presence = None
+        if self._presence is None:
+            self._presence = presence_grid(self.keys, PRESENCE_MARGIN)
+        self._presence_rows = self.n_rows
+        return self._presence
 
     def reserve(self, n_rows: int) -> None:
         if n_rows > self.row_keys.size:
@@ -140,3 +157,60 @@ class KeyTable:
     @property
     def keys(self) -> NDArray[np.int64]:
         return self.row_keys[: self.n_rows]
+
+
+# A presence grid's bit budget: 2²⁴ bits (2 MB) stays in the last-level cache, where the hash
+# table's random reads do not; coarser blocks are used when the keys' bounding box needs more.
+PRESENCE_MAX_BITS: Final = 1 << 24
+PRESENCE_MARGIN: Final = 16  # voxels: a growing map rebuilds its grid only now and then
+# meta layout of a presence grid: low corner (3), extent in voxels (3), blocks along y and z, shift.
+PRESENCE_META: Final = 9
+
+
+def presence_grid(keys: NDArray[np.int64], margin: int = 0) -> tuple[NDArray[np.int64], NDArray[np.uint64]]:
+    """Which blocks of 2^shift voxels per axis hold a key: bits over the keys' bounding box, grown
+    by `margin` voxels on each side (room for keys added later).
+
+    The ray kernels test a voxel's bit before its hash lookup: rays mostly cross free space, which
+    the map does not store, and a bit in a cached array is far cheaper than a probe of a table
+    that does not fit in the cache. A set bit only means "look it up"; a clear one, or a voxel
+    outside the box, means the key is absent. Returns meta (PRESENCE_META,) int64 — low corner
+    (3,), extent in voxels (3,), blocks along y and z, shift — and the bits as uint64 words.
+    """
+    meta = np.zeros(PRESENCE_META, np.int64)
+    if keys.size == 0:
+        return meta, np.zeros(1, np.uint64)
+    ijk = unpack(keys)
+    lo = ijk.min(axis=0) - margin
+    ext = ijk.max(axis=0) + margin - lo + 1
+    shift = 0
+    while np.prod(-(-ext // (1 << shift))) > PRESENCE_MAX_BITS:
+        shift += 1
+    dims = -(-ext // (1 << shift))
+    meta[:3], meta[3:6], meta[6:8], meta[8] = lo, ext, dims[1:], shift
+    bits = np.zeros(-(-int(np.prod(dims)) // 64), np.uint64)
+    _set_bits(meta, bits, ijk)
+    return meta, bits
+
+
+@numba.njit(cache=True)
+def _set_bits(meta: NDArray[np.int64], bits: NDArray[np.uint64], ijk: NDArray[np.int64]) -> None:
+    s = meta[8]
+    for n in range(ijk.shape[0]):
+        b = (((ijk[n, 0] - meta[0]) >> s) * meta[6] + ((ijk[n, 1] - meta[1]) >> s)) * meta[7] \
+            + ((ijk[n, 2] - meta[2]) >> s)
+        bits[b >> 6] |= np.uint64(1) << np.uint64(b & 63)
+
+
+@numba.njit(cache=True, inline="always")
+def present(meta: NDArray[np.int64], bits: NDArray[np.uint64], ix: np.int64, iy: np.int64,
+            iz: np.int64) -> bool:
+    """Whether voxel (ix, iy, iz) may hold a key (see presence_grid)."""
+    dx = ix - meta[0]
+    dy = iy - meta[1]
+    dz = iz - meta[2]
+    if dx < 0 or dy < 0 or dz < 0 or dx >= meta[3] or dy >= meta[4] or dz >= meta[5]:
+        return False
+    s = meta[8]
+    b = ((dx >> s) * meta[6] + (dy >> s)) * meta[7] + (dz >> s)
+    return (bits[b >> 6] >> np.uint64(b & 63)) & np.uint64(1) != np.uint64(0)

@@ -31,6 +31,6 @@ def occluded(vmap: SemanticVoxelMap, camera_center_world_m: NDArray[np.float64],
     if ok.any() and vmap.n_voxels:
         n = count_occupied(vmap.index.table, vmap.index.row_keys, vmap.occupied(),
                            vmap.grid_m(camera_center_world_m), vmap.grid_m(flat[ok]), vmap.voxel_m,
-                           skip_near, min_voxels)
+                           skip_near, min_voxels, vmap.index.presence())
         out[ok] = n >= min_voxels
     return out.reshape(xyz.shape[:-1])

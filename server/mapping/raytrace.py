@@ -14,7 +14,10 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from server.mapping.keys import AXIS_BITS, AXIS_OFFSET, EMPTY, table_find
+from server.mapping.keys import AXIS_BITS, AXIS_OFFSET, EMPTY, presence_grid, present, table_find
+
+# A presence grid (keys.presence_grid): meta (PRESENCE_META,) int64 and bits (W,) uint64.
+Presence = tuple[NDArray[np.int64], NDArray[np.uint64]]
 
 
 @numba.njit(cache=True, inline="always")
@@ -138,7 +141,8 @@ def _axis(o: float, e: float, inv_vs: float) -> tuple[np.int64, np.int64, float,
 
 
 @numba.njit(cache=True, parallel=True)
-def _carve_hits(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: NDArray[np.float64],
+def _carve_hits(table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
+                bits: NDArray[np.uint64], origins: NDArray[np.float64],
                 ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
                 stamp: NDArray[np.int64], scan_id: np.int64, offsets: NDArray[np.int64],
                 hits: NDArray[np.int32], n_hits: NDArray[np.int64]) -> None:
@@ -148,7 +152,7 @@ def _carve_hits(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: 
 
     The same traversal as _setup/_advance (same tie-breaking), with the state in scalars and the
     packed key stepped in place (a ±1 step on an axis adds ±1 at that axis's bit offset), which
-    keeps the inner loop in registers."""
+    keeps the inner loop in registers. The hash is probed only where the presence grid has a bit."""
     sx = np.int64(1) << (2 * AXIS_BITS)
     sy = np.int64(1) << AXIS_BITS
     for b in numba.prange(n_hits.size):
@@ -168,30 +172,35 @@ def _carve_hits(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: 
             for _ in range(nx + ny + nz):
                 if t_in >= stop:
                     break
-                row = table_find(table, row_keys, key)
-                # Neighbouring rays of one sensor cross the same voxels one after the other: skipping
-                # a repeat of the block's previous hit removes most duplicates before the serial pass.
-                if row != EMPTY and row != last and stamp[row] != scan_id:
-                    hits[m] = row
-                    m += 1
-                    last = row
+                if present(meta, bits, ix, iy, iz):
+                    row = table_find(table, row_keys, key)
+                    # Neighbouring rays of one sensor cross the same voxels one after the other:
+                    # skipping a repeat of the block's previous hit removes most duplicates early.
+                    if row != EMPTY and row != last and stamp[row] != scan_id:
+                        hits[m] = row
+                        m += 1
+                        last = row
                 if tmy < tmx:
                     if tmz < tmy:
                         t_in = tmz
                         tmz += tdz
                         key += dkz
+                        iz += stz
                     else:
                         t_in = tmy
                         tmy += tdy
                         key += dky
+                        iy += sty
                 elif tmz < tmx:
                     t_in = tmz
                     tmz += tdz
                     key += dkz
+                    iz += stz
                 else:
                     t_in = tmx
                     tmx += tdx
                     key += dkx
+                    ix += stx
         n_hits[b] = m - offsets[b]
 
 
@@ -224,9 +233,14 @@ def _block_steps(origins: NDArray[np.float64], ends: NDArray[np.float64], inv_vs
     return out
 
 
+def table_presence(table: NDArray[np.int64], row_keys: NDArray[np.int64]) -> Presence:
+    """presence_grid of every key a hash table holds (for callers without a cached grid)."""
+    return presence_grid(row_keys[table[table != EMPTY]])
+
+
 def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: NDArray[np.float64],
                end_m: NDArray[np.float64], t_stop: NDArray[np.float64], voxel_m: float,
-               stamp: NDArray[np.int64], scan_id: int) -> NDArray[np.int64]:
+               stamp: NDArray[np.int64], scan_id: int, presence: Presence | None = None) -> NDArray[np.int64]:
     """Existing map rows passed through by the rays of one scan, each once, not already stamped
     with `scan_id` (rows stamped before the call — this scan's measured voxels — are never freed).
 
@@ -235,8 +249,10 @@ def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: 
 
     Two passes: traversal and hash lookups in parallel over blocks of rays (the cost), then a
     serial pass that keeps each row once (a few hits per ray: the map stores surfaces, not the free
-    space the rays mostly cross).
+    space the rays mostly cross). presence: the table's presence grid (KeyTable.presence(), kept
+    between scans); built here from the table when not given.
     """
+    meta, bits = presence if presence is not None else table_presence(table, row_keys)
     end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
     org = _per_ray(origin_m, end)
     inv_vs = 1.0 / voxel_m
@@ -247,7 +263,7 @@ def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: 
     # np.empty only maps the pages: a block touches just the few it writes.
     hits = np.empty(int(steps.sum()), np.int32)
     n_hits = np.zeros(n_blocks, np.int64)
-    _carve_hits(table, row_keys, org, end, np.ascontiguousarray(t_stop, dtype=np.float64), inv_vs,
+    _carve_hits(table, row_keys, meta, bits, org, end, np.ascontiguousarray(t_stop, dtype=np.float64), inv_vs,
                 stamp, np.int64(scan_id), offsets, hits, n_hits)
     out = np.empty(int(n_hits.sum()), np.int64)
     m = int(_dedupe_hits(hits, offsets, n_hits, stamp, np.int64(scan_id), out))
@@ -255,7 +271,8 @@ def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: 
 
 
 @numba.njit(cache=True)
-def _carve_serial(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins: NDArray[np.float64],
+def _carve_serial(table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
+                  bits: NDArray[np.uint64], origins: NDArray[np.float64],
                   ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
                   stamp: NDArray[np.int64], scan_id: np.int64, out: NDArray[np.int64]) -> np.int64:
     i = np.empty(3, np.int64)
@@ -269,31 +286,35 @@ def _carve_serial(table: NDArray[np.int64], row_keys: NDArray[np.int64], origins
         for _ in range(n):
             if t_in >= t_stop[r]:
                 break
-            row = table_find(table, row_keys, _key(i))
-            if row != EMPTY and stamp[row] != scan_id:
-                stamp[row] = scan_id
-                out[m] = row
-                m += 1
+            if present(meta, bits, i[0], i[1], i[2]):
+                row = table_find(table, row_keys, _key(i))
+                if row != EMPTY and stamp[row] != scan_id:
+                    stamp[row] = scan_id
+                    out[m] = row
+                    m += 1
             t_in = _advance(i, step, t_max, t_delta)
     return m
 
 
 def carve_rows_serial(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: NDArray[np.float64],
                       end_m: NDArray[np.float64], t_stop: NDArray[np.float64], voxel_m: float,
-                      stamp: NDArray[np.int64], scan_id: int) -> NDArray[np.int64]:
+                      stamp: NDArray[np.int64], scan_id: int, presence: Presence | None = None
+                      ) -> NDArray[np.int64]:
     """carve_rows on one thread, deduplicating as it goes: the reference the parallel kernel is
     tested and benchmarked against (same rows in the same order)."""
+    meta, bits = presence if presence is not None else table_presence(table, row_keys)
     end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
     org = _per_ray(origin_m, end)
     out = np.empty(stamp.size, np.int64)  # each row is returned at most once
-    m = int(_carve_serial(table, row_keys, org, end, np.ascontiguousarray(t_stop, dtype=np.float64),
+    m = int(_carve_serial(table, row_keys, meta, bits, org, end, np.ascontiguousarray(t_stop, dtype=np.float64),
                           1.0 / voxel_m, stamp, np.int64(scan_id), out))
     return out[:m].copy()
 
 
 @numba.njit(cache=True, parallel=True)
-def _count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], occupied: NDArray[np.bool_],
-                    origins: NDArray[np.float64], ends: NDArray[np.float64], inv_vs: float,
+def _count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
+                    bits: NDArray[np.uint64], occupied: NDArray[np.bool_], origins: NDArray[np.float64],
+                    ends: NDArray[np.float64], inv_vs: float,
                     skip_first: int, stop_at: int) -> NDArray[np.int64]:
     out = np.zeros(ends.shape[0], np.int64)
     for r in numba.prange(ends.shape[0]):
@@ -304,7 +325,7 @@ def _count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], occup
         n = _setup(origins[r], ends[r], inv_vs, i, step, t_max, t_delta)
         c = 0
         for k in range(n):
-            if k >= skip_first:
+            if k >= skip_first and present(meta, bits, i[0], i[1], i[2]):
                 row = table_find(table, row_keys, _key(i))
                 if row != EMPTY and occupied[row]:
                     c += 1
@@ -317,10 +338,12 @@ def _count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], occup
 
 def count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], occupied: NDArray[np.bool_],
                    origin_m: NDArray[np.float64], end_m: NDArray[np.float64], voxel_m: float,
-                   skip_first: int, stop_at: int) -> NDArray[np.int64]:
+                   skip_first: int, stop_at: int, presence: Presence | None = None) -> NDArray[np.int64]:
     """Occupied voxels (capped at `stop_at`) on each ray origin_m → end_m (N, 3), not counting the
-    first `skip_first` voxels from the origin nor the end voxel. occupied: (rows,) per map row."""
+    first `skip_first` voxels from the origin nor the end voxel. occupied: (rows,) per map row;
+    presence: as for carve_rows."""
+    meta, bits = presence if presence is not None else table_presence(table, row_keys)
     end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
     org = _per_ray(origin_m, end)
-    return _count_occupied(table, row_keys, np.ascontiguousarray(occupied), org, end, 1.0 / voxel_m,
+    return _count_occupied(table, row_keys, meta, bits, np.ascontiguousarray(occupied), org, end, 1.0 / voxel_m,
                            int(skip_first), int(stop_at))

@@ -176,7 +176,8 @@ class SemanticVoxelMap:
         if carve and xyz.shape[0]:
             ends, t_stop = self.carving_rays(origin_world_m, xyz, keys)
             free_rows = carve_rows(self.index.table, self.index.row_keys, self.grid_m(origin_world_m),
-                                   self.grid_m(ends), t_stop, self.voxel_m, self.stamp, scan_id)
+                                   self.grid_m(ends), t_stop, self.voxel_m, self.stamp, scan_id,
+                                   self.index.presence())
         changed_on, changed_off = self._readings(occ_rows, free_rows)
         self._add_semantics(rows, occ_rows, lp)
         return ScanUpdate(xyz.shape[0], int(person.sum()), occ_rows.size, free_rows.size,
