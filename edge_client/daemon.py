@@ -1,10 +1,12 @@
 """The sensor process: source → perception → link, and feedback back into perception.
 
 Threads and the loop:
-- the source's `frames()` blocks (it is paced in real time), so it runs in a capture thread that
-  hands each frame to the event loop;
-- perception runs in a one-thread executor. If it is still busy when a new frame arrives, the
-  waiting frame is replaced (newest wins) and counted as dropped, so latency never builds up;
+- the source's `frames()` blocks (it is paced in real time), so it runs in a capture thread, which
+  also perceives each frame and builds (and records) its Percepts, then hands them to the event
+  loop: one thread hop per frame. (Capture thread → loop → perception executor → loop cost 2.6 ms
+  CPU per frame on `bench loop`, GIL hand-offs and futures included.) When a frame is due while
+  the previous one is still being perceived, only the newest frame that is due is perceived; the
+  ones it supersedes are counted as dropped, so latency never builds up;
 - the link (socket, reconnects, buffering), feedback handling and the 1 Hz status run on the loop;
 - a source with a depth capability (`source.clouds`, edge_client.perception.cloud.CloudMaker)
   gets a second one-thread executor for its semantic clouds (about 1 Hz): a frame starts a cloud
@@ -119,6 +121,7 @@ class SensorSummary:
     # figure that decides how many sensors share a core (wall latency on a loaded machine is noise).
     cpu_s: float = 0.0
     cpu_ms_per_frame: float | None = None
+    capture_cpu_s: float = 0.0  # of which the capture thread (source, perception, recording)
     link: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
@@ -167,9 +170,6 @@ class Sensor:
                                             settings.feedback_delay_smoothing)
         self.latest_feedback: Feedback | None = None
         self.summary = SensorSummary(sensor_id=settings.sensor_id)
-        self._pending: SourceFrame | None = None
-        self._source_done = False
-        self._frame_ready = asyncio.Event()
         self._stop = asyncio.Event()
         self._stop_reason = ""
         self._capture_stop = threading.Event()
@@ -185,7 +185,6 @@ class Sensor:
             log.info("stopping: %s", reason)
         self._capture_stop.set()
         self._stop.set()
-        self._frame_ready.set()
 
     async def run(self) -> SensorSummary:
         self._loop = asyncio.get_running_loop()
@@ -196,7 +195,6 @@ class Sensor:
             self._recorder = PerceptRecorder(self._record_path, header)
         if self._feedback_log_path is not None:
             self._feedback_log = FeedbackLog(self._feedback_log_path)
-        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
         if self.clouds is not None:
             self._cloud_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cloud")
         capture = threading.Thread(target=self._capture, name="capture", daemon=True)
@@ -209,22 +207,21 @@ class Sensor:
         gc.freeze()
         capture.start()
         try:
-            perceive_task = asyncio.create_task(self._perceive_loop(executor), name="perceive")
             try:
-                await asyncio.wait_for(asyncio.shield(perceive_task), self.duration_s)
+                await asyncio.wait_for(self._stop.wait(), self.duration_s)
             except TimeoutError:
                 self.request_stop(f"duration {self.duration_s} s reached")
-                await perceive_task
         finally:
             self.request_stop(self._stop_reason or "shutdown")
             self.source.close()
             status_task.cancel()
+            # The capture thread's last percepts (already recorded) reach the link before it drains.
+            await asyncio.to_thread(capture.join, 2.0)
+            await asyncio.sleep(0)
             if self.link.connected and self.link.buffered:
                 await self.link.drain(self.settings.drain_timeout_s)
             self.link.stop(self._stop_reason)
             await asyncio.gather(link_task, status_task, return_exceptions=True)
-            await asyncio.to_thread(capture.join, 2.0)
-            executor.shutdown(wait=False)
             if self._cloud_executor is not None:
                 self._cloud_executor.shutdown(wait=False, cancel_futures=True)
             if self._recorder is not None:
@@ -242,16 +239,33 @@ class Sensor:
     # --- capture thread -------------------------------------------------------------------
 
     def _capture(self) -> None:
+        """Capture thread: frames → Percepts (perceived and recorded here) → the loop."""
         assert self._loop is not None
+        period_s = 1.0 / max(self.source.nominal_rate_hz, 1e-3)
+        cpu_start_s = time.thread_time()
         try:
             for frame in self.source.frames():
                 if self._capture_stop.is_set():
                     break
-                self._call_on_loop(self._on_frame, frame)
+                self.summary.frames_captured += 1
+                # Its successor is due already (the last perception overran): newest wins.
+                if self._clock() >= frame.capture_time_s + period_s:
+                    self.summary.frames_dropped += 1
+                    continue
+                self._call_on_loop(self._maybe_start_cloud, frame)
+                percepts = self._perceive(frame, self.latest_feedback, self.feedback_delay.value)
+                if percepts is None:
+                    continue
+                self.summary.frames_perceived += 1
+                self._call_on_loop(self._on_percepts, percepts)
+                if self.max_frames is not None and self.summary.frames_perceived >= self.max_frames:
+                    self._call_on_loop(self.request_stop, f"{self.max_frames} frames perceived")
+                    return
         except Exception:
             log.exception("the source failed; stopping")
         finally:
-            self._call_on_loop(self._on_source_end)
+            self.summary.capture_cpu_s = time.thread_time() - cpu_start_s
+            self._call_on_loop(self.request_stop, "the source ended")
 
     def _call_on_loop(self, fn: Callable[..., None], *args: Any) -> None:
         assert self._loop is not None
@@ -262,13 +276,8 @@ class Sensor:
 
     # --- on the loop ---------------------------------------------------------------------
 
-    def _on_frame(self, frame: SourceFrame) -> None:
-        self.summary.frames_captured += 1
-        if self._pending is not None:
-            self.summary.frames_dropped += 1
-        self._pending = frame
-        self._frame_ready.set()
-        self._maybe_start_cloud(frame)
+    def _on_percepts(self, percepts: Percepts) -> None:
+        self.link.send_percepts(percepts)
 
     def _maybe_start_cloud(self, frame: SourceFrame) -> None:
         if self.clouds is None or self._cloud_executor is None or self._stop.is_set():
@@ -297,10 +306,6 @@ class Sensor:
         self.summary.clouds_made += 1
         self.link.send_cloud(future.result())
 
-    def _on_source_end(self) -> None:
-        self._source_done = True
-        self._frame_ready.set()
-
     def _on_feedback(self, feedback: Feedback, arrival_time_s: float) -> None:
         delay_s = arrival_time_s - feedback.source_capture_time_s
         # A negative delay means unsynchronised clocks; feedback for percepts that waited out an
@@ -317,30 +322,10 @@ class Sensor:
     def _on_feedback_gains(self, gains: FeedbackGains) -> None:
         apply_feedback_gains(self.perception, gains)
 
-    async def _perceive_loop(self, executor: ThreadPoolExecutor) -> None:
-        loop = asyncio.get_running_loop()
-        while not self._stop.is_set():
-            if self._pending is None:
-                if self._source_done:
-                    self.request_stop("the source ended")
-                    break
-                self._frame_ready.clear()
-                await self._frame_ready.wait()
-                continue
-            frame, self._pending = self._pending, None
-            percepts = await loop.run_in_executor(executor, self._perceive, frame, self.latest_feedback,
-                                                  self.feedback_delay.value)
-            if percepts is None:
-                continue
-            self.summary.frames_perceived += 1
-            self.link.send_percepts(percepts)
-            if self.max_frames is not None and self.summary.frames_perceived >= self.max_frames:
-                self.request_stop(f"{self.max_frames} frames perceived")
-
     def _perceive(
         self, frame: SourceFrame, feedback: Feedback | None, feedback_delay_s: float
     ) -> Percepts | None:
-        """Perception thread: one frame → Percepts (recorded here, off the loop)."""
+        """Capture thread: one frame → Percepts (recorded here, off the loop)."""
         try:
             persons = self.perception.perceive(frame, feedback)
             percepts = Percepts(
