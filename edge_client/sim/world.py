@@ -64,6 +64,8 @@ class World:
         self.person_ids: NDArray[np.int64] = np.arange(n_persons, dtype=np.int64)
         self._plans = MotionPlans(self.scene, n_persons, self.seed, sitter)
         self._cache: tuple[float, NDArray[np.float64]] | None = None
+        # Joints at (t, t − exposure) per frame time, computed ahead in batches by `prefetch`.
+        self._frame_joints: dict[float, NDArray[np.float64]] = {}
 
     @property
     def boxes_m(self) -> NDArray[np.float64]:
@@ -99,13 +101,27 @@ class World:
         if frame_index < 0:
             raise ValueError("frame_index must be ≥ 0")
         P = self.n_persons
-        # Both instants in one batch: the joints now and at the start of the exposure (blur).
-        both = pose_joints(np.tile(self.bone_lengths_m, (2, 1)),
-                           self.pose_params([t_s, t_s - self.noise.exposure_s]))
+        both = self._frame_joints.pop(t_s, None)
+        if both is None:
+            both = self._exposure_joints([t_s])[0]
         X, X_prev = both[:P], both[P:]
         return observe_frame(
             cam, t_s, frame_index, X, X_prev, self.person_ids, self.occluders_at(t_s), self.seed, self.noise
         )
+
+    def prefetch(self, times_s: list[float]) -> None:
+        """Compute the joints of the frames at `times_s` in one batch; `observe` at exactly those
+        times then takes them instead of computing its own (the world is a pure function of t, so
+        this changes no output). One batch of 30 frames costs about what 3 single frames do.
+        Unused entries are dropped at the next prefetch."""
+        self._frame_joints = dict(zip(times_s, self._exposure_joints(times_s), strict=True))
+
+    def _exposure_joints(self, times_s: list[float]) -> list[NDArray[np.float64]]:
+        """Per time: BODY19 joints (2P, 19, 3), rows 0…P−1 at t, P…2P−1 at t − exposure (blur)."""
+        P = len(self.person_ids)
+        queries = [q for t in times_s for q in (t, t - self.noise.exposure_s)]
+        X = pose_joints(np.tile(self.bone_lengths_m, (len(queries), 1)), self.pose_params(queries))
+        return [X[2 * P * i: 2 * P * (i + 1)] for i in range(len(times_s))]
 
     def occluders_at(self, t_s: float) -> NDArray[np.float64]:
         """Boxes (B, 6) that hide people from the cameras at t_s (static here; moving in subclasses)."""

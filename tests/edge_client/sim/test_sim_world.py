@@ -164,3 +164,16 @@ def test_bad_arguments_are_refused() -> None:
         w.observe("cam_9", 0.0, 0)
     with pytest.raises(ValueError, match="frame_index"):
         w.observe("cam_1", 0.0, -1)
+
+
+def test_prefetched_frames_observe_exactly_what_single_frames_do() -> None:
+    plain, batched = World("room", 5, seed=3, n_cameras=4), World("room", 5, seed=3, n_cameras=4)
+    times_s = [10.0 + k / 30.0 for k in range(12)]
+    batched.prefetch(times_s[:8])  # the last four are not prefetched: computed on the spot
+    for k, t in enumerate(times_s):
+        a, b = plain.observe("cam_2", t, k), batched.observe("cam_2", t, k)
+        np.testing.assert_array_equal(a.gt_xyz_world_m, b.gt_xyz_world_m)
+        np.testing.assert_array_equal(a.gt_uv_px, b.gt_uv_px)
+        # The candidates' noise σ grows with the motion streak (t vs t − exposure): equal only
+        # if the prefetch got both instants right.
+        assert [c.uv_px.tolist() for c in a.candidates] == [c.uv_px.tolist() for c in b.candidates]
