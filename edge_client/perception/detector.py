@@ -33,6 +33,12 @@ DETECTION_THRESHOLD: Final = 0.5  # reference parameters, "detection threshold 0
 NMS_IOU: Final = 0.40  # reference parameters, "NMS IoU 0.40"
 ROI_SCALE: Final = 1.25  # reference parameters: crops 1.25× the box (MediaPipe's RectTransformation)
 MAX_PERSONS: Final = 16
+# MediaPipe's pose detector clips raw score logits to ±100 (score_clipping_thresh). Real detections
+# here have logits ≤ 2.2 and 44.8-px face boxes; on a few textureless or text images (scikit-image's
+# page, moon, grass, horse) single anchors blow up to logits of 500–25 000 with negative box heights,
+# and page.png came out as two "persons" with pose flags 0.95. An anchor whose logit lies beyond the
+# clipping range or whose face box is empty is a numerical blow-up, not a detection.
+SCORE_CLIP: Final = 100.0
 # Two detections (or crops) are one person when their hips centres are closer than this fraction
 # of the smaller body radius |scale point − hips| (hips to above the head; people standing
 # shoulder to shoulder are ~0.6 radii apart).
@@ -186,10 +192,15 @@ def nms(boxes: F64, scores: F64, iou: float) -> NDArray[np.int64]:
 
 
 def decode(raw: F64, anchors: F64, threshold: float, iou: float) -> tuple[F64, F64, F64]:
-    """Raw output (A, 13) → kept (score (D,), face box (D, 4), keypoints (D, 4, 2)) in input px."""
+    """Raw output (A, 13) → kept (score (D,), face box (D, 4), keypoints (D, 4, 2)) in input px.
+
+    Anchors with a logit beyond ±SCORE_CLIP, a non-positive box width or height, or non-finite
+    values are dropped before the threshold (numerical blow-ups, see SCORE_CLIP).
+    """
+    valid = (np.abs(raw[:, 0]) <= SCORE_CLIP) & (raw[:, 3] > 0) & (raw[:, 4] > 0) & np.isfinite(raw).all(axis=1)
     with np.errstate(over="ignore"):
         score = 1.0 / (1.0 + np.exp(-np.clip(raw[:, 0], -80.0, 80.0)))
-    sel = np.flatnonzero(score >= threshold)
+    sel = np.flatnonzero(valid & (score >= threshold))
     r, a = raw[sel], anchors[sel]
     cx, cy = r[:, 1] + a[:, 0], r[:, 2] + a[:, 1]
     box = np.stack([cx - 0.5 * r[:, 3], cy - 0.5 * r[:, 4], cx + 0.5 * r[:, 3], cy + 0.5 * r[:, 4]], -1)
@@ -257,3 +268,20 @@ class PersonDetector:
     def rois(self, det: Detections) -> Roi:
         """The pose crops of detections (hips centre → body scale point)."""
         return roi_from_alignment(det.keypoints[:, 0], det.keypoints[:, 1])
+
+    def reflected_rois(self, det: Detections) -> Roi:
+        """The crops of detections with the body axis turned the other way (`reflect_alignment`)."""
+        centre, scale_point = reflect_alignment(det.face_box, det.keypoints[:, 0], det.keypoints[:, 1])
+        return roi_from_alignment(centre, scale_point)
+
+
+def reflect_alignment(face_box: F64, centre: F64, scale_point: F64) -> tuple[F64, F64]:
+    """Alignment points (D, 2) each reflected through the face-box (D, 4) centre.
+
+    The SSD anchors on the face; the body axis it predicts from there can come out upside down.
+    Measured on the 6-copy `bench edge` scene: every anchor on the lower-left copy's face put the
+    hips 81 px *above* the face (into the copy above), a crop with pose flag 0.42; reflected
+    through the face, the crop holds the upright person (pose flag 0.90).
+    """
+    f = 0.5 * (face_box[:, :2] + face_box[:, 2:])
+    return 2.0 * f - centre, 2.0 * f - scale_point

@@ -64,6 +64,7 @@ from edge_client.perception.pose_model import (
     PoseModel,
     PoseOutput,
     crop_batch,
+    replace_rows,
     roi_affines,
 )
 from edge_client.sources.base import SourceFrame
@@ -75,6 +76,11 @@ PRESENCE_THRESHOLD: Final = 0.5  # BlazePose pose flag below this: a new detecti
 # 0.38–1.0 from frame to frame, and one dip under 0.5 lost the person until the next detector run.
 TRACK_PRESENCE_THRESHOLD: Final = 0.25
 MIN_BOX_JOINTS: Final = 2
+# Two persons are one when ≥ 3 of their joints coincide within 10 % of the keypoint-box diagonal
+# (median). On the 6-copy bench scene the retried (reflected) crop and the tracked crop of the same
+# copy gave noses 4 px apart with hips centres 79 px apart (crop sides 295 vs 520 px).
+SAME_POSE_FRAC: Final = 0.10
+SAME_POSE_MIN_JOINTS: Final = 3
 COCO_IDX: Final = np.asarray(BLAZEPOSE_TO_COCO17)
 
 F64 = NDArray[np.float64]
@@ -179,10 +185,12 @@ class ImagePerception:
         times = StageTimes()
         due = capture_time_s - self.last_detect_s >= self.settings.detector_period_s
         rois = self.tracks
-        tracked = np.ones(0 if rois is None else rois.n, dtype=bool)
+        n_old = 0 if rois is None else rois.n
+        tracked, det_index = np.ones(n_old, dtype=bool), np.full(n_old, -1)
+        det: Detections | None = None
         if force_detect or due or rois is None or rois.n == 0:
             det = self.detector.detect(rgb)
-            rois, tracked = self._merge(self.detector.rois(det), det, self.tracks)
+            rois, tracked, det_index = self._merge(self.detector.rois(det), det, self.tracks)
             self.last_detect_s = capture_time_s
             times.detected = True
         t1 = time.perf_counter()
@@ -191,26 +199,55 @@ class ImagePerception:
         t2 = time.perf_counter()
         out = self.pose.run(crops)
         t3 = time.perf_counter()
+        n_crops = rois.n
+        if det is not None:
+            out, A_img_crop, n_retried = self._retry_reflected(rgb, out, A_img_crop, det, det_index)
+            n_crops += n_retried
+        t4 = time.perf_counter()
         persons, next_rois = self._keypoints(out, A_img_crop, tracked, rgb.shape[:2], capture_time_s,
                                              feedback)
         self.tracks = next_rois
-        t4 = time.perf_counter()
+        t5 = time.perf_counter()
+        # A retry is one more crop and pose run, counted in those stages.
         times.detect, times.crop = (t1 - t0) * 1e3, (t2 - t1) * 1e3
-        times.pose, times.post, times.n_crops = (t3 - t2) * 1e3, (t4 - t3) * 1e3, rois.n
+        times.pose, times.post, times.n_crops = (t3 - t2 + t4 - t3) * 1e3, (t5 - t4) * 1e3, n_crops
         self.times = times
         return persons
 
-    def _merge(self, new: Roi, det: Detections, old: Roi | None) -> tuple[Roi, NDArray[np.bool_]]:
+    def _retry_reflected(self, rgb: NDArray[np.uint8], out: PoseOutput, A_img_crop: F64,
+                         det: Detections, det_index: NDArray[np.int64]) -> tuple[PoseOutput, F64, int]:
+        """Fresh detections whose crop fails the pose flag get one more crop with the body axis
+        reflected through the face (`reflect_alignment`: the detector can predict a person upside
+        down); a retry replaces the first crop when its pose flag is higher. Tracked crops are not
+        retried. Returns the pose output, the crop affines and the number of retried crops."""
+        redo = np.flatnonzero((det_index >= 0) & (out.presence < self.settings.presence_threshold))
+        if redo.size == 0:
+            return out, A_img_crop, 0
+        alt = self.detector.reflected_rois(det)
+        i = det_index[redo]
+        A_alt = roi_affines(alt.centre[i], alt.side[i], alt.angle[i])
+        out_alt = self.pose.run(crop_batch(rgb, A_alt))
+        better = out_alt.presence > out.presence[redo]
+        rows = redo[better]
+        A_img_crop = A_img_crop.copy()
+        A_img_crop[rows] = A_alt[better]
+        return replace_rows(out, rows, out_alt, better), A_img_crop, int(redo.size)
+
+    def _merge(self, new: Roi, det: Detections, old: Roi | None
+               ) -> tuple[Roi, NDArray[np.bool_], NDArray[np.int64]]:
         """Detections plus the tracked crops no detection duplicates (persons the detector missed);
-        returns the crops and which of them are tracked ones."""
+        returns the crops, which of them are tracked ones, and each crop's detection index (−1 for
+        a tracked crop)."""
         if old is None or old.n == 0:
-            return new, np.zeros(new.n, dtype=bool)
+            return new, np.zeros(new.n, dtype=bool), np.arange(new.n)
         cat = Roi(np.concatenate([new.centre, old.centre]), np.concatenate([new.side, old.side]),
                   np.concatenate([new.angle, old.angle]))
         # Fresh detections win ties: tracked crops rank below any detection.
         score = np.concatenate([det.score + 1.0, np.full(old.n, 0.5)])
         keep = np.sort(_dedupe(cat, score))
-        return Roi(cat.centre[keep], cat.side[keep], cat.angle[keep]), keep >= new.n
+        tracked = keep >= new.n
+        return (Roi(cat.centre[keep], cat.side[keep], cat.angle[keep]), tracked,
+                np.where(tracked, -1, keep))
 
     def _keypoints(self, out: PoseOutput, A_img_crop: F64, tracked: NDArray[np.bool_],
                    image_hw: tuple[int, int], capture_time_s: float,
@@ -245,8 +282,12 @@ class ImagePerception:
         score = out.presence[keep]
         lm_img = apply_affine(A_img_crop, out.landmarks_crop[keep])
         nxt = roi_from_alignment(lm_img[:, ALIGN_CENTRE], lm_img[:, ALIGN_SCALE])
-        # Two crops that converged on one person: keep the more confident.
-        order = np.sort(_dedupe(nxt, score + conf.mean(axis=1)))
+        # Two crops that converged on one person: keep the more confident. Crops of different
+        # sizes on one person can place its hips apart (their alignment landmarks differ), so
+        # persons whose joints coincide are merged as well.
+        rank = score + conf.mean(axis=1)
+        order = np.sort(_dedupe(nxt, rank))
+        order = np.sort(order[same_pose_suppression(uv[order], conf[order], rank[order])])
         persons = Persons(box[order], score[order], uv[order], conf[order], cov[order], H[order],
                           A_img_hm[order], fed_back)
         return persons, Roi(nxt.centre[order], nxt.side[order], nxt.angle[order])
@@ -290,6 +331,35 @@ class ImagePerception:
         extra = [feedback_person_percept(fb, p, fs, self.settings.conf_threshold)
                  for p in range(fb.n) if p not in matched]
         return [e for e in extra if e is not None]
+
+
+def same_pose_suppression(uv_px: F64, conf: F64, score: F64, frac: float = SAME_POSE_FRAC,
+                          min_joints: int = SAME_POSE_MIN_JOINTS) -> NDArray[np.int64]:
+    """Greedy removal of persons that repeat another's pose; kept indices, best first.
+
+    uv_px: (P, 17, 2), conf: (P, 17) (0 = not detected), score: (P,). A person is dropped when at
+    least `min_joints` joints are confident in both it and a kept person and their median distance
+    is below `frac` × the smaller of the two keypoint-box diagonals. Two people never share their
+    joints; two crops on one person do.
+    """
+    ok = conf > 0
+    lo = np.where(ok[..., None], uv_px, np.inf).min(axis=1)
+    hi = np.where(ok[..., None], uv_px, -np.inf).max(axis=1)
+    diag = np.where(ok.sum(axis=1) > 1, np.hypot(*(hi - lo).T), 0.0)
+    order = np.argsort(-score, kind="stable")
+    keep: list[int] = []
+    while order.size:
+        i = int(order[0])
+        keep.append(i)
+        rest = order[1:]
+        both = ok[rest] & ok[i]
+        d = np.where(both, np.hypot(*(uv_px[rest] - uv_px[i]).transpose(2, 0, 1)), np.nan)
+        n = both.sum(axis=1)
+        with np.errstate(all="ignore"):
+            med = np.where(n > 0, np.nanmedian(np.where(n[:, None] > 0, d, 0.0), axis=1), np.inf)
+        same = (n >= min_joints) & (med < frac * np.minimum(diag[rest], diag[i]))
+        order = rest[~same]
+    return np.asarray(keep, dtype=np.int64)
 
 
 def _dedupe(rois: Roi, score: F64) -> NDArray[np.int64]:

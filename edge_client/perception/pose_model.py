@@ -84,6 +84,19 @@ class PoseOutput:
     presence: F64
 
 
+def replace_rows(out: PoseOutput, rows: NDArray[np.int64], other: PoseOutput,
+                 pick: NDArray[np.bool_]) -> PoseOutput:
+    """`out` with its crops `rows` replaced by the crops of `other` selected by the mask `pick`."""
+    def put(a: NDArray[np.generic], b: NDArray[np.generic]) -> NDArray[np.generic]:
+        a = a.copy()
+        a[rows] = b[pick]
+        return a
+    return PoseOutput(heatmaps=put(out.heatmaps, other.heatmaps),
+                      landmarks_crop=put(out.landmarks_crop, other.landmarks_crop),
+                      visibility=put(out.visibility, other.visibility),
+                      presence=put(out.presence, other.presence))
+
+
 class PoseModel:
     """BlazePose lite (or full) landmark model; one `run` per frame over all its crops."""
 

@@ -11,8 +11,10 @@ import pytest
 from edge_client.perception.detector import (
     DETECTOR_SIZE,
     PersonDetector,
+    decode,
     letterbox_affine,
     nms,
+    reflect_alignment,
     roi_from_alignment,
     square_windows,
     ssd_anchors,
@@ -96,3 +98,34 @@ def test_finds_every_person_of_a_wide_three_person_frame(detector: PersonDetecto
     hips_x = np.sort(det.keypoints[:, 0, 0])
     # One detection per copy (cells 0–426, 426–853, 853–1280 px), none twice.
     assert [int(np.sum((hips_x >= a) & (hips_x < a + 426))) for a in (0, 426, 853)] == [1, 1, 1]
+
+
+def test_blown_up_anchors_are_no_detections() -> None:
+    anchors = ssd_anchors()
+    raw = np.zeros((anchors.shape[0], 13))
+    raw[:, 0] = -10.0
+    raw[:, 3:5] = 44.8
+    raw[10, 0] = 1.0  # a real detection: logit ~1, 44.8-px face box
+    raw[20, [0, 3, 4]] = 6335.2, 0.3, -1.8  # horse.png's anchor: huge logit, negative height
+    raw[30, 0] = 500.0  # beyond MediaPipe's ±100 score clipping, box fine
+    raw[40, [0, 4]] = 2.0, 0.0  # empty box
+    score, box, kp = decode(raw, anchors, 0.5, 0.4)
+    assert score.shape == (1,) and abs(score[0] - 1 / (1 + np.exp(-1.0))) < 1e-12
+    np.testing.assert_allclose(0.5 * (box[0, :2] + box[0, 2:]), anchors[10])
+
+
+def test_person_free_horse_has_nobody(detector: PersonDetector) -> None:
+    # One anchor of this CC0 silhouette comes out with logit 6335 and a negative box height.
+    img = cv2.imread(str(DATA / "horse.png"), cv2.IMREAD_UNCHANGED)
+    assert detector.detect(to_rgb(img)).n == 0
+
+
+def test_reflected_alignment_turns_an_upside_down_body_upright() -> None:
+    # Face centred at (100, 100); the detector put the hips above it and the scale point below.
+    face = np.array([[80.0, 80.0, 120.0, 120.0]])
+    hips, scale_point = reflect_alignment(face, np.array([[100.0, 60.0]]), np.array([[104.0, 130.0]]))
+    np.testing.assert_allclose(hips, [[100.0, 140.0]])
+    np.testing.assert_allclose(scale_point, [[96.0, 70.0]])
+    roi = roi_from_alignment(hips, scale_point)
+    assert abs(roi.angle[0]) < np.radians(5)  # upright crop
+    assert abs(roi_from_alignment(np.array([[100.0, 60.0]]), np.array([[104.0, 130.0]])).angle[0]) > np.radians(170)

@@ -11,7 +11,7 @@ import pytest
 from api.codec import encode
 from api.joints import J
 from api.messages import Encoding, Feedback, FeedbackPerson, Percepts
-from edge_client.perception.image_pipeline import ImagePerception, ImagePipelineSettings
+from edge_client.perception.image_pipeline import ImagePerception, ImagePipelineSettings, same_pose_suppression
 from edge_client.sources.base import SourceFrame
 
 DATA = Path(__file__).resolve().parents[2] / "data"
@@ -138,8 +138,49 @@ def test_multi_person_bench_scenes_keep_their_persons_while_tracking(perception:
 
     perception.reset()
     img = scene(n)
-    counts = [perception.process(img, i / 30.0).n for i in range(20)]  # 1 detector frame, 19 tracked
-    # 6: the lower-left copy is detected upside down (its box spans the copy above), pose flag 0.42.
-    assert min(counts) >= n - (1 if n == 6 else 0), counts
-    noses = perception.process(img, 20 / 30.0).uv_px[:, 0]
+    # Two detector runs (frames 0 and 30), tracking between them.
+    counts = [perception.process(img, i / 30.0).n for i in range(35)]
+    assert min(counts) == max(counts) == n, counts
+    noses = perception.process(img, 35 / 30.0).uv_px[:, 0]
     assert len({(round(u / 100), round(v / 100)) for u, v in noses}) == len(noses)  # distinct people
+
+
+def test_upside_down_detection_is_retried_upright(perception: ImagePerception) -> None:
+    from smartedge.bench.edge import scene
+
+    # 6 copies: every detector anchor on the lower-left copy's face puts the body upside down
+    # (pose flag 0.42); the retry with the body axis reflected through the face finds her.
+    perception.reset()
+    p = perception.process(scene(6), 0.0)
+    assert perception.times.detected and perception.times.n_crops == 7  # 6 crops + 1 retry
+    assert p.n == 6
+    lower_left = np.flatnonzero((p.uv_px[:, J["nose"], 0] < 427) & (p.uv_px[:, J["nose"], 1] > 360))
+    assert lower_left.size == 1
+    k = int(lower_left[0])
+    # Upright: the nose and a shoulder found, the shoulders found below the nose and inside her
+    # copy (x 51-375, y 378-702). (The retry crop is small — the detector's body scale for this
+    # face is half the others' — so not every joint is found on this frame; tracking widens it.)
+    sh = [J["l_shoulder"], J["r_shoulder"]]
+    nose, ok = p.uv_px[k, J["nose"]], p.conf[k, sh] > 0
+    assert p.conf[k, J["nose"]] > 0 and ok.any()
+    found = p.uv_px[k, sh][ok]
+    assert np.all(found[:, 1] > nose[1] + 20) and np.all((found >= [51, 378]) & (found <= [375, 702]))
+
+
+@pytest.mark.parametrize("name", ["horse.png", "flat"])
+def test_person_free_images_have_nobody(perception: ImagePerception, name: str) -> None:
+    img = np.full((480, 640, 3), 128, np.uint8) if name == "flat" else load(name)
+    perception.reset()
+    assert perception.process(img, 0.0).n == 0
+
+
+def test_same_pose_suppression_merges_repeats_and_keeps_neighbours() -> None:
+    rng = np.random.default_rng(3)
+    pose = rng.uniform(0, 200, (17, 2))
+    uv = np.stack([pose, pose + 4.0, pose + [260.0, 0.0]])  # a person, a repeat 4 px off, a neighbour
+    conf = np.ones((3, 17))
+    conf[1, :14] = 0.0  # the repeat sees only 3 joints: still enough
+    keep = same_pose_suppression(uv, conf, np.array([0.9, 0.95, 0.8]))
+    assert keep.tolist() == [1, 2]
+    conf[1, 14] = 0.0  # 2 shared joints are not enough evidence
+    assert sorted(same_pose_suppression(uv, conf, np.array([0.9, 0.95, 0.8])).tolist()) == [0, 1, 2]
