@@ -216,11 +216,17 @@ class ImagePerception:
 
     def _retry_reflected(self, rgb: NDArray[np.uint8], out: PoseOutput, A_img_crop: F64,
                          det: Detections, det_index: NDArray[np.int64]) -> tuple[PoseOutput, F64, int]:
-        """Fresh detections whose crop fails the pose flag get one more crop with the body axis
-        reflected through the face (`reflect_alignment`: the detector can predict a person upside
-        down); a retry replaces the first crop when its pose flag is higher. Tracked crops are not
-        retried. Returns the pose output, the crop affines and the number of retried crops."""
-        redo = np.flatnonzero((det_index >= 0) & (out.presence < self.settings.presence_threshold))
+        """Fresh detections whose crop fails the pose flag, or whose body axis points down in the
+        image, get one more crop with the axis reflected through the face (`reflect_alignment`: the
+        detector can predict a person upside down); the crop with the higher pose flag is kept
+        (a person who really is upside down keeps the first). Tracked crops are not retried.
+        Returns the pose output, the crop affines and the number of retried crops.
+
+        Both triggers are needed: on the 6-copy bench scene the upside-down crop of the lower-left
+        copy has pose flag 0.42 on the raw frame but 0.63 after the JPEG round trip, where it
+        passed and was then lost by the tracker; its reflected crop has 0.90 / 0.82."""
+        down = A_img_crop[:, 1, 1] < 0  # the crop's +y (down, feet-ward) points up in the image
+        redo = np.flatnonzero((det_index >= 0) & ((out.presence < self.settings.presence_threshold) | down))
         if redo.size == 0:
             return out, A_img_crop, 0
         alt = self.detector.reflected_rois(det)

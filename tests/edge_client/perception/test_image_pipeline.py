@@ -137,7 +137,7 @@ def test_multi_person_bench_scenes_keep_their_persons_while_tracking(perception:
     from smartedge.bench.edge import scene
 
     perception.reset()
-    img = scene(n)
+    img = _jpeg(scene(n))  # as `bench edge` decodes them
     # Two detector runs (frames 0 and 30), tracking between them.
     counts = [perception.process(img, i / 30.0).n for i in range(35)]
     assert min(counts) == max(counts) == n, counts
@@ -145,26 +145,35 @@ def test_multi_person_bench_scenes_keep_their_persons_while_tracking(perception:
     assert len({(round(u / 100), round(v / 100)) for u, v in noses}) == len(noses)  # distinct people
 
 
-def test_upside_down_detection_is_retried_upright(perception: ImagePerception) -> None:
+def _jpeg(img: np.ndarray) -> np.ndarray:
+    return cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_COLOR)
+
+
+@pytest.mark.parametrize("jpeg", [False, True])
+def test_upside_down_detection_is_retried_upright(perception: ImagePerception, jpeg: bool) -> None:
     from smartedge.bench.edge import scene
 
-    # 6 copies: every detector anchor on the lower-left copy's face puts the body upside down
-    # (pose flag 0.42); the retry with the body axis reflected through the face finds her.
+    # 6 copies: every detector anchor on the lower-left copy's face puts the body upside down (pose
+    # flag 0.42 raw, 0.63 after JPEG q90 as in `bench edge`); the retry with the body axis reflected
+    # through the face finds her upright.
     perception.reset()
-    p = perception.process(scene(6), 0.0)
+    p = perception.process(_jpeg(scene(6)) if jpeg else scene(6), 0.0)
     assert perception.times.detected and perception.times.n_crops == 7  # 6 crops + 1 retry
     assert p.n == 6
     lower_left = np.flatnonzero((p.uv_px[:, J["nose"], 0] < 427) & (p.uv_px[:, J["nose"], 1] > 360))
     assert lower_left.size == 1
     k = int(lower_left[0])
-    # Upright: the nose and a shoulder found, the shoulders found below the nose and inside her
-    # copy (x 51-375, y 378-702). (The retry crop is small — the detector's body scale for this
-    # face is half the others' — so not every joint is found on this frame; tracking widens it.)
+    # Upright: her nose on her face (x 160-230, y 420-500 of the frame, hand-checked), the eyes
+    # above it, a shoulder found below it and inside her copy (x 51-375, y 378-702). (The retry
+    # crop is small — the detector's body scale for this face is half the others' — so the
+    # shoulders come out high on this frame; tracking widens the crop.)
     sh = [J["l_shoulder"], J["r_shoulder"]]
     nose, ok = p.uv_px[k, J["nose"]], p.conf[k, sh] > 0
+    assert 160 <= nose[0] <= 230 and 420 <= nose[1] <= 500
+    assert np.all(p.uv_px[k, [J["l_eye"], J["r_eye"]], 1] < nose[1])
     assert p.conf[k, J["nose"]] > 0 and ok.any()
     found = p.uv_px[k, sh][ok]
-    assert np.all(found[:, 1] > nose[1] + 20) and np.all((found >= [51, 378]) & (found <= [375, 702]))
+    assert np.all(found[:, 1] > nose[1] + 10) and np.all((found >= [51, 378]) & (found <= [375, 702]))
 
 
 @pytest.mark.parametrize("name", ["horse.png", "flat"])
