@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from itertools import repeat
 from typing import Final
 
 import numpy as np
@@ -112,8 +113,9 @@ class EchoFilter:
             if last and rows.size:
                 cutoff = self._newest_s[sid] - self.horizon_s
                 k = keys[rows].ravel().tolist()
-                out[rows] = np.fromiter((last.get(x, -np.inf) >= cutoff for x in k), dtype=bool,
-                                        count=len(k)).reshape(-1, N_COCO)
+                # map(dict.get) runs in C; comparing the times afterwards is one vectorised op.
+                sent_s = np.fromiter(map(last.get, k, repeat(-np.inf)), dtype=np.float64, count=len(k))
+                out[rows] = (sent_s >= cutoff).reshape(-1, N_COCO)
         return out
 
     def drop(self, det: Detections) -> Detections:

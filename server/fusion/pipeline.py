@@ -155,17 +155,19 @@ class FusionPipeline:
         self.tracker.update(t, assignment, skel, xyz_body, conf_body)
         published = self.tracker.published(t, s.publish_unseen_s)
 
-        # 5. scene and feedback
-        x_pub, c_pub = self.tracker.predict_tracks(published, t)
+        # 5. scene and feedback: the tracks at the frameset time and at each sensor's next capture,
+        # predicted in one call (row 0 = scene, rows 1… = sensors)
+        view_t = det.capture_time_s
+        t_fb = view_t + np.array([pipeline_delay_s.get(sid, s.default_pipeline_delay_s)
+                                  for sid in det.sensor_ids])
+        x_all, c_all = self.tracker.predict_tracks(published, np.concatenate([[t], t_fb]))
+        x_pub, c_pub = x_all[0], c_all[0]
         scene = SceneState(frameset_id=frameset.frameset_id, capture_time_s=t,
                            persons=self._persons3d(published, x_pub, c_pub),
                            sensors_in_frameset=list(det.sensor_ids))
         feedback: dict[str, Feedback] = {}
         if s.feedback and det.sensor_ids:
-            view_t = det.capture_time_s
-            t_fb = view_t + np.array([pipeline_delay_s.get(sid, s.default_pipeline_delay_s)
-                                      for sid in det.sensor_ids])
-            x_fb, c_fb = self.tracker.predict_tracks(published, t_fb)  # (S, T, 19, …)
+            x_fb, c_fb = x_all[1:], c_all[1:]  # (S, T, 19, …)
             conf = np.stack([tr.conf[:N_COCO] for tr in published]) if published else np.zeros((0, N_COCO))
             batch = build_feedback_batch(
                 det.sensor_ids, det.cameras, [tr.track_id for tr in published], x_fb[:, :, :N_COCO],

@@ -124,11 +124,16 @@ def refine(
     init = np.where(in_graph[..., None], init, 0.0)
     bone_ok = in_graph[:, BONE_PAIRS[:, 0]] & in_graph[:, BONE_PAIRS[:, 1]]  # (K, 18)
 
-    solve = _solve_gtsam if solver == "gtsam" else _solve_numpy
-    xyz = solve(prior_xyz, prior_cov, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
-                relative_tol, absolute_tol)
+    # The priors' information is used by the numpy solver and by the marginals: computed once.
+    Hp = _prior_information(prior_cov, in_graph)
+    if solver == "gtsam":
+        xyz = _solve_gtsam(prior_xyz, prior_cov, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
+                           relative_tol, absolute_tol)
+    else:
+        xyz = _solve_numpy(prior_xyz, Hp, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
+                           relative_tol, absolute_tol)
     xyz = np.where(in_graph[..., None], xyz, np.nan)
-    cov = marginal_covariances(xyz, prior_cov, in_graph, inp.bone_sigma_m, bone_ok)
+    cov = marginal_covariances(xyz, prior_cov, in_graph, inp.bone_sigma_m, bone_ok, Hp)
     return SkeletonEstimate(xyz_m=xyz, cov_m2=cov, measured=measured)
 
 
@@ -223,18 +228,18 @@ def _prior_information(prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool
 
 
 def _solve_numpy(
-    prior_xyz: NDArray[np.float64], prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool_],
+    prior_xyz: NDArray[np.float64], Hp: NDArray[np.float64], in_graph: NDArray[np.bool_],
     bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_],
     init: NDArray[np.float64], relative_tol: float, absolute_tol: float,
 ) -> NDArray[np.float64]:
     """Levenberg–Marquardt on the same graph, batched over persons (λ per person, as GTSAM's).
 
     Differs from GTSAM's only in the step: the curvature of stretched bones is kept (see
-    _bone_hessian), so it takes fewer iterations to the same optimum.
+    _bone_hessian), so it takes fewer iterations to the same optimum. Hp: (K, 57, 57) the priors'
+    information (`_prior_information`).
     """
     K = prior_xyz.shape[0]
     n = 3 * N_BODY
-    Hp = _prior_information(prior_cov, in_graph)
     mu = prior_xyz.reshape(K, n)
     gmask = np.repeat(in_graph, 3, axis=1).astype(np.float64)  # (K, 57)
 
@@ -292,9 +297,11 @@ def _solve_numpy(
 
 def marginal_covariances(
     xyz: NDArray[np.float64], prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool_],
-    bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_],
+    bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_], prior_info: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Marginal joint covariances (K, 19, 3, 3) = blocks of the inverse Gauss–Newton information.
+
+    prior_info: the priors' information (K, 57, 57) when already computed (`_prior_information`).
 
     Information: Σ_prior⁻¹ on the diagonal blocks plus AᵀA of the whitened range factors (a factor
     between a and b with unit direction u adds u uᵀ/σ² to (a,a), (b,b) and −u uᵀ/σ² to (a,b), (b,a)).
@@ -302,8 +309,8 @@ def marginal_covariances(
     K = xyz.shape[0]
     zeros = np.zeros_like(bone_sigma)
     r, u, length, _ = _bone_terms(np.nan_to_num(xyz), zeros, bone_sigma, bone_ok)
-    H = _prior_information(prior_cov, in_graph) + _bone_hessian(u, length, r, bone_sigma, bone_ok,
-                                                                 curvature=False)
+    Hp = _prior_information(prior_cov, in_graph) if prior_info is None else prior_info
+    H = Hp + _bone_hessian(u, length, r, bone_sigma, bone_ok, curvature=False)
     Sigma = np.linalg.inv(H).reshape(K, N_BODY, 3, N_BODY, 3)
     idx = np.arange(N_BODY)
     cov = Sigma[:, idx, :, idx, :].swapaxes(0, 1)
