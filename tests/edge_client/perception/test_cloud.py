@@ -34,6 +34,21 @@ def test_outlier_removal_drops_isolated_points() -> None:
     assert keep[-20:].sum() == 0 and keep[:2000].mean() > 0.5
 
 
+def test_outlier_removal_keeps_a_far_surface_as_well_as_a_near_one() -> None:
+    # A floor 2.6 m below the camera (camera frame, +Y down; a lab camera's height) sampled every
+    # 0.5° in angle out to 10 m, as a depth image does: its spacing grows with range, yet nothing on
+    # it is an outlier (the absolute PCL rule kept none of it beyond 7 m).
+    az, el = np.meshgrid(np.radians(np.arange(-20, 20, 0.5)), np.radians(np.arange(16, 70, 0.5)))
+    z = 2.6 / np.tan(el)
+    floor = np.column_stack([(np.tan(az) * z).ravel(), np.full(z.size, 2.6), z.ravel()])
+    stray = np.column_stack([RNG.uniform(-1, 1, 20), RNG.uniform(-1, 0.5, 20), RNG.uniform(2, 8, 20)])
+    keep = remove_outliers(np.vstack([floor, stray]))
+    r = np.linalg.norm(floor, axis=1)
+    near, far = keep[: len(floor)][r < 4], keep[: len(floor)][r > 7]
+    assert far.size > 200 and far.mean() > 0.7 and near.mean() > 0.9
+    assert keep[len(floor):].sum() == 0
+
+
 def test_box_fusion_only_touches_the_foreground_cluster_off_the_ground() -> None:
     # camera frame: ground plane at y = 1.5 (camera 1.5 m above it, +Y down), a chair-like blob
     # at 3 m and a wall-like blob at 6 m, both inside the box.
