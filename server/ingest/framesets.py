@@ -3,10 +3,20 @@
 Pure and clock-free: every call gets `now_s` (server clock, the same clock as `View.arrival_time_s`).
 
 One frameset is open at a time and holds at most one view per sensor, all within
-`window_s` of each other. It is emitted when every *active* sensor (one that delivered a view within
-`active_timeout_s`) has a view in it, when `max_wait_s` has passed since its first view arrived, or
-when a sensor already in it delivers its next view. A view joins the open frameset only if it is
-nearer to it than to its own sensor's or the others' next frame (half a capture period). Views
+`window_s` of each other. It is emitted when every *due* sensor has a view in it, at its deadline,
+or when a sensor already in it delivers its next view. A sensor is due when it is *active*
+(delivered a view within `active_timeout_s`) and, from its measured capture period, has a frame at
+this instant (a 15 Hz sensor is not waited for on the 30 Hz instants between its frames). The
+deadline adapts too: each sensor's *spread* — how long after a frameset's first view its own view
+arrives — is tracked like a TCP round-trip time (mean + 4 × mean deviation, plus a margin); the
+frameset waits for the largest spread among the due sensors still missing, never longer than
+`max_wait_s`, and `max_wait_s` for a sensor with no spread measured yet. A sensor that skipped a
+frame therefore costs the others its usual spread (a few ms), not the whole `max_wait_s`; one
+that is often late raises its own spread and is waited for longer. Spreads are relative to the
+first view, so a stall of the whole machine shifts every arrival and shortens no wait.
+
+A view joins the open frameset only if it is nearer to it than to its own sensor's or the
+others' next frame (half a capture period). Views
 captured at or before the last emitted frameset are late and dropped (counted), as are views of a
 sensor that the last frameset waited for in vain and that are closer to that frameset's time than
 to the sensor's next frame — unless `revise_late` is on: then the late views of the instant just
@@ -30,6 +40,11 @@ from server.fusion.types import Frameset, View
 _PERIOD_EMA = 0.2
 # How long an announced sensor (hello, no view yet) is waited for.
 ANNOUNCED_TIMEOUT_S = 15.0
+# Arrival spread estimate (RFC 6298's gains): mean and mean deviation, waited for as mean + 4 dev.
+_SPREAD_GAIN = 1 / 8
+_SPREAD_DEV_GAIN = 1 / 4
+_SPREAD_DEVS = 4.0
+SPREAD_MARGIN_S = 0.002  # scheduling jitter of the server's own loop on top of the estimate
 
 
 @dataclass
@@ -50,6 +65,21 @@ class _SensorTrack:
     last_arrival_s: float
     last_capture_s: float
     period_s: float | None = None
+    spread_s: float | None = None  # mean arrival after its frameset's first view
+    spread_dev_s: float = 0.0
+
+    def add_spread(self, spread_s: float) -> None:
+        if self.spread_s is None:
+            self.spread_s, self.spread_dev_s = spread_s, 0.5 * spread_s
+            return
+        self.spread_dev_s += _SPREAD_DEV_GAIN * (abs(spread_s - self.spread_s) - self.spread_dev_s)
+        self.spread_s += _SPREAD_GAIN * (spread_s - self.spread_s)
+
+    def wait_s(self) -> float | None:
+        """How long after a frameset's first view this sensor's view is still worth waiting for."""
+        if self.spread_s is None:
+            return None
+        return self.spread_s + _SPREAD_DEVS * self.spread_dev_s + SPREAD_MARGIN_S
 
 
 @dataclass(frozen=True)
@@ -78,12 +108,18 @@ class FrameSync:
         self._last_missing: frozenset[str] = frozenset()
         self._last_fused: frozenset[str] = frozenset()  # sensors fused at the last emitted instant
         self._last_times: list[float] = []  # their capture times
+        self._last_first_arrival_s: float | None = None  # of the last emitted frameset
+        self._now_s = float("-inf")  # the latest clock reading given to any call
 
     def add(self, view: View, now_s: float) -> Added:
         sid, t = view.sensor_id, view.percepts.capture_time_s
+        self._now_s = max(self._now_s, now_s)
         self._track(sid, t, now_s)
         emitted: list[Frameset] = []
         if self._is_late(sid, t):
+            if self._last_first_arrival_s is not None and sid in self._last_missing:
+                # Waited for in vain: its spread grows, so next time it is waited for longer.
+                self._tracks[sid].add_spread(min(now_s - self._last_first_arrival_s, self.max_wait_s))
             if not self._revises(sid, t):
                 self._count_late(sid)
                 return Added(emitted, None)
@@ -94,7 +130,7 @@ class FrameSync:
             self._open.views[sid] = view
             self.revised_total += 1
             frameset_id = self._open.frameset_id
-            if self._expected(now_s) <= self._open.views.keys() | self._open.fused:
+            if not self._waiting_for(now_s):
                 emitted.append(self._emit(now_s))
             return Added(emitted, frameset_id)
         if self._open is not None and not self._fits(self._open, sid, t):
@@ -105,13 +141,15 @@ class FrameSync:
         if self._open is None:
             self._open = _Open(self._new_id(), now_s)
         self._open.views[sid] = view
+        self._tracks[sid].add_spread(now_s - self._open.first_arrival_s)
         frameset_id = self._open.frameset_id
-        if self._expected(now_s) <= self._open.views.keys():
+        if not self._waiting_for(now_s):
             emitted.append(self._emit(now_s))
         return Added(emitted, frameset_id)
 
     def expect(self, sensor_id: str, now_s: float) -> None:
         """A sensor announced itself (hello): wait for it like for one that just sent a view."""
+        self._now_s = max(self._now_s, now_s)
         tr = self._tracks.get(sensor_id)
         if tr is None:
             self._tracks[sensor_id] = _SensorTrack(now_s, float("-inf"))
@@ -119,21 +157,33 @@ class FrameSync:
             tr.last_arrival_s = now_s
 
     def poll(self, now_s: float) -> list[Frameset]:
-        """Emit the open frameset when it waited long enough or nobody else is expected."""
+        """Emit the open frameset when it waited long enough or nobody else is due."""
+        self._now_s = max(self._now_s, now_s)
         if self._open is None:
             return []
-        timed_out = now_s - self._open.first_arrival_s >= self.max_wait_s
-        if timed_out or self._expected(now_s) <= self._open.views.keys() | self._open.fused:
+        deadline_s = self.deadline_s()
+        assert deadline_s is not None
+        if now_s >= deadline_s or not self._waiting_for(now_s):
             return [self._emit(now_s)]
         return []
 
     def deadline_s(self) -> float | None:
         """The time (server clock) by which `poll` emits the open frameset even if views are missing;
-        None when nothing is open. The hub polls exactly then instead of on a fixed tick."""
-        return None if self._open is None else self._open.first_arrival_s + self.max_wait_s
+        None when nothing is open. The hub polls exactly then instead of on a fixed tick.
+
+        First view + the largest wait (spread estimate) of the due sensors still missing, at most
+        `max_wait_s`; `max_wait_s` when one of them has no estimate yet."""
+        if self._open is None:
+            return None
+        longest_s = self.max_wait_s
+        waits = [self._tracks[sid].wait_s() for sid in self._waiting_for(self._now_s)]
+        if waits and None not in waits:
+            longest_s = min(longest_s, max(w for w in waits if w is not None))
+        return self._open.first_arrival_s + longest_s
 
     def remove_sensor(self, sensor_id: str, now_s: float) -> list[Frameset]:
         """A sensor disconnected: stop waiting for it (its view already in the open frameset stays)."""
+        self._now_s = max(self._now_s, now_s)
         self._tracks.pop(sensor_id, None)
         return self.poll(now_s)
 
@@ -148,6 +198,25 @@ class FrameSync:
         return {sid for sid, tr in self._tracks.items()
                 if now_s - tr.last_arrival_s <= (
                     ANNOUNCED_TIMEOUT_S if tr.last_capture_s == float("-inf") else self.active_timeout_s)}
+
+    def _waiting_for(self, now_s: float) -> set[str]:
+        """The due sensors the open frameset still lacks (fused ones count as present in a revision)."""
+        assert self._open is not None
+        open_ = self._open
+        instant_s = max(open_.capture_times())
+        if open_.fused_time_s is not None:
+            instant_s = max(instant_s, open_.fused_time_s)
+        present = open_.views.keys() | open_.fused
+        return {sid for sid in self._expected(now_s) - present
+                if self._has_frame_at(sid, instant_s, [*open_.views, sid])}
+
+    def _has_frame_at(self, sid: str, instant_s: float, sensor_ids: list[str]) -> bool:
+        """Whether the sensor's next capture (last + measured period) can join a frameset at
+        `instant_s` (within its tolerance); unknown periods say yes."""
+        tr = self._tracks[sid]
+        if tr.period_s is None or tr.last_capture_s == float("-inf"):
+            return True
+        return tr.last_capture_s + tr.period_s - instant_s <= self._tolerance_s(sensor_ids)
 
     def _track(self, sid: str, t: float, now_s: float) -> None:
         tr = self._tracks.get(sid)
@@ -202,10 +271,11 @@ class FrameSync:
         if open_.fused_time_s is not None:  # a revision: never earlier than what was fused
             reference_s = max(reference_s, open_.fused_time_s)
         fused = open_.fused | views.keys()
-        missing = tuple(sorted(self._expected(now_s) - fused))
+        missing = tuple(sorted(self._waiting_for(now_s)))  # due, not here: waited for in vain
         frameset = Frameset(frameset_id=open_.frameset_id, capture_time_s=reference_s,
                             views=dict(views), late_sensor_ids=missing)
         self._open = None
+        self._last_first_arrival_s = open_.first_arrival_s
         self._last_times = (self._last_times if open_.fused_time_s is not None else []) + open_.capture_times()
         self._last_fused = frozenset(fused)
         self._last_emitted_s = reference_s

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from server_factories import view as make_view
 
-from server.ingest.framesets import Added, FrameSync
+from server.ingest.framesets import SPREAD_MARGIN_S, Added, FrameSync
 
 WINDOW_S = 0.067
 WAIT_S = 0.03
@@ -88,29 +88,75 @@ def test_emits_when_every_active_sensor_has_a_view() -> None:
     assert second.frameset_id == first.frameset_id == fs.frameset_id
 
 
-def test_missing_sensor_times_out_after_max_wait() -> None:
+def test_missing_sensor_without_a_measured_spread_times_out_after_max_wait() -> None:
     sync = make_sync()
-    streaming(sync, ["a", "b"], [0.0, 0.033])
-    added = sync.add(view("a", 0.067, 0.068), 0.068)  # b's view never comes
-    assert added.emitted == []
+    sync.expect("a", 0.0)
+    sync.expect("b", 0.0)
+    streaming(sync, ["a"], [0.0, 0.033])  # b announced, never streamed: no spread known
+    added = sync.add(view("a", 0.067, 0.068), 0.068)
+    assert added.frameset_id not in [fs.frameset_id for fs in added.emitted]  # still open
+    assert sync.sync.deadline_s() == pytest.approx(T0_S + 0.068 + WAIT_S)
     assert sync.poll(0.068 + WAIT_S - 0.005) == []
     (fs,) = sync.poll(0.068 + WAIT_S + 0.001)
     assert sensors_of(fs) == ["a"]
     assert fs.late_sensor_ids == ("b",)
 
 
-def test_deadline_is_when_the_open_frameset_times_out() -> None:
+def test_a_missing_sensor_is_waited_for_its_usual_spread_not_max_wait() -> None:
     sync = make_sync()
     assert sync.sync.deadline_s() is None
-    streaming(sync, ["a", "b"], [0.0, 0.033])
+    streaming(sync, ["a", "b"], [k / 30 for k in range(10)])  # b always 1 ms after a
     assert sync.sync.deadline_s() is None  # both views came in: emitted, nothing open
-    sync.add(view("a", 0.067, 0.068), 0.068)
+    sync.add(view("a", 0.333, 0.334), 0.334)  # b skipped this frame
     deadline = sync.sync.deadline_s()
-    assert deadline == pytest.approx(T0_S + 0.068 + WAIT_S)
+    assert deadline is not None
+    assert T0_S + 0.334 + 0.001 + SPREAD_MARGIN_S <= deadline < T0_S + 0.334 + WAIT_S / 2
     assert sync.sync.poll(deadline - 1e-4) == []
     (fs,) = sync.sync.poll(deadline)
-    assert sensors_of(fs) == ["a"]
+    assert sensors_of(fs) == ["a"] and fs.late_sensor_ids == ("b",)
     assert sync.sync.deadline_s() is None
+
+
+def test_a_sensor_that_arrives_later_is_waited_for_longer() -> None:
+    sync = make_sync()
+    emitted = []
+    for k in range(12):  # b's views come 12 ms after a's
+        t = k / 30
+        emitted += sync.add(view("a", t, t + 0.001), t + 0.001).emitted
+        emitted += sync.poll(t + 0.013)
+        emitted += sync.add(view("b", t, t + 0.013), t + 0.013).emitted
+    assert sorted(len(fs.views) for fs in emitted[2:]) == [2] * (len(emitted) - 2)
+    sync.add(view("a", 0.4, 0.401), 0.401)
+    deadline = sync.sync.deadline_s()
+    assert deadline is not None and deadline >= T0_S + 0.401 + 0.012
+
+
+def test_a_stalled_sensor_raises_its_own_wait() -> None:
+    sync = make_sync()
+    streaming(sync, ["a", "b"], [k / 30 for k in range(10)])
+    sync.add(view("a", 0.333, 0.334), 0.334)
+    short_s = sync.sync.deadline_s() - (T0_S + 0.334)
+    (fs,) = sync.poll(0.334 + short_s)
+    sync.add(view("b", 0.333, 0.354), 0.354)  # 20 ms after a: too late for that frameset
+    sync.add(view("a", 0.367, 0.368), 0.368)
+    assert sync.sync.deadline_s() - (T0_S + 0.368) > short_s
+
+
+def test_a_half_rate_sensor_is_not_waited_for_between_its_frames() -> None:
+    sync = make_sync()
+    for k in range(9):  # a at 30 Hz, b at 15 Hz (even frames), views 1-2 ms after capture
+        t = k / 30
+        sync.add(view("a", t, t + 0.001, k), t + 0.001)
+        if k % 2 == 0:
+            sync.add(view("b", t, t + 0.002, k), t + 0.002)
+    # An odd instant: b has no frame there, a's view goes at once.
+    added = sync.add(view("a", 9 / 30, 9 / 30 + 0.001, 9), 9 / 30 + 0.001)
+    assert [sensors_of(fs) for fs in added.emitted][-1] == ["a"]
+    assert sync.sync.deadline_s() is None
+    # An even instant: b is waited for.
+    assert sync.add(view("a", 10 / 30, 10 / 30 + 0.001, 10), 10 / 30 + 0.001).emitted == []
+    (fs,) = sync.add(view("b", 10 / 30, 10 / 30 + 0.002, 10), 10 / 30 + 0.002).emitted
+    assert sensors_of(fs) == ["a", "b"]
 
 
 def test_late_view_is_dropped_and_counted_without_revisions() -> None:
