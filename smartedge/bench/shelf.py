@@ -143,6 +143,53 @@ def run_live(
     return scene_log, fb_logs
 
 
+def run_offline(
+    data: Path, feedback: bool, first_frame: int = FIRST_FRAME, last_frame: int = LAST_FRAME,
+    delay_frames: int = 1,
+) -> tuple[dict[int, list[tuple[int, np.ndarray]]], list[float], list[float]]:
+    """The same loop in one process, without sockets or timing noise: each camera's BottomUpPerception
+    perceives frame k with the feedback of the frameset `delay_frames` earlier (or none), the
+    FusionPipeline (published after 1 observation, as live) fuses the five views.
+
+    Returns {Shelf frame: [(track id, COCO-17 joints (17, 3))]}, fusion wall ms and CPU ms per frameset.
+    """
+    from api.camera import CameraModel  # noqa: PLC0415 - the live benchmark needs none of these
+    from api.messages import Feedback, Percepts  # noqa: PLC0415
+    from edge_client.perception.bottomup import BottomUpPerception  # noqa: PLC0415
+    from edge_client.sources.shelf import ShelfSource, load_calibration  # noqa: PLC0415
+    from server.fusion.pipeline import FusionPipeline, FusionSettings  # noqa: PLC0415
+    from server.fusion.types import Frameset, View  # noqa: PLC0415
+
+    calib = load_calibration(data / "calibration.json")
+    cams = {c: CameraModel(i, e.matrix()) for c, (i, e) in calib.items()}
+    sources = {c: list(ShelfSource(data, c, first_frame, last_frame, realtime=False, t0=0.0).frames())
+               for c in cams}
+    perception = {c: BottomUpPerception() for c in cams}
+    pipe = FusionPipeline(FusionSettings(min_hits_to_publish=1))
+    delay_s = {c: delay_frames / SHELF_FPS for c in cams}
+    sent: list[dict[str, Feedback]] = []
+    predictions: dict[int, list[tuple[int, np.ndarray]]] = {}
+    wall_ms, cpu_ms = [], []
+    for k in range(last_frame - first_frame + 1):
+        fb = sent[k - delay_frames] if feedback and k >= delay_frames else {}
+        views = {}
+        for c, frames in sources.items():
+            f = frames[k]
+            percepts = Percepts(frame_index=f.frame_index, capture_time_s=f.capture_time_s,
+                                persons=perception[c].perceive(f, fb.get(c)), source_frame=f.source_frame)
+            views[c] = View(c, percepts, f.capture_time_s)
+        t = sources["0"][k].capture_time_s
+        c0 = time.thread_time()
+        out = pipe.process(Frameset(k, t, views), cams, delay_s, t)
+        cpu_ms.append((time.thread_time() - c0) * 1e3)
+        wall_ms.append(out.fusion_ms)
+        sent.append(out.feedback)
+        predictions[first_frame + k] = [
+            (p.track_id, np.array([j if j is not None else [np.nan] * 3 for j in p.joints_xyz_m[:N_COCO]],
+                                  dtype=np.float64)) for p in out.scene.persons]
+    return predictions, wall_ms, cpu_ms
+
+
 def _load() -> float:
     return os.getloadavg()[0]
 
@@ -153,13 +200,23 @@ def main(args: argparse.Namespace) -> int:
         print(f"no Shelf data at {data} (expected calibration.json, detection/, {GT_FILE})", file=sys.stderr)
         return 2
     feedback = not args.no_feedback
-    work = Path(tempfile.mkdtemp(prefix="smartedge-bench-shelf-"))
-    if not args.json:
-        print(f"bench shelf: 5 sensor processes replaying frames 300–600, feedback "
-              f"{'on' if feedback else 'off'}, work dir {work}", file=sys.stderr, flush=True)
+    # --offline (when the CLI offers it): the in-process loop of run_offline instead of processes.
+    offline = bool(getattr(args, "offline", False))
     load_start = _load()
-    scene_log, fb_logs = run_live(data, work, feedback)
-    predictions = scene_predictions(scene_log)
+    if offline:
+        if not args.json:
+            print(f"bench shelf: offline loop over frames 300–600 in one process, feedback "
+                  f"{'on' if feedback else 'off'}", file=sys.stderr, flush=True)
+        predictions, wall_ms, cpu_ms = run_offline(data, feedback)
+        fusion, latency = percentiles(wall_ms), percentiles([])
+    else:
+        work = Path(tempfile.mkdtemp(prefix="smartedge-bench-shelf-"))
+        if not args.json:
+            print(f"bench shelf: 5 sensor processes replaying frames 300–600, feedback "
+                  f"{'on' if feedback else 'off'}, work dir {work}", file=sys.stderr, flush=True)
+        scene_log, fb_logs = run_live(data, work, feedback)
+        predictions = scene_predictions(scene_log)
+        fusion, latency = percentiles(fusion_times_ms(scene_log)), percentiles(feedback_latencies_ms(fb_logs))
     if args.out:
         with open(args.out, "w", encoding="utf-8") as f:
             for frame, persons in predictions.items():
@@ -167,12 +224,13 @@ def main(args: argparse.Namespace) -> int:
     gt_path = data / GT_FILE
     scores = pcp(predictions, load_ground_truth(gt_path)) if gt_path.exists() else \
         {"actor1": None, "actor2": None, "actor3": None, "avg": None}
-    fusion = percentiles(fusion_times_ms(scene_log))
-    latency = percentiles(feedback_latencies_ms(fb_logs))
     # The machine's 1-minute load average before and after: live figures from a machine loaded far
     # beyond its 2 cores (lost framesets, late views) are told apart from regressions by it.
     summary = {"pcp": scores, "fusion_ms": fusion, "feedback_latency_ms": latency, "feedback": feedback,
                "framesets": len(predictions), "load_avg": [round(load_start, 1), round(_load(), 1)]}
+    if offline:  # in-process loop: also the fusion thread's CPU time, which the load does not inflate
+        summary["offline"] = True
+        summary["fusion_cpu_ms"] = percentiles(cpu_ms)
     if not args.json:
         def fmt(v: float | None) -> str:
             return "—" if v is None else f"{v:.1f}"
