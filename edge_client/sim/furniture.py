@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from api.semantics import CHAIR, SHELF, TABLE, WALL
 from edge_client.sim.bodies import sample_bones
 from edge_client.sim.motion import MotionPlans
+from edge_client.sim.observe import NoiseModel
 from edge_client.sim.scenes import BODY_CLEARANCE_M, GRID_CELL_M, _rasterise_free
 from edge_client.sim.world import World
 
@@ -67,6 +68,15 @@ _LAB_ITEMS: Final = (
 )
 # The chair at row 1 is carried 1.5 m across the room 20 s into the world (carving benchmark).
 LAB_CHAIR_MOVE: Final = Move(1, 20.0, (1.5, 1.2))
+
+
+# The detector of the furnished-lab occlusion benchmark. Real top-down pose models do not go quiet
+# on a joint hidden behind a desk: they hallucinate it where the body suggests, with moderate
+# confidence. observe.NoiseModel's default (occluded joints at 0.05–0.35, a third missing) lets the
+# 0.30 part threshold drop nearly all of them, so the sensor would already ignore what occlusion
+# feedback is meant to fix. Here occluded joints come at 0.30–0.60 and 10 % are missing; their
+# pixel error stays the default's 3× the visible σ.
+HALLUCINATING_DETECTOR: Final = NoiseModel(occluded_conf=(0.30, 0.60), occluded_missing_p=0.10)
 
 
 def lab_furniture(moving: bool = True) -> Furniture:
@@ -138,9 +148,9 @@ class FurnishedLab(World):
 
     def __init__(self, n_persons: int = 4, seed: int = 0, *, n_cameras: int | None = None,
                  data_dir: str | Path | None = None, furniture: Furniture | None = None,
-                 sit_fraction: float = 0.0) -> None:
+                 sit_fraction: float = 0.0, noise: NoiseModel | None = None) -> None:
         super().__init__("lab", n_persons, seed, n_cameras=n_cameras, data_dir=data_dir,
-                         sit_fraction=sit_fraction)
+                         sit_fraction=sit_fraction, noise=noise)
         self.furniture = furniture or lab_furniture()
         self.building = lab_building(self.data_dir, self.scene.free, self.scene.grid_origin_xy_m,
                                      self.scene.height_m)

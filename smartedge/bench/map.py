@@ -7,12 +7,22 @@
    (simulated depth, segmentation and furniture boxes, through the real edge stage and the
    12 B/point message); the map is compared with the true geometry voxelised from noise-free
    renders of the same cameras (what they can see): occupancy IoU, per-class IoU, mIoU.
-3. Carving: a chair is carried away at 20 s; seconds until 90 % of its old voxels that the
-   cameras can still observe (crossed by at least one free-space ray after the move) are not
-   occupied (`carve_s`), and until 90 % of all of them (`carve_all_s`, raw).
-4. Occlusion feedback: 2D reprojection error of the sensors' keypoints (px) on the lab with
-   furniture, without feedback, with feedback, and with feedback + occlusion flags from the map.
-Last line JSON: points_per_s, rays_per_s, miou, occupancy_iou, carve_s, reproj_px.
+3. Carving: a chair is carried away at 20 s; seconds until 90 % of its old voxels that some depth
+   camera can observe (the voxel centre in its image and range, no wall or furniture in between,
+   from the truth geometry after the move) are not occupied (`carve_s`); the same over the voxels
+   the map's free-space rays crossed at least once (`carve_crossed_s`) and over all (`carve_all_s`).
+   With the ring of 16 readings an occupied voxel needs 10 free readings to flip: ≥ 10 s at 1 Hz
+   for a voxel one camera sees.
+4. Occlusion feedback: 2D error (px) of the sensors' output keypoints against the true projections
+   on the lab with furniture, without feedback, with feedback, and with feedback + occlusion flags
+   from the map (same world, seeds and frames), overall, for visible joints, for joints behind
+   furniture, and per joint class. The detector hallucinates occluded joints at moderate
+   confidence (furniture.HALLUCINATING_DETECTOR: 0.30-0.60, 10 % missing, 3× σ), as real
+   top-down models do; `--detector sim-default` (or `both`, the default) also runs observe's
+   default model, under which the 0.30 threshold already drops nearly all occluded joints. The
+   flags' precision / recall against the sim's furniture occlusion are measured on the true joints.
+Last line JSON: points_per_s, rays_per_s, miou, occupancy_iou, carve_s, reproj_px (the hallucinating
+detector's overall means), with details beside them.
 """
 
 from __future__ import annotations
@@ -25,12 +35,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.codec import encode
-from api.messages import Encoding, Feedback, Percepts
+from api.messages import Encoding, Feedback, Percepts, PersonPercept
 from api.semantics import INDOOR_CLASSES, N_CLASSES, PERSON
 from edge_client.perception.feedback_fusion import FeedbackSettings
 from edge_client.perception.topdown import TopDownPerception, TopDownSettings
 from edge_client.sim.depth import DepthNoise, SimRGBD, render_depth
-from edge_client.sim.furniture import LAB_CHAIR_MOVE, FurnishedLab
+from edge_client.sim.furniture import HALLUCINATING_DETECTOR, LAB_CHAIR_MOVE, FurnishedLab
+from edge_client.sim.observe import NoiseModel, box_occlusion
 from edge_client.sources.base import SourceFrame
 from server.fusion.pipeline import FusionPipeline, FusionSettings
 from server.fusion.types import Frameset, View
@@ -40,7 +51,7 @@ from server.mapping.raytrace import carve_rows, carve_rows_serial
 from server.mapping.service import cloud_points
 from server.mapping.voxels import SemanticVoxelMap
 from smartedge.bench.report import print_summary, print_table
-from smartedge.bench.sim import RunStats, _score_2d
+from smartedge.bench.sim import MATCH_GATE_2D_PX, _match
 
 DEPTH_CAMERAS = ("cam_0", "cam_1", "cam_2", "cam_3")
 CARVED_SHARE = 0.9
@@ -52,6 +63,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--frames", type=int, default=90, help="30 Hz framesets per reprojection run")
     p.add_argument("--pose-cameras", type=int, default=8, help="lab cameras in the reprojection runs")
+    p.add_argument("--detector", choices=("hallucinating", "sim-default", "both"), default="both",
+                   help="simulated detector of the reprojection runs: occluded joints hallucinated at "
+                        "0.30-0.60 confidence (furniture.HALLUCINATING_DETECTOR, the reported reproj_px), "
+                        "observe.NoiseModel's default (0.05-0.35), or both")
 
 
 def _clouds(world: FurnishedLab, t_s: float, k: int) -> list[tuple[NDArray[np.float64], NDArray[np.float64],
@@ -113,6 +128,8 @@ class Throughput:
     points_per_s: float  # endpoint integration (no carving)
     rays_per_s: float  # carving kernel, every ray traced (parallel over blocks of rays)
     rays_per_s_serial: float  # the single-threaded reference kernel, same rays, same run
+    rays_per_cpu_s_serial: float  # the same per CPU second of this process (one core, no contention)
+    rays_per_cpu_s: float  # the parallel kernel per CPU second summed over its threads
     points_per_s_with_carving: float  # integrate(): endpoints + one carving ray per measured voxel
     rays_per_point: float  # carving rays traced per point by integrate()
 
@@ -132,56 +149,81 @@ def _throughput(world: FurnishedLab) -> Throughput:
     # kernels alternate, so a noisy (shared) machine slows both alike; the best of 3 rounds each.
     ones = np.ones(len(xyz))
     best = {carve_rows: 0.0, carve_rows_serial: 0.0}
+    best_cpu = {carve_rows: 0.0, carve_rows_serial: 0.0}
     scan = -10
     for kernel in best:
         kernel(vmap.index.table, vmap.index.row_keys, vmap.grid_m(origins[0]), vmap.grid_m(xyz[:10]), ones[:10],
                vmap.voxel_m, vmap.stamp, -5)
     for _ in range(3):
         for kernel in best:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for o, x, _ in clouds:
                 scan -= 1
                 kernel(vmap.index.table, vmap.index.row_keys, vmap.grid_m(o), vmap.grid_m(x), ones[: len(x)],
                        vmap.voxel_m, vmap.stamp, scan)
             best[kernel] = max(best[kernel], len(xyz) / (time.perf_counter() - t0))
+            best_cpu[kernel] = max(best_cpu[kernel], len(xyz) / max(time.process_time() - c0, 1e-9))
     n_rays = sum(len(vmap.carving_rays(o, x)[0]) for o, x, _ in clouds)
     t0 = time.perf_counter()
     for o, x, p in clouds:
         vmap.integrate(o, x, p)
     full_s = len(xyz) / (time.perf_counter() - t0)
-    return Throughput(pts_s, best[carve_rows], best[carve_rows_serial], full_s, n_rays / len(xyz))
+    return Throughput(pts_s, best[carve_rows], best[carve_rows_serial], best_cpu[carve_rows_serial],
+                      best_cpu[carve_rows], full_s, n_rays / len(xyz))
+
+
+def _visible(world: FurnishedLab, centers_m: NDArray[np.float64], t_s: float) -> NDArray[np.bool_]:
+    """Voxel centres (N, 3) some depth camera sees at t_s: in its image, within its depth range, and
+    no static box (walls, furniture where it stands at t_s) between them and the camera -> (N,)."""
+    from edge_client.sim.scenes import project_in_image  # noqa: PLC0415
+
+    noise = DepthNoise()
+    boxes = world.static_boxes_at(t_s)[0]
+    out = np.zeros(len(centers_m), bool)
+    for cid in DEPTH_CAMERAS:
+        model = world.cameras[cid].model
+        _, z, inside = project_in_image(model, centers_m[None])
+        ok = inside[0] & (z[0] > noise.min_range_m) & (z[0] < noise.max_range_m)
+        out |= ok & ~box_occlusion(model.center_world_m, centers_m, boxes)
+    return out
 
 
 @dataclass(frozen=True)
 class Carving:
     """The moved chair's old voxels (occupied when it moved) and how they were carved.
 
-    observable: crossed, before its grazing truncation, by at least one free-space ray of the
-    depth cameras after the move (in the whole run) — a voxel no ray crosses cannot be carved by
-    any occupancy rule; it stays as last seen, like any unobserved voxel.
+    observable: the voxel's centre is seen by some depth camera after the move (in its image and
+    depth range, no wall or furniture in between) — truth geometry, not what the map's rays did.
+    crossed: crossed, before its grazing truncation, by at least one of the map's free-space rays
+    after the move (in the whole run).
     """
 
     n_old: int
     n_observable: int
+    n_crossed: int
     carve_s: float | None  # until 90 % of the observable old voxels are not occupied
+    carve_crossed_s: float | None  # until 90 % of the crossed ones are
     carve_all_s: float | None  # until 90 % of all old voxels are (raw figure)
     final_share_observable: float
+    final_share_crossed: float
     final_share_all: float
 
 
 def _carving(times_s: list[float], gone: list[NDArray[np.bool_]], observable: NDArray[np.bool_],
-             n_old: int) -> Carving:
+             crossed: NDArray[np.bool_], n_old: int) -> Carving:
     def first(mask: NDArray[np.bool_]) -> float | None:
         for t, g in zip(times_s, gone, strict=True):
             if mask.any() and g[mask].mean() >= CARVED_SHARE:
                 return t - LAB_CHAIR_MOVE.t_s
         return None
 
+    def share(mask: NDArray[np.bool_]) -> float:
+        return float(last[mask].mean()) if mask.any() else 0.0
+
     everything = np.ones(n_old, bool)
     last = gone[-1] if gone else np.zeros(n_old, bool)
-    return Carving(n_old, int(observable.sum()), first(observable), first(everything),
-                   float(last[observable].mean()) if observable.any() else 0.0,
-                   float(last.mean()) if n_old else 0.0)
+    return Carving(n_old, int(observable.sum()), int(crossed.sum()), first(observable), first(crossed),
+                   first(everything), share(observable), share(crossed), share(everything))
 
 
 @dataclass(frozen=True)
@@ -202,8 +244,71 @@ def _wire(world: FurnishedLab, t_s: float) -> Wire:
     return Wire(float(np.mean(points)), float(np.mean(sizes)), sum(sizes) / max(1, sum(points)))
 
 
+# Joint classes of the per-class 2D error (COCO-17 indices).
+JOINT_CLASSES: dict[str, tuple[int, ...]] = {
+    "head": (0, 1, 2, 3, 4), "shoulders": (5, 6), "elbows": (7, 8), "wrists": (9, 10),
+    "hips": (11, 12), "knees": (13, 14), "ankles": (15, 16),
+}
+
+
+@dataclass
+class JointErrors:
+    """2D errors (px) of the sensors' output joints against the true projections, with per error its
+    COCO joint, whether the joint was hidden in that view (by anything, `gt_occluded`) and whether
+    furniture or a wall hid it (what the map can know)."""
+
+    err_px: list[float]
+    joint: list[int]
+    hidden: list[bool]
+    furniture: list[bool]
+
+    def mean(self, mask: NDArray[np.bool_] | None = None) -> float | None:
+        e = np.asarray(self.err_px)
+        e = e if mask is None else e[mask]
+        return round(float(e.mean()), 3) if e.size else None
+
+    def summary(self) -> dict[str, object]:
+        j, h, f = np.asarray(self.joint), np.asarray(self.hidden, bool), np.asarray(self.furniture, bool)
+        return {"all": self.mean(), "n": len(self.err_px), "visible": self.mean(~h),
+                "occluded_by_furniture": self.mean(f), "n_occluded_by_furniture": int(f.sum()),
+                "per_class": {k: self.mean(np.isin(j, v)) for k, v in JOINT_CLASSES.items()}}
+
+
+def _score_joints(persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_in_image: NDArray[np.bool_],
+                  hidden: NDArray[np.bool_], furniture: NDArray[np.bool_], out: JointErrors) -> None:
+    """Match percepts to true persons (mean joint distance, Hungarian, 60 px gate, as bench sim) and
+    record the error of every output joint of a matched person that is in the image."""
+    if not persons or len(gt_uv) == 0:
+        return
+    uv = np.array([p.uv_px for p in persons], dtype=np.float64)  # (N, 17, 2)
+    valid = np.array([p.confidence for p in persons], dtype=np.float64) > 0
+    d = np.linalg.norm(gt_uv[:, None] - uv[None], axis=-1)  # (P, N, 17)
+    use = gt_in_image[:, None] & valid[None]
+    with np.errstate(invalid="ignore"):
+        cost = np.where(use.sum(-1) >= 3, np.nansum(np.where(use, d, 0), -1) / np.maximum(use.sum(-1), 1),
+                        np.inf)
+    for gi, ni in _match(cost, MATCH_GATE_2D_PX):
+        j = np.flatnonzero(gt_in_image[gi] & valid[ni])
+        out.err_px += d[gi, ni, j].tolist()
+        out.joint += j.tolist()
+        out.hidden += hidden[gi, j].tolist()
+        out.furniture += furniture[gi, j].tolist()
+
+
+@dataclass(frozen=True)
+class FlagQuality:
+    """The map's occlusion flags for the true joints of every in-image person, against the sim's
+    furniture/wall occlusion (the part of gt_occluded a map of static geometry can know) and
+    against all of gt_occluded (people and the own head included)."""
+
+    precision: float
+    recall: float
+    recall_all_hidden: float
+    n_furniture_hidden: int
+
+
 def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
-            vmap: SemanticVoxelMap | None) -> RunStats:
+            vmap: SemanticVoxelMap | None) -> tuple[JointErrors, FlagQuality | None]:
     ids = sorted(world.cameras, key=lambda c: int(c.split("_")[-1]))[: args.pose_cameras]
     cameras = {cid: world.cameras[cid].model for cid in ids}
     perception = {cid: TopDownPerception(TopDownSettings(feedback=FeedbackSettings(enabled=feedback)))
@@ -219,18 +324,41 @@ def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
     period = 1.0 / 30.0
     delays = dict.fromkeys(ids, period)
     last: dict[str, Feedback] = {}
-    stats = RunStats()
+    errors = JointErrors([], [], [], [])
+    tp = fp = fn = tp_all = n_all = 0
     t_start = args.seconds  # after the chair moved: the map matches the furniture
     for k in range(args.frames):
         t = t_start + k * period
         views = {}
         for cid in ids:
             obs = world.observe(cid, t, k)
+            center = cameras[cid].center_world_m
+            joints = obs.gt_xyz_world_m[:, : obs.gt_uv_px.shape[1]]
+            furniture = box_occlusion(center, joints, world.occluders_at(t)) & obs.gt_in_image
             persons = perception[cid].perceive(SourceFrame(k, t, obs.candidates), last.get(cid) if feedback else None)
-            _score_2d(persons, obs.gt_uv_px, obs.gt_in_image, stats)
+            _score_joints(persons, obs.gt_uv_px, obs.gt_in_image, obs.gt_occluded, furniture, errors)
+            if occlusion is not None and len(joints):
+                flag = occlusion(cid, joints) & obs.gt_in_image
+                tp += int((flag & furniture).sum())
+                fp += int((flag & ~furniture).sum())
+                fn += int((~flag & furniture).sum())
+                tp_all += int((flag & obs.gt_occluded).sum())
+                n_all += int(obs.gt_occluded.sum())
             views[cid] = View(cid, Percepts(frame_index=k, capture_time_s=t, persons=persons), t)
         last = pipeline.process(Frameset(k, t, views), cameras, delays, t).feedback
-    return stats
+    flags = None if occlusion is None else FlagQuality(
+        tp / max(1, tp + fp), tp / max(1, tp + fn), tp_all / max(1, n_all), tp + fn)
+    return errors, flags
+
+
+def _reproj_runs(world: FurnishedLab, args: argparse.Namespace, vmap: SemanticVoxelMap
+                 ) -> tuple[dict[str, JointErrors], FlagQuality]:
+    """No feedback, feedback, feedback + occlusion flags: same world, seeds and frames."""
+    none, _ = _reproj(world, args, False, None)
+    fb, _ = _reproj(world, args, True, None)
+    fb_occ, flags = _reproj(world, args, True, vmap)
+    assert flags is not None
+    return {"no_feedback": none, "feedback": fb, "feedback_occlusion": fb_occ}, flags
 
 
 def main(args: argparse.Namespace) -> int:
@@ -276,19 +404,32 @@ def main(args: argparse.Namespace) -> int:
                   flush=True)
         k += 1
         t += 1.0
-    carving = _carving(times, gone, crossed, old.size)
+    observable = _visible(world, vmap.centers_m(vmap.index.find(old)), args.seconds)
+    carving = _carving(times, gone, observable, crossed, old.size)
     truth = _truth(world, vmap, args.seconds)
     occ_iou, per_class = _ious(vmap, truth)
     miou = float(np.mean(list(per_class.values())))
 
-    runs = {"no_feedback": _reproj(world, args, False, None), "feedback": _reproj(world, args, True, None),
-            "feedback_occlusion": _reproj(world, args, True, vmap)}
-    reproj = {k: round(float(np.mean(s.err2d_px)), 3) if s.err2d_px else None for k, s in runs.items()}
+    detectors: dict[str, NoiseModel] = {}
+    if args.detector in ("hallucinating", "both"):
+        detectors["hallucinating"] = HALLUCINATING_DETECTOR
+    if args.detector in ("sim-default", "both"):
+        detectors["sim-default"] = NoiseModel()
+    reproj_by: dict[str, dict[str, dict[str, object]]] = {}
+    flags_by: dict[str, FlagQuality] = {}
+    for name, noise in detectors.items():
+        runs, flags_by[name] = _reproj_runs(FurnishedLab(args.persons, args.seed, noise=noise), args, vmap)
+        reproj_by[name] = {k: e.summary() for k, e in runs.items()}
+    main_detector = next(iter(reproj_by))
+    reproj = {k: v["all"] for k, v in reproj_by[main_detector].items()}
+    flags = flags_by[main_detector]
 
     print_table([
         ("points/s (endpoint integration)", f"{tp.points_per_s:,.0f}"),
         ("rays/s (3D DDA carving: traversal + lookup, parallel)", f"{tp.rays_per_s:,.0f}"),
         ("rays/s (same rays, single-threaded reference)", f"{tp.rays_per_s_serial:,.0f}"),
+        ("rays per CPU second: single-threaded / parallel (summed over threads)",
+         f"{tp.rays_per_cpu_s_serial:,.0f} / {tp.rays_per_cpu_s:,.0f}"),
         ("points/s (integration + carving)", f"{tp.points_per_s_with_carving:,.0f}"),
         ("carving rays per point (one per measured voxel)", f"{tp.rays_per_point:.2f}"),
         ("cloud on the wire: points / bytes (msgpack) / bytes per point",
@@ -296,25 +437,45 @@ def main(args: argparse.Namespace) -> int:
         ("occupancy IoU", f"{occ_iou:.3f}"),
         ("mIoU", f"{miou:.3f}"),
         *[(f"IoU {name}", f"{v:.3f}") for name, v in per_class.items()],
-        ("moved chair: old voxels / observable (crossed by a ray)", f"{carving.n_old} / {carving.n_observable}"),
-        ("90 % of the observable old voxels carved after",
+        ("moved chair: old voxels / observable (centre seen by a depth camera) / crossed by a map ray",
+         f"{carving.n_old} / {carving.n_observable} / {carving.n_crossed}"),
+        ("carve_s: 90 % of the observable old voxels not occupied after",
          "never" if carving.carve_s is None else f"{carving.carve_s:.0f} s"),
+        ("90 % of the crossed old voxels carved after",
+         "never" if carving.carve_crossed_s is None else f"{carving.carve_crossed_s:.0f} s"),
         ("90 % of all old voxels carved after", "never" if carving.carve_all_s is None
          else f"{carving.carve_all_s:.0f} s"),
-        ("carved at the end: observable / all", f"{carving.final_share_observable:.0%} / "
-                                                f"{carving.final_share_all:.0%}"),
+        ("carved at the end: observable / crossed / all", f"{carving.final_share_observable:.0%} / "
+                                                          f"{carving.final_share_crossed:.0%} / "
+                                                          f"{carving.final_share_all:.0%}"),
         ("voxels / occupied / prior", f"{vmap.n_voxels} / {int(vmap.occupied().sum())} / "
                                       f"{int(vmap.prior[: vmap.n_voxels].sum())}"),
-        *[(f"2D error px, {name}", f"{v}") for name, v in reproj.items()],
+        ("occlusion flags on true joints vs furniture occlusion: precision / recall",
+         f"{flags.precision:.3f} / {flags.recall:.3f} ({flags.n_furniture_hidden} hidden joint-views)"),
+        ("occlusion flags: recall of all hidden joints (people, own head included)", f"{flags.recall_all_hidden:.3f}"),
+        *[(f"2D error px [{det}] {run}: all / visible / behind furniture (n)",
+           f"{r['all']} / {r['visible']} / {r['occluded_by_furniture']} ({r['n']}, {r['n_occluded_by_furniture']})")
+          for det, runs in reproj_by.items() for run, r in runs.items()],
+        *[(f"2D error px [{det}] {run} per class", " ".join(f"{c} {v}" for c, v in r["per_class"].items()))
+          for det, runs in reproj_by.items() for run, r in runs.items()],
     ], "semantic voxel map, simulated lab")
     print_summary({"points_per_s": round(tp.points_per_s), "rays_per_s": round(tp.rays_per_s),
                    "rays_per_s_serial": round(tp.rays_per_s_serial),
+                   "rays_per_cpu_s_serial": round(tp.rays_per_cpu_s_serial), "rays_per_cpu_s": round(tp.rays_per_cpu_s),
                    "points_per_s_with_carving": round(tp.points_per_s_with_carving),
                    "bytes_per_cloud": round(wire.bytes_per_cloud), "bytes_per_point": round(wire.bytes_per_point, 2),
                    "points_per_cloud": round(wire.points_per_cloud), "miou": round(miou, 4),
                    "occupancy_iou": round(occ_iou, 4),
                    "class_iou": {k: round(v, 4) for k, v in per_class.items()}, "carve_s": carving.carve_s,
+                   "carve_crossed_s": carving.carve_crossed_s,
                    "carve_all_s": carving.carve_all_s, "carve_old_voxels": carving.n_old,
-                   "carve_observable_voxels": carving.n_observable,
-                   "reproj_px": reproj, "n_classes": N_CLASSES})
+                   "carve_observable_voxels": carving.n_observable, "carve_crossed_voxels": carving.n_crossed,
+                   "carved_share_end": {"observable": round(carving.final_share_observable, 3),
+                                        "crossed": round(carving.final_share_crossed, 3),
+                                        "all": round(carving.final_share_all, 3)},
+                   "reproj_px": reproj, "reproj_detector": main_detector,
+                   "reproj_px_detail": reproj_by,
+                   "occlusion_flags": {"precision": round(flags.precision, 3), "recall": round(flags.recall, 3),
+                                       "recall_all_hidden": round(flags.recall_all_hidden, 3)},
+                   "n_classes": N_CLASSES})
     return 0
