@@ -49,34 +49,44 @@ shift $((OPTIND - 1))
 [ $# -le 1 ] || { echo "build.sh: at most one OUT_DIR (see -h)" >&2; exit 1; }
 
 START=$SECONDS
-STEP="start"
+STEP="check arguments and tools"
+WORK=""
+REPORTED=0
 step() { STEP="$1"; echo "[$(printf '%4d' $((SECONDS - START)))s] $1"; }
-fail() { echo "build.sh: FAILED at step: $STEP — $1" >&2; exit 1; }
-
-WORK="$(mktemp -d "${TMPDIR:-/tmp}/smartedge-models-build.XXXXXX")"
+fail() {
+  echo "build.sh: FAILED at step: $STEP — $1" >&2
+  [ -z "$WORK" ] || echo "build.sh: work folder with logs kept: $WORK" >&2
+  REPORTED=1
+  exit 1
+}
 on_exit() {
   local rc=$?
-  if [ $rc -ne 0 ] && [ "$STEP" != "verify" ]; then
+  [ -n "$WORK" ] || return 0
+  if [ $rc -ne 0 ] && [ $REPORTED -eq 0 ] && [ "$STEP" != "verify" ]; then
     echo "build.sh: FAILED at step: $STEP (exit $rc); work folder with logs kept: $WORK" >&2
   elif [ $KEEP -eq 1 ] || [ $rc -ne 0 ]; then
-    echo "work folder kept: $WORK"
+    [ $REPORTED -eq 1 ] || echo "work folder kept: $WORK"
   else
     rm -rf "$WORK"
   fi
 }
 trap on_exit EXIT
 
-OUT="${1:-$(mktemp -d "${TMPDIR:-/tmp}/smartedge-models.XXXXXX")}"
-mkdir -p "$OUT"
-OUT="$(cd "$OUT" && pwd)"
-[ "$OUT" != "$HERE" ] || fail "OUT_DIR must not be models/ itself (the check compares against it)"
-
-step "check tools"
+step "check arguments and tools"
+if [ $# -eq 1 ]; then
+  mkdir -p "$1" || fail "cannot create OUT_DIR $1"
+  OUT="$(cd "$1" && pwd)"
+  [ "$OUT" != "$HERE" ] || fail "OUT_DIR must not be models/ itself (the check compares against it)"
+else
+  OUT="$(mktemp -d "${TMPDIR:-/tmp}/smartedge-models.XXXXXX")"
+fi
 command -v npm >/dev/null || fail "npm not found"
 if [ -z "$PY" ]; then PY="$(command -v python3.11 || command -v python3 || true)"; fi
-[ -n "$PY" ] && command -v "$PY" >/dev/null || fail "no Python interpreter found (use -p)"
-PYV="$("$PY" -c 'import sys; print("%d.%d" % sys.version_info[:2])')"
+{ [ -n "$PY" ] && command -v "$PY" >/dev/null; } || fail "no Python interpreter '${PY:-python3}' found (use -p)"
+PYV="$("$PY" -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null)" \
+  || fail "$PY does not run as a Python interpreter (use -p)"
 case "$PYV" in 3.10|3.11|3.12) ;; *) fail "$PY is Python $PYV; tensorflow-cpu 2.21 wheels need 3.10-3.12 (use -p)" ;; esac
+WORK="$(mktemp -d "${TMPDIR:-/tmp}/smartedge-models-build.XXXXXX")"
 echo "       python $PY ($PYV), npm $(npm --version), work folder $WORK, output $OUT"
 
 step "fetch $PKG_NAME@$PKG_VERSION (npm pack, ~145 MB)"
