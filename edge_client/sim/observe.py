@@ -175,7 +175,7 @@ def person_occlusion(
     if P < 2:
         return hidden
     M = _SPHERE_R.shape[0]
-    S = np.einsum("mj,pjc->pmc", _SPHERE_W, body_m) - center_m  # (P, M, 3)
+    S = np.matmul(_SPHERE_W, body_m) - center_m  # (P, M, 3); matmul: 3 µs, einsum 29 µs
     D = joints_m - center_m  # (P, 17, 3)
     # Cull with one bounding sphere per person: which (joint ray, other person) pairs can meet.
     c = S.mean(axis=1)  # (P, 3)
