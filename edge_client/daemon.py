@@ -3,8 +3,9 @@
 Threads and the loop:
 - the source's `frames()` blocks (it is paced in real time), so it runs in a capture thread, which
   also perceives each frame and builds (and records) its Percepts, then hands them to the event
-  loop: one thread hop per frame. (Capture thread → loop → perception executor → loop cost 2.6 ms
-  CPU per frame on `bench loop`, GIL hand-offs and futures included.) When a frame is due while
+  loop: one thread hop per frame instead of three (capture → loop → perception executor → loop).
+  On `bench loop` (16 × 30 Hz) that was no measurable CPU change (2.6-2.7 ms per frame either
+  way; the frame's compute dominates), but one wake-up less per frame. When a frame is due while
   the previous one is still being perceived, only the newest frame that is due is perceived; the
   ones it supersedes are counted as dropped, so latency never builds up;
 - the link (socket, reconnects, buffering), feedback handling and the 1 Hz status run on the loop;
