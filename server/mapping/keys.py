@@ -205,12 +205,13 @@ def _set_bits(meta: NDArray[np.int64], bits: NDArray[np.uint64], ijk: NDArray[np
 @numba.njit(cache=True, inline="always")
 def present(meta: NDArray[np.int64], bits: NDArray[np.uint64], ix: np.int64, iy: np.int64,
             iz: np.int64) -> bool:
-    """Whether voxel (ix, iy, iz) may hold a key (see presence_grid)."""
-    dx = ix - meta[0]
-    dy = iy - meta[1]
-    dz = iz - meta[2]
-    if dx < 0 or dy < 0 or dz < 0 or dx >= meta[3] or dy >= meta[4] or dz >= meta[5]:
+    """Whether voxel (ix, iy, iz) may hold a key (see presence_grid). Offsets are compared as
+    unsigned, so a voxel below the box wraps to a huge value: one test per axis, not two."""
+    dx = np.uint64(ix - meta[0])
+    dy = np.uint64(iy - meta[1])
+    dz = np.uint64(iz - meta[2])
+    if dx >= np.uint64(meta[3]) or dy >= np.uint64(meta[4]) or dz >= np.uint64(meta[5]):
         return False
-    s = meta[8]
-    b = ((dx >> s) * meta[6] + (dy >> s)) * meta[7] + (dz >> s)
-    return (bits[b >> 6] >> np.uint64(b & 63)) & np.uint64(1) != np.uint64(0)
+    s = np.uint64(meta[8])
+    b = ((dx >> s) * np.uint64(meta[6]) + (dy >> s)) * np.uint64(meta[7]) + (dz >> s)
+    return (bits[b >> np.uint64(6)] >> (b & np.uint64(63))) & np.uint64(1) != np.uint64(0)
