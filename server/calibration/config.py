@@ -62,4 +62,23 @@ class CalibrationSettings:
     converged_sigma_m: float = CONVERGED_SIGMA_M
     converged_sigma_deg: float = CONVERGED_SIGMA_DEG
     min_cycles: int = 30
+    # Bundle adjustment (bundle.py) over an archive of the run's hypotheses: `archive_per_cycle` of
+    # those that arrived since the previous cycle are kept (well spread, at most `archive_len`); a
+    # solve over up to `bundle_hypotheses` of them (≥ `min_spacing_m` apart) every `bundle_every_s` of
+    # capture time (None: never during the run), and over up to `final_bundle_hypotheses` (no spacing)
+    # once when the run ends (`bundle_at_end`). A camera with fewer than `bundle_min_factors`
+    # projection factors in a solve keeps the filter's estimate.
+    # Measured on the simulated lab (seed 0, 0.25 m / 10°, 180 s): the same final solve started at
+    # the true poses ends 0.042 m (shape, after a similarity alignment) off with 600 hypotheses and
+    # 0.024 m with 1276 — the data's precision, not the solver, sets that error, so the end solve
+    # takes every archived hypothesis. The first solve waits 60 s: at 30 s (seed 0) the hypotheses
+    # associated under the 0.25 m / 10° guess put a well-seen camera 1.3–1.5 m off, while at 60 s the
+    # solve took the run from 0.18–0.20 m to 0.07 m.
+    archive_per_cycle: int = 10
+    archive_len: int = 4000
+    bundle_hypotheses: int = 600
+    final_bundle_hypotheses: int = 4000
+    bundle_min_factors: int = 200
+    bundle_every_s: float | None = 60.0
+    bundle_at_end: bool = True
     seed: int = 0

@@ -17,10 +17,17 @@ from numpy.typing import NDArray
 
 from api.camera import CameraModel
 from server.calibration.associate import associate
+from server.calibration.bundle import bundle_adjust
 from server.calibration.checks import components, unconstrained_cameras
 from server.calibration.config import CalibrationSettings
 from server.calibration.filter import filter_frameset
-from server.calibration.hypotheses import HypothesisQueue, biased_permutation, make_hypotheses, select_spaced
+from server.calibration.hypotheses import (
+    Hypothesis,
+    HypothesisQueue,
+    biased_permutation,
+    make_hypotheses,
+    select_spaced,
+)
 from server.calibration.lie import angle_deg, invert, se3_log
 from server.calibration.optimise import solve_cycle
 from server.calibration.refine import (
@@ -51,6 +58,22 @@ class CycleStats:
     max_step_m: float
     max_step_deg: float
     scale: float
+
+
+@dataclass(frozen=True)
+class BundleStats:
+    """One bundle adjustment: capture time (s), wall seconds, hypotheses solved, views dropped as
+    outliers, mean reprojection error before/after (px), the largest camera update (m, deg)."""
+
+    time_s: float
+    wall_s: float
+    hypotheses: int
+    views_dropped: int
+    reproj_px_before: float
+    reproj_px_after: float
+    max_step_m: float
+    max_step_deg: float
+    final: bool
 
 
 class CalibrationEngine:
@@ -86,6 +109,10 @@ class CalibrationEngine:
         self.P[self.ref_index] = pose_covariance(1e-6, 1e-6)
         self.Q = pose_covariance(PROCESS_SIGMA_M, PROCESS_SIGMA_DEG)
         self.queue = HypothesisQueue(self.settings.queue_len)
+        self.archive = HypothesisQueue(self.settings.archive_len)  # the bundle adjustment's sample
+        self._arrived: list[Hypothesis] = []  # hypotheses since the previous cycle
+        self.bundles: list[BundleStats] = []
+        self._last_bundle_s: float | None = None
         self.rng = np.random.default_rng(self.settings.seed)
         self.cycles: list[CycleStats] = []
         self.framesets_seen = 0
@@ -118,10 +145,16 @@ class CalibrationEngine:
             hyps = make_hypotheses(det, groups, self.T_world_camera)
             self.mixed_total += sum(h.mixed for h in hyps)
             self.queue.extend(hyps)
+            self._arrived.extend(hyps)
         due = self._last_cycle_s is None or t - self._last_cycle_s >= self.settings.cycle_period_s
         if due and len(self.queue) >= self.settings.min_queued:
             self._last_cycle_s = t
-            return self.cycle(t)
+            stats = self.cycle(t)
+            every = self.settings.bundle_every_s
+            since = self._last_bundle_s if self._last_bundle_s is not None else self.start_time_s
+            if every is not None and since is not None and t - since >= every:
+                self.bundle(t)
+            return stats
         return None
 
     # optimisation ------------------------------------------------------------------------------
@@ -170,11 +203,65 @@ class CalibrationEngine:
             max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), scale=scale,
         )
         self.cycles.append(stats)
+        self._archive_arrived(self._arrived)
         self._history.append(self.T_world_camera.copy())
         if self.converged_at_s is None and self._settled():
             start_s = self.start_time_s if self.start_time_s is not None else time_s
             self.converged_at_s = time_s - start_s
         return stats
+
+    def _archive_arrived(self, arrived: list[Hypothesis]) -> None:
+        """Keep a well-spread few of the hypotheses that arrived since the previous cycle."""
+        if arrived:
+            centres = np.stack([h.centre_world_m for h in arrived])
+            order = self.rng.permutation(len(arrived)).astype(np.int64)
+            keep = select_spaced(centres, order, self.settings.archive_per_cycle, self.settings.min_spacing_m)
+            self.archive.extend([arrived[i] for i in keep])
+        self._arrived = []
+
+    # bundle adjustment -------------------------------------------------------------------------
+    def bundle(self, time_s: float, final: bool = False) -> BundleStats | None:
+        """Solve the archive's well-spread sample in one graph (bundle.py) and restart the filters from
+        its result: the poses and their marginal covariances (cameras tied to the reference only)."""
+        s = self.settings
+        self._last_bundle_s = time_s
+        items = self.archive.items()
+        if len(items) < s.min_queued or not self.cycles:
+            return None
+        t0 = time.perf_counter()
+        if final:
+            hyps = items[-s.final_bundle_hypotheses:]
+        else:
+            centres = np.stack([h.centre_world_m for h in items])
+            order = self.rng.permutation(len(items)).astype(np.int64)
+            hyps = [items[i] for i in select_spaced(centres, order, s.bundle_hypotheses, s.min_spacing_m)]
+        res = bundle_adjust(hyps, self.T_world_camera, self.ref_index, self.focal_px, s.robust_k)
+        label = components(res.co_observed | np.eye(len(self.camera_ids), dtype=bool))
+        # A camera few hypotheses see is free to slide along its weak directions (the first solve, at
+        # 30 s, put one 1.3 m off with a 3 px fit): it keeps the filter's estimate.
+        upd = (res.n_obs >= s.bundle_min_factors) & (label == label[self.ref_index])
+        upd[self.ref_index] = False
+        T_new = self.T_world_camera.copy()
+        T_new[upd] = res.T_world_camera[upd]
+        self.P[upd] = res.cov[upd]
+        T_new, _ = match_initial_scale(T_new, self.T_initial, self.ref_index)
+        step = invert(self.T_world_camera) @ T_new
+        self.T_world_camera = T_new
+        stats = BundleStats(
+            time_s=time_s, wall_s=time.perf_counter() - t0, hypotheses=res.hypotheses,
+            views_dropped=res.views_dropped, reproj_px_before=res.reproj_px_before,
+            reproj_px_after=res.reproj_px_after,
+            max_step_m=float(np.max(np.linalg.norm(step[:, :3, 3], axis=-1))),
+            max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), final=final,
+        )
+        self.bundles.append(stats)
+        return stats
+
+    def finish(self) -> BundleStats | None:
+        """The run ends: the final bundle adjustment (settings.bundle_at_end), once."""
+        if not self.settings.bundle_at_end or any(b.final for b in self.bundles):
+            return None
+        return self.bundle(self.last_time_s if self.last_time_s is not None else 0.0, final=True)
 
     def _set_reference(self, index: int) -> None:
         P0 = pose_covariance(self.settings.initial_sigma_m, self.settings.initial_sigma_deg)

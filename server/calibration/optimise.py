@@ -66,7 +66,9 @@ def stack_observations(hyps: Sequence[Hypothesis], n_cameras: int) -> Observatio
 class CycleResult:
     """Solved poses T_world_camera (C, 4, 4) and their marginal covariances (C, 6, 6) ([ω, v]);
     n_obs (C,) projection factors per camera; co_observed (C, C) cameras sharing a landmark;
-    reproj_px_before / after: mean reprojection error over all factors, pixels."""
+    reproj_px_before / after: mean reprojection error over all factors, pixels; view_px (H, C):
+    median reprojection error (px) of each hypothesis' joints in each camera after the solve (NaN
+    where not observed)."""
 
     T_world_camera: NDArray[np.float64]
     cov: NDArray[np.float64]
@@ -75,6 +77,17 @@ class CycleResult:
     reproj_px_before: float
     reproj_px_after: float
     n_landmarks: int
+    view_px: NDArray[np.float64] | None = None
+
+
+def reprojection_px(
+    xyz_world_m: NDArray[np.float64], obs: Observations, T_world_camera: NDArray[np.float64],
+    focal_px: NDArray[np.float64], used: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """Reprojection error (H, C, J) in pixels (normalised error × the camera's focal length), NaN where
+    not `used`."""
+    err = reprojection_norm(xyz_world_m, obs.xn, projection_matrices(T_world_camera)) * focal_px[None, :, None]
+    return np.where(used, err, np.nan)
 
 
 def mean_reprojection_px(
@@ -82,8 +95,7 @@ def mean_reprojection_px(
     focal_px: NDArray[np.float64], used: NDArray[np.bool_],
 ) -> float:
     """Mean reprojection error in pixels (normalised error × the camera's focal length) over `used`."""
-    err = reprojection_norm(xyz_world_m, obs.xn, projection_matrices(T_world_camera)) * focal_px[None, :, None]
-    err = np.where(used, err, np.nan)
+    err = reprojection_px(xyz_world_m, obs, T_world_camera, focal_px, used)
     return float(np.nanmean(err)) if np.any(used & np.isfinite(err)) else float("nan")
 
 
@@ -177,5 +189,10 @@ def solve_cycle(
     except RuntimeError:  # indeterminant system: keep the priors' covariance
         pass
     n_obs = used.sum(axis=(0, 2)).astype(np.int64)
-    return CycleResult(T_out, cov, n_obs, co, before, mean_reprojection_px(xyz, obs, T_out, focal_px, used),
-                       int(np.unique(landmark).size))
+    err = reprojection_px(xyz, obs, T_out, focal_px, used)
+    with np.errstate(all="ignore"):
+        view_px = np.full(err.shape[:2], np.nan)
+        seen_any = np.any(np.isfinite(err), axis=2)
+        view_px[seen_any] = np.nanmedian(err[seen_any], axis=-1)
+    after = float(np.nanmean(err)) if np.any(np.isfinite(err)) else float("nan")
+    return CycleResult(T_out, cov, n_obs, co, before, after, int(np.unique(landmark).size), view_px)

@@ -82,8 +82,16 @@ class CalibrationRun:
                 self.status = "converged"
             elif s.duration_s is not None and self.engine.elapsed_s >= s.duration_s:
                 self.status = "finished"
+            if self.status != "running":
+                self.engine.finish()
             self._revision += 1
             return stats
+
+    def finish(self) -> None:
+        """End of the input (a replay or benchmark ran out of framesets): the final bundle adjustment."""
+        with self._lock:
+            self.engine.finish()
+            self._revision += 1
 
     # thread ------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -115,6 +123,10 @@ class CalibrationRun:
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(10.0)
+        with self._lock:
+            if self.status == "stopped":
+                self.engine.finish()
+                self._revision += 1
 
     @property
     def revision(self) -> int:

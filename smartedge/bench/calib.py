@@ -137,9 +137,15 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
         if e.converged_at_s is not None and not np.isfinite(at_converge[0]):
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)  # validates the convergence test
             at_converge = (float(pc.mean()), float(rc.mean()))
+    pos_online, rot_online = rigid_alignment_errors(e.T_world_camera, truth)
+    run.finish()  # the final bundle adjustment
     pos, rot = rigid_alignment_errors(e.T_world_camera, truth)
     walls = [c.wall_s for c in e.cycles]
+    final = [b for b in e.bundles if b.final]
     return {"pos_err_m": float(pos.mean()), "rot_err_deg": float(rot.mean()), "pos_max_m": float(pos.max()),
+            "pos_online_m": float(pos_online.mean()), "rot_online_deg": float(rot_online.mean()),
+            "bundle_s": final[-1].wall_s if final else float("nan"),
+            "bundle_dropped": float(final[-1].views_dropped) if final else float("nan"),
             "init_pos_m": float(p0.mean()), "init_rot_deg": float(r0.mean()),
             "converge_s": float(e.converged_at_s) if e.converged_at_s is not None else float("nan"),
             "pos_at_converge_m": at_converge[0], "rot_at_converge_deg": at_converge[1],
@@ -244,6 +250,7 @@ def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float, passes: i
     for k in range(passes):  # replay: time keeps increasing across passes
         for fs in calib_fs:
             run.process(Frameset(fs.frameset_id + k * 1000, fs.capture_time_s + k * span_s, fs.views))
+    run.finish()
     e = run.engine
     official = np.stack([T_off[s] for s in e.camera_ids])
     pos, rot = rigid_alignment_errors(e.T_world_camera, official)
@@ -306,7 +313,9 @@ def main(args: argparse.Namespace) -> int:
             r = run_case(n, seed, args.duration, pm, rd, args.rate, data, args.reference)
             rs.append(r)
             rows.append((f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
-                         f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}°, "
+                         f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}° "
+                         f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
+                         f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped), "
                          f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m, "
                          f"mixed {100 * r['mixed_rate']:.1f} %, final max σ {r['sigma_max_m']:.3f} m / "
                          f"{r['sigma_max_deg']:.2f}°"))
@@ -334,8 +343,9 @@ def main(args: argparse.Namespace) -> int:
     large = results.get((2, 0.50, 20.0))
     print_summary({
         "sim": _stats(main_rs, ("pos_err_m", "rot_err_deg", "converge_s", "cycle_s", "pos_at_converge_m",
-                                "mixed_rate")),
-        "sim_large_init": _stats(large, ("pos_err_m", "rot_err_deg", "mixed_rate")) if large else None,
+                                "mixed_rate", "pos_online_m", "rot_online_deg", "bundle_s")),
+        "sim_large_init": _stats(large, ("pos_err_m", "rot_err_deg", "mixed_rate", "pos_online_m",
+                                         "rot_online_deg")) if large else None,
         "cases": {f"{n}p_{pm:.2f}m_{rd:.0f}deg": _stats(rs, ("pos_err_m", "rot_err_deg", "converge_s",
                                                               "pos_at_converge_m", "mixed_rate"))
                   for (n, pm, rd), rs in results.items()},

@@ -1,0 +1,106 @@
+"""Stage 6: joint refinement (bundle adjustment) over the hypotheses accumulated during a run.
+
+The online cycles see 50 hypotheses at a time and the filter fuses their results as if each cycle's
+data were new, although the queue hands the same hypotheses to many cycles: the filter's σ shrinks
+faster than the information really grows, and the estimate freezes with the error it has then.
+The bundle adjustment solves one graph over a well-spread sample of the whole run (the archive),
+with only a weak prior on the poses (for conditioning, not for information), so the result rests
+on the data alone. Between two solves, views whose reprojection stays far off (mixed hypotheses:
+another person's detection, associated under the poorer estimate of the time) are dropped.
+
+    res = bundle_adjust(hyps, T_est, ref_index, focal_px, robust_k=2.0)
+    res.T_world_camera, res.cov, res.views_dropped
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.calibration.hypotheses import Hypothesis
+from server.calibration.optimise import solve_cycle
+from server.calibration.refine import pose_covariance
+
+# The pose prior of the bundle adjustment: wide against any plausible initial error, present only so
+# that a camera few hypotheses see keeps a well-conditioned information matrix.
+PRIOR_SIGMA_M: Final = 1.0
+PRIOR_SIGMA_DEG: Final = 30.0
+# A view (one hypothesis in one camera) is dropped when its median joint reprojection error exceeds
+# OUTLIER_FACTOR × the median over all views and OUTLIER_MIN_PX.
+OUTLIER_FACTOR: Final = 4.0
+OUTLIER_MIN_PX: Final = 8.0
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """Refined poses (C, 4, 4), marginal covariances (C, 6, 6) [ω, v], projection factors per camera
+    (C,), cameras sharing a landmark (C, C), mean reprojection error (px) before and after, the
+    hypotheses of the final solve and how many views were dropped as outliers."""
+
+    T_world_camera: NDArray[np.float64]
+    cov: NDArray[np.float64]
+    n_obs: NDArray[np.int64]
+    co_observed: NDArray[np.bool_]
+    reproj_px_before: float
+    reproj_px_after: float
+    hypotheses: int
+    views_dropped: int
+
+
+def outlier_views(
+    view_px: NDArray[np.float64], factor: float, min_px: float
+) -> NDArray[np.bool_]:
+    """Outlier views: view_px (V,) median reprojection error per view (px, NaN = none); True where it
+    is over max(factor × median, min_px)."""
+    ok = np.isfinite(view_px)
+    if not np.any(ok):
+        return np.zeros(view_px.shape, dtype=bool)
+    gate = max(factor * float(np.median(view_px[ok])), min_px)
+    return ok & (view_px > gate)
+
+
+def without_views(hyp: Hypothesis, drop: NDArray[np.bool_]) -> Hypothesis | None:
+    """The hypothesis without the views drop (V,) marks (None when fewer than 2 remain)."""
+    keep = ~drop
+    if keep.sum() < 2:
+        return None
+    return replace(hyp, camera=hyp.camera[keep], xn=hyp.xn[keep], conf=hyp.conf[keep], cov_n=hyp.cov_n[keep],
+                   track_id=hyp.track_id[keep])
+
+
+def bundle_adjust(
+    hyps: Sequence[Hypothesis], T_est: NDArray[np.float64], ref_index: int, focal_px: NDArray[np.float64],
+    robust_k: float, max_iterations: int = 50, rounds: int = 3,
+) -> BundleResult:
+    """Refine all poses T_est (C, 4, 4) against every hypothesis in hyps at once (the reference fixed,
+    the reference–farthest-camera distance pinned as in the cycles). `rounds` solves, each followed by
+    dropping the outlier views of the solution."""
+    C = T_est.shape[0]
+    P_prior = np.broadcast_to(pose_covariance(PRIOR_SIGMA_M, PRIOR_SIGMA_DEG), (C, 6, 6)).copy()
+    current = list(hyps)
+    T = T_est
+    dropped = 0
+    before = float("nan")
+    for r in range(rounds):
+        res = solve_cycle(current, T, P_prior, ref_index, focal_px, robust_k, max_iterations)
+        if r == 0:
+            before = res.reproj_px_before
+        T = res.T_world_camera
+        if r == rounds - 1 or res.view_px is None:
+            break
+        drop = outlier_views(res.view_px, OUTLIER_FACTOR, OUTLIER_MIN_PX)  # (H, C)
+        if not np.any(drop):
+            break
+        nxt = []
+        for h, hyp in enumerate(current):
+            d = drop[h, hyp.camera]
+            dropped += int(d.sum())
+            kept = without_views(hyp, d) if np.any(d) else hyp
+            if kept is not None:
+                nxt.append(kept)
+        current = nxt
+    return BundleResult(T, res.cov, res.n_obs, res.co_observed, before, res.reproj_px_after, len(current), dropped)

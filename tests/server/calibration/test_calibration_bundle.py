@@ -1,0 +1,100 @@
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from synthetic import perfect_frameset
+
+from edge_client.sim import World
+from server.calibration.bundle import bundle_adjust, outlier_views, without_views
+from server.calibration.config import CalibrationSettings
+from server.calibration.engine import CalibrationEngine
+from server.calibration.refine import rigid_alignment_errors, umeyama
+from smartedge.bench.calib import perturb
+
+RATE_HZ = 5.0
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return World("lab", 2, 3)
+
+
+@pytest.fixture(scope="module")
+def archive_engine(world: World) -> tuple[CalibrationEngine, np.ndarray, np.ndarray]:
+    """An engine fed 40 s of exact keypoints from a 0.10 m / 4° guess, no bundle adjustment yet."""
+    ids = sorted(world.cameras)
+    T_true = {c: world.cameras[c].T_world_camera for c in ids}
+    T0 = perturb(T_true, ids[0], 0.10, 4.0, np.random.default_rng(0))
+    settings = CalibrationSettings(min_queued=30, hypotheses_per_cycle=30, seed=1, bundle_every_s=None,
+                                   bundle_at_end=True)
+    engine = CalibrationEngine({c: world.cameras[c].model for c in ids}, T0, settings, ids[0])
+    for f in range(int(40 * RATE_HZ)):
+        engine.add_frameset(perfect_frameset(world, ids, f, RATE_HZ))
+    truth = np.stack([T_true[c] for c in engine.camera_ids])
+    return engine, truth, np.stack([T0[c] for c in engine.camera_ids])
+
+
+def shape_error_m(T_est: np.ndarray, T_true: np.ndarray) -> float:
+    """Mean camera-centre error (m) after the similarity (with scale) alignment onto the truth."""
+    s, R, t = umeyama(T_est[:, :3, 3], T_true[:, :3, 3], with_scale=True)
+    return float(np.linalg.norm(s * T_est[:, :3, 3] @ R.T + t - T_true[:, :3, 3], axis=-1).mean())
+
+
+def test_outlier_views_are_those_far_above_the_median() -> None:
+    px = np.array([[1.0, 2.0, np.nan], [1.5, 40.0, 2.0]])
+    assert outlier_views(px, 4.0, 8.0).tolist() == [[False, False, False], [False, True, False]]
+    assert not outlier_views(np.array([1.0, 6.0]), 4.0, 8.0).any()  # under the pixel floor
+
+
+def test_final_bundle_adjustment_recovers_the_shape_from_exact_keypoints(
+    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
+) -> None:
+    engine, truth, _ = archive_engine
+    seen = np.array([c not in engine.unconstrained() for c in engine.camera_ids])
+    T_online = engine.T_world_camera[seen]
+    _, rot_online = rigid_alignment_errors(T_online, truth[seen])  # unseen cameras would tilt the alignment
+    stats = engine.finish()
+    assert stats is not None and stats.final and stats.hypotheses >= 50
+    assert engine.finish() is None  # once
+    T_final = engine.T_world_camera[seen]
+    pos, rot = rigid_alignment_errors(T_final, truth[seen])
+    assert stats.reproj_px_after < 0.5
+    # The shape becomes exact (error after a similarity alignment) ...
+    assert shape_error_m(T_final, truth[seen]) < 0.25 * shape_error_m(T_online, truth[seen])
+    assert shape_error_m(T_final, truth[seen]) < 0.003
+    assert rot.mean() < 0.05 and rot.mean() < 0.5 * rot_online.mean()
+    # ... and the rigid error is what the scale taken from the 0.10 m guess leaves (≈ 1 cm here).
+    assert pos.mean() < 0.02
+
+
+def test_bundle_adjustment_drops_views_of_another_person(
+    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
+) -> None:
+    engine, truth, _ = archive_engine
+    hyps = engine.archive.items()[:200]
+    assert len(hyps) >= 100
+    rng = np.random.default_rng(5)
+    bad = set(rng.choice(len(hyps), 15, replace=False).tolist())
+    # In each of these, one view's person is 0.15 normalised units away (≈ 100+ px): a mixed association.
+    mixed = [replace(h, xn=h.xn + np.array([0.15, 0.0]) * (np.arange(len(h.camera)) == 0)[:, None, None])
+             if i in bad else h for i, h in enumerate(hyps)]
+    res = bundle_adjust(mixed, truth, engine.ref_index, engine.focal_px, robust_k=2.0)
+    assert res.views_dropped >= 15
+    pos, rot = rigid_alignment_errors(res.T_world_camera, truth)
+    seen = res.n_obs > 0
+    assert pos[seen].mean() < 0.01 and rot[seen].mean() < 0.1
+
+
+def test_a_view_less_hypothesis_keeps_at_least_two_views(
+    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
+) -> None:
+    h = next(h for h in archive_engine[0].archive.items() if len(h.camera) >= 3)
+    drop = np.zeros(len(h.camera), dtype=bool)
+    drop[0] = True
+    kept = without_views(h, drop)
+    assert kept is not None and kept.camera.tolist() == h.camera[1:].tolist() and kept.xn.shape[0] == len(h.camera) - 1
+    drop[:] = True
+    drop[0] = False
+    assert without_views(h, drop) is None
