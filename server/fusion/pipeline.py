@@ -115,7 +115,7 @@ class FusionPipeline:
         pipeline_delay_s: Mapping[str, float],
         now_s: float,
     ) -> FusionOutput:
-        t_start = time.perf_counter()
+        t_start, cpu_start = time.perf_counter(), time.thread_time()
         s = self.settings
         t = frameset.capture_time_s
         det = stack_detections(frameset, cameras)
@@ -180,7 +180,8 @@ class FusionPipeline:
                 self.occluded.record(det.sensor_ids, t_fb, batch.uv_px, batch.sent, batch.occluded)
         fusion_ms = (time.perf_counter() - t_start) * 1e3
         scene.fusion_ms = fusion_ms
-        return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms)
+        return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms,
+                            fusion_cpu_ms=(time.thread_time() - cpu_start) * 1e3)
 
     # ---- helpers --------------------------------------------------------------------------------
     def _skeleton_input(

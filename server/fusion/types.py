@@ -34,7 +34,10 @@ class Frameset:
 class FusionOutput:
     scene: SceneState
     feedback: dict[str, Feedback] = field(default_factory=dict)  # by sensor id
-    fusion_ms: float = 0.0
+    fusion_ms: float = 0.0  # wall time of process(), ms
+    # CPU time of the calling thread in process(), ms: on a loaded machine wall time also counts
+    # the waits for a core (and for the GIL in the server); this does not.
+    fusion_cpu_ms: float = 0.0
 
 
 class Pipeline(Protocol):

@@ -179,9 +179,8 @@ def run_offline(
                                 persons=perception[c].perceive(f, fb.get(c)), source_frame=f.source_frame)
             views[c] = View(c, percepts, f.capture_time_s)
         t = sources["0"][k].capture_time_s
-        c0 = time.thread_time()
         out = pipe.process(Frameset(k, t, views), cams, delay_s, t)
-        cpu_ms.append((time.thread_time() - c0) * 1e3)
+        cpu_ms.append(out.fusion_cpu_ms)
         wall_ms.append(out.fusion_ms)
         sent.append(out.feedback)
         predictions[first_frame + k] = [

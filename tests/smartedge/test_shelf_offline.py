@@ -24,6 +24,8 @@ def test_offline_loop_with_and_without_feedback_keeps_its_pcp() -> None:
         predictions, wall_ms, cpu_ms = run_offline(SHELF, feedback, FIRST, LAST)
         assert sorted(predictions) == list(range(FIRST, LAST + 1))
         assert len(wall_ms) == len(cpu_ms) == LAST - FIRST + 1
+        # one thread's CPU time cannot exceed the wall time it ran (0.1 ms for clock granularity)
+        assert all(0.0 < c <= w + 0.1 for c, w in zip(cpu_ms, wall_ms, strict=True))
         scores[feedback] = pcp(predictions, gt)["avg"]
         joints[feedback] = np.concatenate([j for f in predictions for _, j in predictions[f]])
     # Measured on 300-340: 97.4 both ways (deterministic) (the misses are actor3's right arm in frames 300-312,
