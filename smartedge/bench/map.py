@@ -31,6 +31,7 @@ import argparse
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -58,7 +59,8 @@ CARVED_SHARE = 0.9
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=40.0, help="simulated seconds of 1 Hz clouds (chair moves at 20 s)")
+    p.add_argument("--seconds", type=float, default=50.0,
+                   help="simulated seconds of 1 Hz clouds (the chair moves at 20 s; 10 free readings flip a voxel)")
     p.add_argument("--persons", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--frames", type=int, default=90, help="30 Hz framesets per reprojection run")
@@ -126,10 +128,12 @@ def _ious(vmap: SemanticVoxelMap, truth: dict[int, int]) -> tuple[float, dict[st
 @dataclass(frozen=True)
 class Throughput:
     points_per_s: float  # endpoint integration (no carving)
-    rays_per_s: float  # carving kernel, every ray traced (parallel over blocks of rays)
-    rays_per_s_serial: float  # the single-threaded reference kernel, same rays, same run
-    rays_per_cpu_s_serial: float  # the same per CPU second of this process (one core, no contention)
-    rays_per_cpu_s: float  # the parallel kernel per CPU second summed over its threads
+    rays_per_s: float  # the map's carving kernel, every ray traced (parallel over blocks of rays)
+    rays_per_s_one_thread: float  # the same kernel on one numba thread, same rays, same run
+    rays_per_s_serial: float  # the single-threaded reference kernel (tests' oracle), same rays
+    rays_per_cpu_s: float  # per CPU second of this process: the kernel (summed over its threads),
+    rays_per_cpu_s_one_thread: float  # … on one thread,
+    rays_per_cpu_s_serial: float  # … the reference
     points_per_s_with_carving: float  # integrate(): endpoints + one carving ray per measured voxel
     rays_per_point: float  # carving rays traced per point by integrate()
 
@@ -145,31 +149,41 @@ def _throughput(world: FurnishedLab) -> Throughput:
     for o, x, p in clouds:
         vmap.integrate(o, x, p, carve=False)
     pts_s = len(xyz) / (time.perf_counter() - t0)
-    # Carving rays: DDA from the sensor to each point with a hash lookup per voxel passed. The two
-    # kernels alternate, so a noisy (shared) machine slows both alike; the best of 3 rounds each.
+    # Carving rays: DDA from the sensor to each point with a hash lookup per voxel passed (each call
+    # builds the presence grid from the table, which the map instead keeps between scans). The
+    # kernels alternate, so a noisy (shared) machine slows all alike; the best of 3 rounds each.
+    def one_thread(*a: object) -> object:
+        n = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            return carve_rows(*a)  # type: ignore[arg-type]
+        finally:
+            numba.set_num_threads(n)
+
+    kernels = {"parallel": carve_rows, "one_thread": one_thread, "reference": carve_rows_serial}
     ones = np.ones(len(xyz))
-    best = {carve_rows: 0.0, carve_rows_serial: 0.0}
-    best_cpu = {carve_rows: 0.0, carve_rows_serial: 0.0}
+    best = dict.fromkeys(kernels, 0.0)
+    best_cpu = dict.fromkeys(kernels, 0.0)
     scan = -10
-    for kernel in best:
+    for kernel in kernels.values():
         kernel(vmap.index.table, vmap.index.row_keys, vmap.grid_m(origins[0]), vmap.grid_m(xyz[:10]), ones[:10],
                vmap.voxel_m, vmap.stamp, -5)
     for _ in range(3):
-        for kernel in best:
+        for name, kernel in kernels.items():
             t0, c0 = time.perf_counter(), time.process_time()
             for o, x, _ in clouds:
                 scan -= 1
                 kernel(vmap.index.table, vmap.index.row_keys, vmap.grid_m(o), vmap.grid_m(x), ones[: len(x)],
                        vmap.voxel_m, vmap.stamp, scan)
-            best[kernel] = max(best[kernel], len(xyz) / (time.perf_counter() - t0))
-            best_cpu[kernel] = max(best_cpu[kernel], len(xyz) / max(time.process_time() - c0, 1e-9))
+            best[name] = max(best[name], len(xyz) / (time.perf_counter() - t0))
+            best_cpu[name] = max(best_cpu[name], len(xyz) / max(time.process_time() - c0, 1e-9))
     n_rays = sum(len(vmap.carving_rays(o, x)[0]) for o, x, _ in clouds)
     t0 = time.perf_counter()
     for o, x, p in clouds:
         vmap.integrate(o, x, p)
     full_s = len(xyz) / (time.perf_counter() - t0)
-    return Throughput(pts_s, best[carve_rows], best[carve_rows_serial], best_cpu[carve_rows_serial],
-                      best_cpu[carve_rows], full_s, n_rays / len(xyz))
+    return Throughput(pts_s, best["parallel"], best["one_thread"], best["reference"], best_cpu["parallel"],
+                      best_cpu["one_thread"], best_cpu["reference"], full_s, n_rays / len(xyz))
 
 
 def _visible(world: FurnishedLab, centers_m: NDArray[np.float64], t_s: float) -> NDArray[np.bool_]:
@@ -427,9 +441,10 @@ def main(args: argparse.Namespace) -> int:
     print_table([
         ("points/s (endpoint integration)", f"{tp.points_per_s:,.0f}"),
         ("rays/s (3D DDA carving: traversal + lookup, parallel)", f"{tp.rays_per_s:,.0f}"),
+        ("rays/s (same kernel on one thread)", f"{tp.rays_per_s_one_thread:,.0f}"),
         ("rays/s (same rays, single-threaded reference)", f"{tp.rays_per_s_serial:,.0f}"),
-        ("rays per CPU second: single-threaded / parallel (summed over threads)",
-         f"{tp.rays_per_cpu_s_serial:,.0f} / {tp.rays_per_cpu_s:,.0f}"),
+        ("rays per CPU second: kernel (all threads) / kernel on one thread / reference",
+         f"{tp.rays_per_cpu_s:,.0f} / {tp.rays_per_cpu_s_one_thread:,.0f} / {tp.rays_per_cpu_s_serial:,.0f}"),
         ("points/s (integration + carving)", f"{tp.points_per_s_with_carving:,.0f}"),
         ("carving rays per point (one per measured voxel)", f"{tp.rays_per_point:.2f}"),
         ("cloud on the wire: points / bytes (msgpack) / bytes per point",
@@ -461,7 +476,10 @@ def main(args: argparse.Namespace) -> int:
     ], "semantic voxel map, simulated lab")
     print_summary({"points_per_s": round(tp.points_per_s), "rays_per_s": round(tp.rays_per_s),
                    "rays_per_s_serial": round(tp.rays_per_s_serial),
-                   "rays_per_cpu_s_serial": round(tp.rays_per_cpu_s_serial), "rays_per_cpu_s": round(tp.rays_per_cpu_s),
+                   "rays_per_s_one_thread": round(tp.rays_per_s_one_thread),
+                   "rays_per_cpu_s": round(tp.rays_per_cpu_s),
+                   "rays_per_cpu_s_one_thread": round(tp.rays_per_cpu_s_one_thread),
+                   "rays_per_cpu_s_serial": round(tp.rays_per_cpu_s_serial),
                    "points_per_s_with_carving": round(tp.points_per_s_with_carving),
                    "bytes_per_cloud": round(wire.bytes_per_cloud), "bytes_per_point": round(wire.bytes_per_point, 2),
                    "points_per_cloud": round(wire.points_per_cloud), "miou": round(miou, 4),
