@@ -352,19 +352,21 @@ def same_pose_suppression(uv_px: F64, conf: F64, score: F64, frac: float = SAME_
     lo = np.where(ok[..., None], uv_px, np.inf).min(axis=1)
     hi = np.where(ok[..., None], uv_px, -np.inf).max(axis=1)
     diag = np.where(ok.sum(axis=1) > 1, np.hypot(*(hi - lo).T), 0.0)
+    # All pairs at once: distances of the joints confident in both, the rest +inf, sorted, so the
+    # median of the n shared ones sits at (n − 1) / 2.
+    both = ok[:, None] & ok[None]  # (P, P, 17)
+    d = np.where(both, np.linalg.norm(uv_px[:, None] - uv_px[None], axis=-1), np.inf)
+    d.sort(axis=-1)
+    n = both.sum(axis=-1)
+    lo_i, hi_i = np.maximum(n - 1, 0) // 2, np.maximum(n, 1) // 2
+    med = 0.5 * (np.take_along_axis(d, lo_i[..., None], -1) + np.take_along_axis(d, hi_i[..., None], -1))[..., 0]
+    same = (n >= min_joints) & (med < frac * np.minimum(diag[:, None], diag[None]))
     order = np.argsort(-score, kind="stable")
     keep: list[int] = []
     while order.size:
         i = int(order[0])
         keep.append(i)
-        rest = order[1:]
-        both = ok[rest] & ok[i]
-        d = np.where(both, np.hypot(*(uv_px[rest] - uv_px[i]).transpose(2, 0, 1)), np.nan)
-        n = both.sum(axis=1)
-        with np.errstate(all="ignore"):
-            med = np.where(n > 0, np.nanmedian(np.where(n[:, None] > 0, d, 0.0), axis=1), np.inf)
-        same = (n >= min_joints) & (med < frac * np.minimum(diag[rest], diag[i]))
-        order = rest[~same]
+        order = order[1:][~same[i, order[1:]]]
     return np.asarray(keep, dtype=np.int64)
 
 
