@@ -4,6 +4,13 @@
     for frameset in framesets:
         engine.add_frameset(frameset)   # filter → associate → queue; a cycle every 0.5 s of capture time
     engine.T_world_camera               # (C, 4, 4) current estimate, engine.camera_ids order
+    engine.finish()                     # the run ends: the bundle adjustment over the archive
+
+Two estimators share the state. The online one (a GTSAM graph over 50 queued hypotheses every 0.5 s,
+fused by the per-camera SE(3) filter) follows the people live; the bundle adjustment (bundle.py) solves
+one graph over the archive — a well-spread sample of every cycle's new hypotheses — every
+`bundle_every_s` and at the end, and restarts the filters from its result. The end solve is the
+run's result (CalibrationRun calls finish() when the run finishes, converges or is stopped).
 """
 
 from __future__ import annotations

@@ -11,6 +11,9 @@ the true error is also taken when the convergence test fires. The issue's full p
 2-core machine. Note the floor the protocol sets: the scale is the one that best matches the
 perturbed guess (refine.match_initial_scale), which alone costs ≈ 0.024 m (0.25 m guesses) and
 ≈ 0.048 m (0.50 m guesses) of mean position error over seeds 0–9, with the shape exact.
+The run ends with the bundle adjustment over the archived hypotheses (engine.finish()): the rows give
+the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's
+wall time (`bundle_s`, not part of `cycle_s`).
 
 Shelf (`--shelf`): the real OpenPose detections (edge_client.sources.shelf + BottomUpPerception,
 the live path) with the official calibration perturbed by `--init-m` / `--init-deg` (all cameras
