@@ -128,7 +128,9 @@ class Persons:
 
 @dataclass
 class StageTimes:
-    """Milliseconds per stage of the last frame (detect is 0 on tracking frames)."""
+    """Milliseconds per stage of the last frame (detect is 0 on tracking frames): wall time, and
+    the calling thread's CPU time of the two model stages (onnxruntime with one intra-op thread
+    runs in the caller's thread; on a shared machine wall time also counts waiting for a core)."""
 
     detect: float = 0.0
     crop: float = 0.0
@@ -136,6 +138,8 @@ class StageTimes:
     post: float = 0.0
     n_crops: int = 0
     detected: bool = False
+    detect_cpu: float = 0.0
+    pose_cpu: float = 0.0
 
 
 def keypoint_boxes(uv_px: F64, conf: F64, fallback: F64, min_joints: int = MIN_BOX_JOINTS) -> F64:
@@ -180,7 +184,7 @@ class ImagePerception:
     def process(self, image: NDArray[np.uint8], capture_time_s: float, feedback: Feedback | None = None,
                 force_detect: bool = False) -> Persons:
         """Persons in one image; updates the tracked crops. Stage times land in `self.times`."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         rgb = to_rgb(image)
         times = StageTimes()
         due = capture_time_s - self.last_detect_s >= self.settings.detector_period_s
@@ -193,17 +197,17 @@ class ImagePerception:
             rois, tracked, det_index = self._merge(self.detector.rois(det), det, self.tracks)
             self.last_detect_s = capture_time_s
             times.detected = True
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         A_img_crop = roi_affines(rois.centre, rois.side, rois.angle)
         crops = crop_batch(rgb, A_img_crop)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         out = self.pose.run(crops)
         t3 = time.perf_counter()
         n_crops = rois.n
         if det is not None:
             out, A_img_crop, n_retried = self._retry_reflected(rgb, out, A_img_crop, det, det_index)
             n_crops += n_retried
-        t4 = time.perf_counter()
+        t4, c4 = time.perf_counter(), time.thread_time()
         persons, next_rois = self._keypoints(out, A_img_crop, tracked, rgb.shape[:2], capture_time_s,
                                              feedback)
         self.tracks = next_rois
@@ -211,6 +215,7 @@ class ImagePerception:
         # A retry is one more crop and pose run, counted in those stages.
         times.detect, times.crop = (t1 - t0) * 1e3, (t2 - t1) * 1e3
         times.pose, times.post, times.n_crops = (t3 - t2 + t4 - t3) * 1e3, (t5 - t4) * 1e3, n_crops
+        times.detect_cpu, times.pose_cpu = (c1 - c0) * 1e3, (c4 - c2) * 1e3
         self.times = times
         return persons
 

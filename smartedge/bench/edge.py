@@ -5,8 +5,9 @@ astronaut.jpg, see `scene`); each is decoded, then runs the real pipeline with t
 simulated 30 Hz capture time (reference parameters, "detector rate"). One onnxruntime thread by
 default (one core, like a sensor). Prints a table and a last line of JSON with `pose_ms_per_crop`,
 `detector_ms`, `fps` ({"1", "3", "6"}) and `bytes_per_person_frame` (msgpack Percepts on the wire),
-plus `persons_found` and `fps_cpu` (frames/s from process CPU time per frame; wall-clock figures
-on a shared machine include the other processes' turns on the cores).
+plus `persons_found`, `fps_cpu` (frames/s from process CPU time per frame), `pose_cpu_ms_per_crop`
+and `detector_cpu_ms` (the model stages' thread CPU time): wall-clock figures on a shared machine
+include the other processes' turns on the cores.
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ def run_case(perception: ImagePerception, n_persons: int, n_frames: int) -> dict
         tm = perception.times
         if i >= 2:  # warm-up
             rows.append((decode_ms, tm.detect if tm.detected else np.nan, tm.crop, tm.pose, tm.post, total,
-                         tm.pose / max(tm.n_crops, 1), cpu))
+                         tm.pose / max(tm.n_crops, 1), cpu,
+                         tm.detect_cpu if tm.detected else np.nan, tm.pose_cpu / max(tm.n_crops, 1)))
             found.append(len(percepts))
             msg = Percepts(frame_index=i, capture_time_s=i / RATE_HZ, persons=percepts)
             b = encode(msg, Encoding.msgpack)
@@ -85,11 +87,12 @@ def run_case(perception: ImagePerception, n_persons: int, n_frames: int) -> dict
     m = np.mean(a, axis=0)
     detected = ~np.isnan(a[:, 1])  # no detector frame after warm-up with fewer than 29 frames
     m[1] = a[detected, 1].mean() if detected.any() else np.nan
+    m[8] = a[detected, 8].mean() if detected.any() else np.nan
     track_total = np.mean(a[np.isnan(a[:, 1]), 5]) if np.isnan(a[:, 1]).any() else m[5]
     return {"decode": m[0], "detect": m[1], "crop": m[2], "pose": m[3], "post": m[4], "total": m[5],
             "fps": 1e3 / m[5], "fps_tracking": 1e3 / track_total, "pose_per_crop": m[6],
             "persons": float(np.mean(found)), "bytes_per_person": float(np.mean(wire)),
-            "cpu": m[7], "fps_cpu": 1e3 / m[7]}
+            "cpu": m[7], "fps_cpu": 1e3 / m[7], "detect_cpu": m[8], "pose_cpu_per_crop": m[9]}
 
 
 def main(args: argparse.Namespace) -> int:
@@ -113,6 +116,8 @@ def main(args: argparse.Namespace) -> int:
         # Frames/s from the process's CPU time per frame: what one free core would sustain, less
         # sensitive than wall time to other work on a shared machine.
         "fps_cpu": {str(n): round(r["fps_cpu"], 1) for n, r in res.items()},
+        "pose_cpu_ms_per_crop": round(float(np.mean([r["pose_cpu_per_crop"] for r in res.values()])), 2),
+        "detector_cpu_ms": round(float(np.mean([r["detect_cpu"] for r in res.values()])), 2),
         "threads": args.threads,
     }
     print(json.dumps(summary))
