@@ -202,7 +202,6 @@ class ImagePerception:
         crops = crop_batch(rgb, A_img_crop)
         t2, c2 = time.perf_counter(), time.thread_time()
         out = self.pose.run(crops)
-        t3 = time.perf_counter()
         n_crops = rois.n
         if det is not None:
             out, A_img_crop, n_retried = self._retry_reflected(rgb, out, A_img_crop, det, det_index)
@@ -212,9 +211,9 @@ class ImagePerception:
                                              feedback)
         self.tracks = next_rois
         t5 = time.perf_counter()
-        # A retry is one more crop and pose run, counted in those stages.
+        # A retry's crop and pose run count in the pose stage (and in n_crops).
         times.detect, times.crop = (t1 - t0) * 1e3, (t2 - t1) * 1e3
-        times.pose, times.post, times.n_crops = (t3 - t2 + t4 - t3) * 1e3, (t5 - t4) * 1e3, n_crops
+        times.pose, times.post, times.n_crops = (t4 - t2) * 1e3, (t5 - t4) * 1e3, n_crops
         times.detect_cpu, times.pose_cpu = (c1 - c0) * 1e3, (c4 - c2) * 1e3
         self.times = times
         return persons
