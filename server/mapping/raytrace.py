@@ -4,7 +4,7 @@ A ray from `origin` to `end` visits every voxel its segment passes through, in o
 with the origin's voxel; the end voxel (the measurement itself) is never part of the traversal.
 Three kernels share the stepping: `traverse` lists visited voxel keys (tests, benchmarks),
 `carve_rows` returns each existing map row met by any ray of a scan once (free-space updates;
-parallel over blocks of rays, then a serial dedupe),
+over blocks of rays, on threads for big batches, then a serial dedupe),
 and `count_occupied` counts occupied voxels along camera → joint rays (occlusion).
 """
 
@@ -140,68 +140,91 @@ def _axis(o: float, e: float, inv_vs: float) -> tuple[np.int64, np.int64, float,
     return i0, np.int64(0), np.inf, np.inf, np.int64(0)
 
 
-@numba.njit(cache=True, parallel=True)
-def _carve_hits(table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
-                bits: NDArray[np.uint64], origins: NDArray[np.float64],
-                ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
-                stamp: NDArray[np.int64], scan_id: np.int64, offsets: NDArray[np.int64],
-                hits: NDArray[np.int32], n_hits: NDArray[np.int64]) -> None:
-    """Parallel over blocks of rays: every existing, not-yet-stamped row each ray enters before its
-    t_stop, written from the block's start offset in `hits` (a block's bound is its voxel steps).
-    Only reads `stamp`, so blocks never race; duplicates are removed afterwards.
+@numba.njit(cache=True, inline="always")
+def _carve_block(b: int, table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
+                 bits: NDArray[np.uint64], origins: NDArray[np.float64],
+                 ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
+                 stamp: NDArray[np.int64], scan_id: np.int64, offsets: NDArray[np.int64],
+                 hits: NDArray[np.int32], n_hits: NDArray[np.int64]) -> None:
+    """Block b of rays: every existing, not-yet-stamped row each ray enters before its t_stop,
+    written from the block's start offset in `hits` (a block's bound is its voxel steps). Only
+    reads `stamp`, so blocks never race; duplicates are removed afterwards.
 
     The same traversal as _setup/_advance (same tie-breaking), with the state in scalars and the
     packed key stepped in place (a ±1 step on an axis adds ±1 at that axis's bit offset), which
     keeps the inner loop in registers. The hash is probed only where the presence grid has a bit."""
     sx = np.int64(1) << (2 * AXIS_BITS)
     sy = np.int64(1) << AXIS_BITS
-    for b in numba.prange(n_hits.size):
-        r0 = b * CARVE_BLOCK_RAYS
-        r1 = min(r0 + CARVE_BLOCK_RAYS, ends.shape[0])
-        m = offsets[b]
-        last = np.int64(-1)
-        for r in range(r0, r1):
-            ix, stx, tmx, tdx, nx = _axis(origins[r, 0], ends[r, 0], inv_vs)
-            iy, sty, tmy, tdy, ny = _axis(origins[r, 1], ends[r, 1], inv_vs)
-            iz, stz, tmz, tdz, nz = _axis(origins[r, 2], ends[r, 2], inv_vs)
-            key = (((ix + AXIS_OFFSET) << (2 * AXIS_BITS)) | ((iy + AXIS_OFFSET) << AXIS_BITS)
-                   | (iz + AXIS_OFFSET))
-            dkx, dky, dkz = stx * sx, sty * sy, stz
-            stop = t_stop[r]
-            t_in = 0.0
-            for _ in range(nx + ny + nz):
-                if t_in >= stop:
-                    break
-                if present(meta, bits, ix, iy, iz):
-                    row = table_find(table, row_keys, key)
-                    # Neighbouring rays of one sensor cross the same voxels one after the other:
-                    # skipping a repeat of the block's previous hit removes most duplicates early.
-                    if row != EMPTY and row != last and stamp[row] != scan_id:
-                        hits[m] = row
-                        m += 1
-                        last = row
-                if tmy < tmx:
-                    if tmz < tmy:
-                        t_in = tmz
-                        tmz += tdz
-                        key += dkz
-                        iz += stz
-                    else:
-                        t_in = tmy
-                        tmy += tdy
-                        key += dky
-                        iy += sty
-                elif tmz < tmx:
+    r0 = b * CARVE_BLOCK_RAYS
+    r1 = min(r0 + CARVE_BLOCK_RAYS, ends.shape[0])
+    m = offsets[b]
+    last = np.int64(-1)
+    for r in range(r0, r1):
+        ix, stx, tmx, tdx, nx = _axis(origins[r, 0], ends[r, 0], inv_vs)
+        iy, sty, tmy, tdy, ny = _axis(origins[r, 1], ends[r, 1], inv_vs)
+        iz, stz, tmz, tdz, nz = _axis(origins[r, 2], ends[r, 2], inv_vs)
+        key = (((ix + AXIS_OFFSET) << (2 * AXIS_BITS)) | ((iy + AXIS_OFFSET) << AXIS_BITS)
+               | (iz + AXIS_OFFSET))
+        dkx, dky, dkz = stx * sx, sty * sy, stz
+        stop = t_stop[r]
+        t_in = 0.0
+        for _ in range(nx + ny + nz):
+            if t_in >= stop:
+                break
+            if present(meta, bits, ix, iy, iz):
+                row = table_find(table, row_keys, key)
+                # Neighbouring rays of one sensor cross the same voxels one after the other:
+                # skipping a repeat of the block's previous hit removes most duplicates early.
+                if row != EMPTY and row != last and stamp[row] != scan_id:
+                    hits[m] = row
+                    m += 1
+                    last = row
+            if tmy < tmx:
+                if tmz < tmy:
                     t_in = tmz
                     tmz += tdz
                     key += dkz
                     iz += stz
                 else:
-                    t_in = tmx
-                    tmx += tdx
-                    key += dkx
-                    ix += stx
-        n_hits[b] = m - offsets[b]
+                    t_in = tmy
+                    tmy += tdy
+                    key += dky
+                    iy += sty
+            elif tmz < tmx:
+                t_in = tmz
+                tmz += tdz
+                key += dkz
+                iz += stz
+            else:
+                t_in = tmx
+                tmx += tdx
+                key += dkx
+                ix += stx
+    n_hits[b] = m - offsets[b]
+
+
+@numba.njit(cache=True, parallel=True)
+def _carve_hits(table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
+                bits: NDArray[np.uint64], origins: NDArray[np.float64],
+                ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
+                stamp: NDArray[np.int64], scan_id: np.int64, offsets: NDArray[np.int64],
+                hits: NDArray[np.int32], n_hits: NDArray[np.int64]) -> None:
+    """_carve_block over all blocks, in parallel."""
+    for b in numba.prange(n_hits.size):
+        _carve_block(b, table, row_keys, meta, bits, origins, ends, t_stop, inv_vs, stamp, scan_id, offsets,
+                     hits, n_hits)
+
+
+@numba.njit(cache=True)
+def _carve_hits_one(table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
+                    bits: NDArray[np.uint64], origins: NDArray[np.float64],
+                    ends: NDArray[np.float64], t_stop: NDArray[np.float64], inv_vs: float,
+                    stamp: NDArray[np.int64], scan_id: np.int64, offsets: NDArray[np.int64],
+                    hits: NDArray[np.int32], n_hits: NDArray[np.int64]) -> None:
+    """_carve_block over all blocks on this thread."""
+    for b in range(n_hits.size):
+        _carve_block(b, table, row_keys, meta, bits, origins, ends, t_stop, inv_vs, stamp, scan_id, offsets,
+                     hits, n_hits)
 
 
 @numba.njit(cache=True)
@@ -219,18 +242,33 @@ def _dedupe_hits(hits: NDArray[np.int32], offsets: NDArray[np.int64], n_hits: ND
     return m
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _block_steps(origins: NDArray[np.float64], ends: NDArray[np.float64], inv_vs: float,
                  n_blocks: int) -> NDArray[np.int64]:
     """Voxel steps of each block of CARVE_BLOCK_RAYS rays (the most hits a block can write)."""
     out = np.zeros(n_blocks, np.int64)
-    for b in numba.prange(n_blocks):
+    for b in range(n_blocks):  # a floor per axis and ray: far too little work for a parallel region
         s = 0
         for r in range(b * CARVE_BLOCK_RAYS, min((b + 1) * CARVE_BLOCK_RAYS, ends.shape[0])):
             for a in range(3):
                 s += abs(np.int64(np.floor(ends[r, a] * inv_vs)) - np.int64(np.floor(origins[r, a] * inv_vs)))
         out[b] = s
     return out
+
+
+# Kernels run with or without threads. A parallel region ends in a
+# barrier: on a machine shared with other work, a descheduled thread stalls it by a scheduler slice,
+# which made the 2-thread kernel slower than one thread on scans of the lab's size (bench map on
+# the shared 2-core machine: 0.71 M rays/s on 2 threads vs 0.94 M for the 1.75× slower one-thread
+# reference loop). Threads are used only for batches big enough to pay for that.
+PARALLEL_MIN_RAYS = 1 << 16
+
+
+def use_threads(n_rays: int, parallel: bool | None) -> bool:
+    """parallel None: threads for ≥ PARALLEL_MIN_RAYS rays when numba has more than one."""
+    if parallel is None:
+        return n_rays >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1
+    return parallel
 
 
 def table_presence(table: NDArray[np.int64], row_keys: NDArray[np.int64]) -> Presence:
@@ -240,7 +278,8 @@ def table_presence(table: NDArray[np.int64], row_keys: NDArray[np.int64]) -> Pre
 
 def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: NDArray[np.float64],
                end_m: NDArray[np.float64], t_stop: NDArray[np.float64], voxel_m: float,
-               stamp: NDArray[np.int64], scan_id: int, presence: Presence | None = None) -> NDArray[np.int64]:
+               stamp: NDArray[np.int64], scan_id: int, presence: Presence | None = None,
+               parallel: bool | None = None) -> NDArray[np.int64]:
     """Existing map rows passed through by the rays of one scan, each once, not already stamped
     with `scan_id` (rows stamped before the call — this scan's measured voxels — are never freed).
 
@@ -250,7 +289,8 @@ def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: 
     Two passes: traversal and hash lookups in parallel over blocks of rays (the cost), then a
     serial pass that keeps each row once (a few hits per ray: the map stores surfaces, not the free
     space the rays mostly cross). presence: the table's presence grid (KeyTable.presence(), kept
-    between scans); built here from the table when not given.
+    between scans); built here from the table when not given. parallel: threads or not (None: see
+    use_threads); the result is the same.
     """
     meta, bits = presence if presence is not None else table_presence(table, row_keys)
     end = np.ascontiguousarray(end_m, dtype=np.float64).reshape(-1, 3)
@@ -263,8 +303,9 @@ def carve_rows(table: NDArray[np.int64], row_keys: NDArray[np.int64], origin_m: 
     # np.empty only maps the pages: a block touches just the few it writes.
     hits = np.empty(int(steps.sum()), np.int32)
     n_hits = np.zeros(n_blocks, np.int64)
-    _carve_hits(table, row_keys, meta, bits, org, end, np.ascontiguousarray(t_stop, dtype=np.float64), inv_vs,
-                stamp, np.int64(scan_id), offsets, hits, n_hits)
+    kernel = _carve_hits if use_threads(end.shape[0], parallel) else _carve_hits_one
+    kernel(table, row_keys, meta, bits, org, end, np.ascontiguousarray(t_stop, dtype=np.float64), inv_vs,
+           stamp, np.int64(scan_id), offsets, hits, n_hits)
     out = np.empty(int(n_hits.sum()), np.int64)
     m = int(_dedupe_hits(hits, offsets, n_hits, stamp, np.int64(scan_id), out))
     return out[:m].copy()
@@ -311,17 +352,19 @@ def carve_rows_serial(table: NDArray[np.int64], row_keys: NDArray[np.int64], ori
     return out[:m].copy()
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _count_occupied(table: NDArray[np.int64], row_keys: NDArray[np.int64], meta: NDArray[np.int64],
                     bits: NDArray[np.uint64], occupied: NDArray[np.bool_], origins: NDArray[np.float64],
                     ends: NDArray[np.float64], inv_vs: float,
                     skip_first: int, stop_at: int) -> NDArray[np.int64]:
+    # One thread: a sensor's joints are tens to hundreds of rays, less work than a parallel
+    # region's start and barrier (see use_threads).
     out = np.zeros(ends.shape[0], np.int64)
-    for r in numba.prange(ends.shape[0]):
-        i = np.empty(3, np.int64)
-        step = np.empty(3, np.int64)
-        t_max = np.empty(3)
-        t_delta = np.empty(3)
+    i = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    t_max = np.empty(3)
+    t_delta = np.empty(3)
+    for r in range(ends.shape[0]):
         n = _setup(origins[r], ends[r], inv_vs, i, step, t_max, t_delta)
         c = 0
         for k in range(n):

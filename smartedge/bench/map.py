@@ -31,7 +31,6 @@ import argparse
 import time
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -48,7 +47,7 @@ from server.fusion.pipeline import FusionPipeline, FusionSettings
 from server.fusion.types import Frameset, View
 from server.mapping.keys import KeyTable
 from server.mapping.prior import floor_map_voxels, load_floor_map
-from server.mapping.raytrace import carve_rows, carve_rows_serial
+from server.mapping.raytrace import carve_rows, carve_rows_serial, use_threads
 from server.mapping.service import cloud_points
 from server.mapping.voxels import SemanticVoxelMap
 from smartedge.bench.report import print_summary, print_table
@@ -128,8 +127,9 @@ def _ious(vmap: SemanticVoxelMap, truth: dict[int, int]) -> tuple[float, dict[st
 @dataclass(frozen=True)
 class Throughput:
     points_per_s: float  # endpoint integration (no carving)
-    rays_per_s: float  # the map's carving kernel, every ray traced (parallel over blocks of rays)
-    rays_per_s_one_thread: float  # the same kernel on one numba thread, same rays, same run
+    rays_per_s: float  # the map's carving kernel as the map runs it for one cloud (threads or not)
+    rays_per_s_threads: float  # the same kernel on numba's threads, every ray traced, same run
+    rays_per_s_one_thread: float  # the same kernel on one thread
     rays_per_s_serial: float  # the single-threaded reference kernel (tests' oracle), same rays
     rays_per_cpu_s: float  # per CPU second of this process: the kernel (summed over its threads),
     rays_per_cpu_s_one_thread: float  # … on one thread,
@@ -152,15 +152,14 @@ def _throughput(world: FurnishedLab) -> Throughput:
     # Carving rays: DDA from the sensor to each point with a hash lookup per voxel passed (each call
     # builds the presence grid from the table, which the map instead keeps between scans). The
     # kernels alternate, so a noisy (shared) machine slows all alike; the best of 3 rounds each.
-    def one_thread(*a: object) -> object:
-        n = numba.get_num_threads()
-        numba.set_num_threads(1)
-        try:
-            return carve_rows(*a)  # type: ignore[arg-type]
-        finally:
-            numba.set_num_threads(n)
+    def threads(*a: object) -> object:
+        return carve_rows(*a, parallel=True)  # type: ignore[arg-type]
 
-    kernels = {"parallel": carve_rows, "one_thread": one_thread, "reference": carve_rows_serial}
+    def one_thread(*a: object) -> object:
+        return carve_rows(*a, parallel=False)  # type: ignore[arg-type]
+
+    # The map calls carve_rows with parallel=None: at one cloud a call (these sizes) that is one thread.
+    kernels = {"parallel": threads, "one_thread": one_thread, "reference": carve_rows_serial}
     ones = np.ones(len(xyz))
     best = dict.fromkeys(kernels, 0.0)
     best_cpu = dict.fromkeys(kernels, 0.0)
@@ -182,8 +181,9 @@ def _throughput(world: FurnishedLab) -> Throughput:
     for o, x, p in clouds:
         vmap.integrate(o, x, p)
     full_s = len(xyz) / (time.perf_counter() - t0)
-    return Throughput(pts_s, best["parallel"], best["one_thread"], best["reference"], best_cpu["parallel"],
-                      best_cpu["one_thread"], best_cpu["reference"], full_s, n_rays / len(xyz))
+    as_map = "parallel" if use_threads(max(len(x) for _, x, _ in clouds), None) else "one_thread"
+    return Throughput(pts_s, best[as_map], best["parallel"], best["one_thread"], best["reference"],
+                      best_cpu["parallel"], best_cpu["one_thread"], best_cpu["reference"], full_s, n_rays / len(xyz))
 
 
 def _visible(world: FurnishedLab, centers_m: NDArray[np.float64], t_s: float) -> NDArray[np.bool_]:
@@ -440,8 +440,9 @@ def main(args: argparse.Namespace) -> int:
 
     print_table([
         ("points/s (endpoint integration)", f"{tp.points_per_s:,.0f}"),
-        ("rays/s (3D DDA carving: traversal + lookup, parallel)", f"{tp.rays_per_s:,.0f}"),
-        ("rays/s (same kernel on one thread)", f"{tp.rays_per_s_one_thread:,.0f}"),
+        ("rays/s (3D DDA carving: traversal + lookup, as the map runs it for a cloud)", f"{tp.rays_per_s:,.0f}"),
+        ("rays/s (same kernel: on numba's threads / on one thread)",
+         f"{tp.rays_per_s_threads:,.0f} / {tp.rays_per_s_one_thread:,.0f}"),
         ("rays/s (same rays, single-threaded reference)", f"{tp.rays_per_s_serial:,.0f}"),
         ("rays per CPU second: kernel (all threads) / kernel on one thread / reference",
          f"{tp.rays_per_cpu_s:,.0f} / {tp.rays_per_cpu_s_one_thread:,.0f} / {tp.rays_per_cpu_s_serial:,.0f}"),
@@ -475,8 +476,9 @@ def main(args: argparse.Namespace) -> int:
           for det, runs in reproj_by.items() for run, r in runs.items()],
     ], "semantic voxel map, simulated lab")
     print_summary({"points_per_s": round(tp.points_per_s), "rays_per_s": round(tp.rays_per_s),
-                   "rays_per_s_serial": round(tp.rays_per_s_serial),
+                   "rays_per_s_threads": round(tp.rays_per_s_threads),
                    "rays_per_s_one_thread": round(tp.rays_per_s_one_thread),
+                   "rays_per_s_serial": round(tp.rays_per_s_serial),
                    "rays_per_cpu_s": round(tp.rays_per_cpu_s),
                    "rays_per_cpu_s_one_thread": round(tp.rays_per_cpu_s_one_thread),
                    "rays_per_cpu_s_serial": round(tp.rays_per_cpu_s_serial),

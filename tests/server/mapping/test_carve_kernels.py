@@ -4,13 +4,15 @@ one ray per measured voxel."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from server.mapping.keys import KeyTable, pack
 from server.mapping.raytrace import CARVE_BLOCK_RAYS, carve_rows, carve_rows_serial
 from server.mapping.voxels import SemanticVoxelMap
 
 
-def test_parallel_carving_equals_the_serial_reference_rows_and_order() -> None:
+@pytest.mark.parametrize("parallel", [True, False])
+def test_parallel_carving_equals_the_serial_reference_rows_and_order(parallel: bool) -> None:
     rng = np.random.default_rng(4)
     table = KeyTable(4096)
     table.insert(np.unique(pack(rng.integers(-20, 20, (3000, 3)))))
@@ -22,7 +24,7 @@ def test_parallel_carving_equals_the_serial_reference_rows_and_order() -> None:
     stamp_a[rng.choice(table.n_rows, 200, replace=False)] = 7  # measured this scan: never freed
     stamp_b = stamp_a.copy()
     a = carve_rows_serial(table.table, table.row_keys, origins, ends, t_stop, 0.1, stamp_a, 7)
-    b = carve_rows(table.table, table.row_keys, origins, ends, t_stop, 0.1, stamp_b, 7)
+    b = carve_rows(table.table, table.row_keys, origins, ends, t_stop, 0.1, stamp_b, 7, parallel=parallel)
     assert a.size > 500
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(stamp_a, stamp_b)
