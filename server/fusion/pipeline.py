@@ -88,7 +88,12 @@ class FusionSettings:
     # back, not measurements: ignored (echo.py has the measurement).
     ignore_echo: bool = True
     # Joints the feedback flagged occluded in a view (the map's ray test) are left out of that
-    # view's association and triangulation in the next frameset (occluded.py).
+    # view's association and triangulation in the next frameset (occluded.py; mission §2). Measured
+    # on the furnished lab (8 cameras, 4 persons, map from 40 s of clouds, 150 framesets, one run):
+    # sensors using feedback already replace flagged joints by the feedback (echoes, ignored), MPJPE
+    # 92.84 mm with and without; sensors ignoring feedback 90.83 → 91.51 mm, 0 → 2 ID switches —
+    # detections matched their tracks 124/124, but only 12 of 98 flags were occluded in the sim's
+    # truth, so the flags' precision limits this, not the matching.
     drop_occluded: bool = True
 
 
