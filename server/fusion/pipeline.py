@@ -93,7 +93,7 @@ class FusionSettings:
     # sensors using feedback already replace flagged joints by the feedback (echoes, ignored), MPJPE
     # 92.84 mm with and without; sensors ignoring feedback 90.83 → 91.51 mm, 0 → 2 ID switches —
     # detections matched their tracks 124/124, but only 12 of 98 flags were occluded in the sim's
-    # truth, so the flags' precision limits this, not the matching.
+    # truth (first 60 framesets), so the flags' precision limits this, not the matching.
     drop_occluded: bool = True
 
 
