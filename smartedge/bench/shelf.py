@@ -127,8 +127,9 @@ def run_live(
                   f"{_load():.1f}); starting them again", file=sys.stderr, flush=True)
             for sid in tokens:
                 group.stop(f"sensor-{sid}")
-            while sensors_connected(base_url) > 0:  # the server has seen the old sockets close
-                time.sleep(0.2)
+            gone_by = time.monotonic() + 15.0
+            while sensors_connected(base_url) > 0 and time.monotonic() < gone_by:
+                time.sleep(0.2)  # until the server has seen the old sockets close
             delay_s *= 2
         sensors = [n for n in group.procs if n.startswith("sensor-")]
         deadline = time.monotonic() + max(0.0, t0 - time.time()) + (last_frame - first_frame + 1) / SHELF_FPS + 60
