@@ -35,9 +35,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.codec import encode
+from api.joints import N_COCO
 from api.messages import Encoding, Feedback, Percepts, PersonPercept
 from api.semantics import INDOOR_CLASSES, N_CLASSES, PERSON
-from edge_client.perception.feedback_fusion import FeedbackSettings
+from edge_client.perception.feedback_fusion import JOINT_CONF_THRESHOLD, FeedbackSettings
 from edge_client.perception.topdown import TopDownPerception, TopDownSettings
 from edge_client.sim.depth import DepthNoise, SimRGBD, render_depth
 from edge_client.sim.furniture import HALLUCINATING_DETECTOR, LAB_CHAIR_MOVE, FurnishedLab
@@ -269,12 +270,14 @@ JOINT_CLASSES: dict[str, tuple[int, ...]] = {
 class JointErrors:
     """2D errors (px) of the sensors' output joints against the true projections, with per error its
     COCO joint, whether the joint was hidden in that view (by anything, `gt_occluded`) and whether
-    furniture or a wall hid it (what the map can know)."""
+    furniture or a wall hid it (what the map can know), and whether the sensor's detector reported
+    it itself: behind furniture and detected is a hallucinated joint, what occlusion flags fix."""
 
     err_px: list[float]
     joint: list[int]
     hidden: list[bool]
     furniture: list[bool]
+    detected: list[bool]  # the sensor's own detector reported the joint (≥ 0.30), not only feedback
 
     def mean(self, mask: NDArray[np.bool_] | None = None) -> float | None:
         e = np.asarray(self.err_px)
@@ -283,15 +286,19 @@ class JointErrors:
 
     def summary(self) -> dict[str, object]:
         j, h, f = np.asarray(self.joint), np.asarray(self.hidden, bool), np.asarray(self.furniture, bool)
+        d = np.asarray(self.detected, bool)
         return {"all": self.mean(), "n": len(self.err_px), "visible": self.mean(~h),
                 "occluded_by_furniture": self.mean(f), "n_occluded_by_furniture": int(f.sum()),
+                "furniture_detected": self.mean(f & d), "n_furniture_detected": int((f & d).sum()),
                 "per_class": {k: self.mean(np.isin(j, v)) for k, v in JOINT_CLASSES.items()}}
 
 
 def _score_joints(persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_in_image: NDArray[np.bool_],
-                  hidden: NDArray[np.bool_], furniture: NDArray[np.bool_], out: JointErrors) -> None:
+                  hidden: NDArray[np.bool_], furniture: NDArray[np.bool_], detected: NDArray[np.bool_],
+                  out: JointErrors) -> None:
     """Match percepts to true persons (mean joint distance, Hungarian, 60 px gate, as bench sim) and
-    record the error of every output joint of a matched person that is in the image."""
+    record the error of every output joint of a matched person that is in the image. detected
+    (N, 17): per percept, the detector's own top candidate passed the part threshold."""
     if not persons or len(gt_uv) == 0:
         return
     uv = np.array([p.uv_px for p in persons], dtype=np.float64)  # (N, 17, 2)
@@ -307,6 +314,7 @@ def _score_joints(persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_i
         out.joint += j.tolist()
         out.hidden += hidden[gi, j].tolist()
         out.furniture += furniture[gi, j].tolist()
+        out.detected += detected[ni, j].tolist()
 
 
 @dataclass(frozen=True)
@@ -338,7 +346,7 @@ def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
     period = 1.0 / 30.0
     delays = dict.fromkeys(ids, period)
     last: dict[str, Feedback] = {}
-    errors = JointErrors([], [], [], [])
+    errors = JointErrors([], [], [], [], [])
     tp = fp = fn = tp_all = n_all = 0
     t_start = args.seconds  # after the chair moved: the map matches the furniture
     for k in range(args.frames):
@@ -350,7 +358,11 @@ def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
             joints = obs.gt_xyz_world_m[:, : obs.gt_uv_px.shape[1]]
             furniture = box_occlusion(center, joints, world.occluders_at(t)) & obs.gt_in_image
             persons = perception[cid].perceive(SourceFrame(k, t, obs.candidates), last.get(cid) if feedback else None)
-            _score_joints(persons, obs.gt_uv_px, obs.gt_in_image, obs.gt_occluded, furniture, errors)
+            # Percepts come in detection order, then the persons only feedback knows (topdown.py).
+            detected = np.zeros((len(persons), N_COCO), bool)
+            for i, cand in enumerate(obs.candidates[: len(persons)]):
+                detected[i] = np.asarray(cand.conf).reshape(N_COCO, -1)[:, 0] >= JOINT_CONF_THRESHOLD
+            _score_joints(persons, obs.gt_uv_px, obs.gt_in_image, obs.gt_occluded, furniture, detected, errors)
             if occlusion is not None and len(joints):
                 flag = occlusion(cid, joints) & obs.gt_in_image
                 tp += int((flag & furniture).sum())
@@ -469,8 +481,9 @@ def main(args: argparse.Namespace) -> int:
         ("occlusion flags on true joints vs furniture occlusion: precision / recall",
          f"{flags.precision:.3f} / {flags.recall:.3f} ({flags.n_furniture_hidden} hidden joint-views)"),
         ("occlusion flags: recall of all hidden joints (people, own head included)", f"{flags.recall_all_hidden:.3f}"),
-        *[(f"2D error px [{det}] {run}: all / visible / behind furniture (n)",
-           f"{r['all']} / {r['visible']} / {r['occluded_by_furniture']} ({r['n']}, {r['n_occluded_by_furniture']})")
+        *[(f"2D error px [{det}] {run}: all / visible / behind furniture / … and detected (n)",
+           f"{r['all']} / {r['visible']} / {r['occluded_by_furniture']} / {r['furniture_detected']} "
+           f"({r['n']}, {r['n_occluded_by_furniture']}, {r['n_furniture_detected']})")
           for det, runs in reproj_by.items() for run, r in runs.items()],
         *[(f"2D error px [{det}] {run} per class", " ".join(f"{c} {v}" for c, v in r["per_class"].items()))
           for det, runs in reproj_by.items() for run, r in runs.items()],
