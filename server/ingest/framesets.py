@@ -8,12 +8,15 @@ or when a sensor already in it delivers its next view. A sensor is due when it i
 (delivered a view within `active_timeout_s`) and, from its measured capture period, has a frame at
 this instant (a 15 Hz sensor is not waited for on the 30 Hz instants between its frames). The
 deadline adapts too: each sensor's *spread* — how long after a frameset's first view its own view
-arrives — is tracked like a TCP round-trip time (mean + 4 × mean deviation, plus a margin); the
-frameset waits for the largest spread among the due sensors still missing, never longer than
-`max_wait_s`, and `max_wait_s` for a sensor with no spread measured yet. A sensor that skipped a
-frame therefore costs the others its usual spread (a few ms), not the whole `max_wait_s`; one
-that is often late raises its own spread and is waited for longer. Spreads are relative to the
-first view, so a stall of the whole machine shifts every arrival and shortens no wait.
+arrives — is kept over its last `SPREAD_WINDOW` views (a view that came too late counts with its
+lateness); the frameset waits for the largest recent spread among the due sensors still missing,
+plus a margin, never longer than `max_wait_s`, and `max_wait_s` for a sensor with fewer than
+`SPREAD_MIN_SAMPLES` spreads. A sensor that skipped a frame therefore costs the others its usual
+spread (a few ms on a quiet machine), not the whole `max_wait_s`; one that was late even once in
+the last second is waited for as long as it took then. (Mean + 4 deviations, RFC 6298 style, was
+tried first: on the loaded 16-sensor bench its tails cut more views than they saved time.) Spreads
+are relative to the first view, so a stall of the whole machine shifts every arrival and shortens
+no wait.
 
 A view joins the open frameset only if it is nearer to it than to its own sensor's or the
 others' next frame (half a capture period). Views
@@ -32,6 +35,7 @@ Why: the live Shelf bench (5 sensor processes + backend on 2 loaded cores) had s
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 from server.fusion.types import Frameset, View
@@ -40,11 +44,10 @@ from server.fusion.types import Frameset, View
 _PERIOD_EMA = 0.2
 # How long an announced sensor (hello, no view yet) is waited for.
 ANNOUNCED_TIMEOUT_S = 15.0
-# Arrival spread estimate (RFC 6298's gains): mean and mean deviation, waited for as mean + 4 dev.
-_SPREAD_GAIN = 1 / 8
-_SPREAD_DEV_GAIN = 1 / 4
-_SPREAD_DEVS = 4.0
-SPREAD_MARGIN_S = 0.002  # scheduling jitter of the server's own loop on top of the estimate
+# Arrival spreads kept per sensor (about 1 s at 30 Hz), and how many before they shorten a wait.
+SPREAD_WINDOW = 30
+SPREAD_MIN_SAMPLES = 5
+SPREAD_MARGIN_S = 0.002  # scheduling jitter of the server's own loop on top of the largest spread
 
 
 @dataclass
@@ -55,6 +58,7 @@ class _Open:
     # A revision: the sensors already fused at this instant, and the time it was fused at.
     fused: frozenset[str] = frozenset()
     fused_time_s: float | None = None
+    tolerance_s: float | None = None  # of its views' sensors, cached until the next view joins
 
     def capture_times(self) -> list[float]:
         return [v.percepts.capture_time_s for v in self.views.values()]
@@ -65,21 +69,28 @@ class _SensorTrack:
     last_arrival_s: float
     last_capture_s: float
     period_s: float | None = None
-    spread_s: float | None = None  # mean arrival after its frameset's first view
-    spread_dev_s: float = 0.0
+    # Recent capture intervals: their minimum is the capture period even when frames were skipped
+    # (a skip lengthens an interval, never shortens one), unlike the smoothed `period_s`.
+    intervals_s: deque[float] = field(default_factory=lambda: deque(maxlen=SPREAD_WINDOW))
+    # Recent arrivals after their frameset's first view (s).
+    spreads_s: deque[float] = field(default_factory=lambda: deque(maxlen=SPREAD_WINDOW))
+    # Kept up to date per view (they are read several times per view, for every sensor).
+    interval_min_s: float | None = None  # None until SPREAD_MIN_SAMPLES intervals
+    wait_max_s: float | None = None  # None until SPREAD_MIN_SAMPLES spreads
+
+    def add_interval(self, interval_s: float) -> None:
+        self.intervals_s.append(interval_s)
+        if len(self.intervals_s) >= SPREAD_MIN_SAMPLES:
+            self.interval_min_s = min(self.intervals_s)
 
     def add_spread(self, spread_s: float) -> None:
-        if self.spread_s is None:
-            self.spread_s, self.spread_dev_s = spread_s, 0.5 * spread_s
-            return
-        self.spread_dev_s += _SPREAD_DEV_GAIN * (abs(spread_s - self.spread_s) - self.spread_dev_s)
-        self.spread_s += _SPREAD_GAIN * (spread_s - self.spread_s)
+        self.spreads_s.append(spread_s)
+        if len(self.spreads_s) >= SPREAD_MIN_SAMPLES:
+            self.wait_max_s = max(self.spreads_s) + SPREAD_MARGIN_S
 
     def wait_s(self) -> float | None:
         """How long after a frameset's first view this sensor's view is still worth waiting for."""
-        if self.spread_s is None:
-            return None
-        return self.spread_s + _SPREAD_DEVS * self.spread_dev_s + SPREAD_MARGIN_S
+        return self.wait_max_s
 
 
 @dataclass(frozen=True)
@@ -118,7 +129,7 @@ class FrameSync:
         emitted: list[Frameset] = []
         if self._is_late(sid, t):
             if self._last_first_arrival_s is not None and sid in self._last_missing:
-                # Waited for in vain: its spread grows, so next time it is waited for longer.
+                # Waited for in vain: its lateness counts, so next time it is waited for longer.
                 self._tracks[sid].add_spread(min(now_s - self._last_first_arrival_s, self.max_wait_s))
             if not self._revises(sid, t):
                 self._count_late(sid)
@@ -128,6 +139,7 @@ class FrameSync:
                 self._open = _Open(self._new_id(), now_s, fused=self._last_fused,
                                    fused_time_s=self._last_emitted_s)
             self._open.views[sid] = view
+            self._open.tolerance_s = None
             self.revised_total += 1
             frameset_id = self._open.frameset_id
             if not self._waiting_for(now_s):
@@ -141,6 +153,7 @@ class FrameSync:
         if self._open is None:
             self._open = _Open(self._new_id(), now_s)
         self._open.views[sid] = view
+        self._open.tolerance_s = None
         self._tracks[sid].add_spread(now_s - self._open.first_arrival_s)
         frameset_id = self._open.frameset_id
         if not self._waiting_for(now_s):
@@ -206,17 +219,25 @@ class FrameSync:
         instant_s = max(open_.capture_times())
         if open_.fused_time_s is not None:
             instant_s = max(instant_s, open_.fused_time_s)
-        present = open_.views.keys() | open_.fused
-        return {sid for sid in self._expected(now_s) - present
-                if self._has_frame_at(sid, instant_s, [*open_.views, sid])}
+        missing = self._expected(now_s) - (open_.views.keys() | open_.fused)
+        if not missing:
+            return missing
+        if open_.tolerance_s is None:
+            open_.tolerance_s = self._tolerance_s(list(open_.views))
+        tolerance_s = open_.tolerance_s
+        return {sid for sid in missing if self._has_frame_at(sid, instant_s, tolerance_s)}
 
-    def _has_frame_at(self, sid: str, instant_s: float, sensor_ids: list[str]) -> bool:
-        """Whether the sensor's next capture (last + measured period) can join a frameset at
-        `instant_s` (within its tolerance); unknown periods say yes."""
+    def _has_frame_at(self, sid: str, instant_s: float, tolerance_s: float) -> bool:
+        """Whether the sensor's next capture (last + its shortest recent capture interval) can join
+        a frameset at `instant_s` (within its tolerance); unknown periods say yes. (The smoothed
+        period grows when a sensor skips frames: on the loaded 16-sensor bench it declared 30 Hz
+        sensors not due, and their views, arriving after the frameset went, were dropped late.)"""
         tr = self._tracks[sid]
-        if tr.period_s is None or tr.last_capture_s == float("-inf"):
+        if tr.interval_min_s is None or tr.last_capture_s == float("-inf"):
             return True
-        return tr.last_capture_s + tr.period_s - instant_s <= self._tolerance_s(sensor_ids)
+        if tr.period_s is not None:  # the frameset's tolerance with this sensor in it
+            tolerance_s = min(tolerance_s, 0.5 * tr.period_s)
+        return tr.last_capture_s + tr.interval_min_s - instant_s <= tolerance_s
 
     def _track(self, sid: str, t: float, now_s: float) -> None:
         tr = self._tracks.get(sid)
@@ -226,6 +247,7 @@ class FrameSync:
         dt = t - tr.last_capture_s
         if 0 < dt < float("inf"):
             tr.period_s = dt if tr.period_s is None else (1 - _PERIOD_EMA) * tr.period_s + _PERIOD_EMA * dt
+            tr.add_interval(dt)
         tr.last_arrival_s = now_s
         tr.last_capture_s = max(tr.last_capture_s, t)
 

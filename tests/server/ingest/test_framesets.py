@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from server_factories import view as make_view
 
-from server.ingest.framesets import SPREAD_MARGIN_S, Added, FrameSync
+from server.ingest.framesets import SPREAD_MARGIN_S, SPREAD_WINDOW, Added, FrameSync
 
 WINDOW_S = 0.067
 WAIT_S = 0.03
@@ -140,23 +140,47 @@ def test_a_stalled_sensor_raises_its_own_wait() -> None:
     sync.add(view("b", 0.333, 0.354), 0.354)  # 20 ms after a: too late for that frameset
     sync.add(view("a", 0.367, 0.368), 0.368)
     assert sync.sync.deadline_s() - (T0_S + 0.368) > short_s
+    sync.add(view("b", 0.367, 0.369), 0.369)
+    # A second of punctual views later the stall is forgotten.
+    times = [0.4 + k / 30 for k in range(SPREAD_WINDOW)]
+    streaming(sync, ["a", "b"], times)
+    t = times[-1] + 1 / 30
+    sync.add(view("a", t, t + 0.001), t + 0.001)
+    assert sync.sync.deadline_s() - (T0_S + t + 0.001) == pytest.approx(short_s)
 
 
 def test_a_half_rate_sensor_is_not_waited_for_between_its_frames() -> None:
     sync = make_sync()
-    for k in range(9):  # a at 30 Hz, b at 15 Hz (even frames), views 1-2 ms after capture
+    for k in range(13):  # a at 30 Hz, b at 15 Hz (even frames), views 1-2 ms after capture
         t = k / 30
         sync.add(view("a", t, t + 0.001, k), t + 0.001)
         if k % 2 == 0:
             sync.add(view("b", t, t + 0.002, k), t + 0.002)
     # An odd instant: b has no frame there, a's view goes at once.
-    added = sync.add(view("a", 9 / 30, 9 / 30 + 0.001, 9), 9 / 30 + 0.001)
+    added = sync.add(view("a", 13 / 30, 13 / 30 + 0.001, 13), 13 / 30 + 0.001)
     assert [sensors_of(fs) for fs in added.emitted][-1] == ["a"]
     assert sync.sync.deadline_s() is None
     # An even instant: b is waited for.
-    assert sync.add(view("a", 10 / 30, 10 / 30 + 0.001, 10), 10 / 30 + 0.001).emitted == []
-    (fs,) = sync.add(view("b", 10 / 30, 10 / 30 + 0.002, 10), 10 / 30 + 0.002).emitted
+    assert sync.add(view("a", 14 / 30, 14 / 30 + 0.001, 14), 14 / 30 + 0.001).emitted == []
+    (fs,) = sync.add(view("b", 14 / 30, 14 / 30 + 0.002, 14), 14 / 30 + 0.002).emitted
     assert sensors_of(fs) == ["a", "b"]
+
+
+def test_a_sensor_that_skips_frames_is_still_waited_for_at_every_instant() -> None:
+    sync = make_sync()
+    for k in range(20):  # b at 30 Hz but missing every third frame (a loaded sensor)
+        t = k / 30
+        sync.add(view("a", t, t + 0.001, k), t + 0.001)
+        if k % 3:
+            sync.add(view("b", t, t + 0.002, k), t + 0.002)
+        sync.poll(t + 0.031)
+    for k in (20, 22, 23):  # after a skip too, b is due at the very next instant
+        t = k / 30
+        assert sync.add(view("a", t, t + 0.001, k), t + 0.001).emitted == []
+        (fs,) = sync.add(view("b", t, t + 0.002, k), t + 0.002).emitted
+        assert sensors_of(fs) == ["a", "b"]
+        sync.poll(t + 0.031)
+    assert sync.late_total == 0
 
 
 def test_late_view_is_dropped_and_counted_without_revisions() -> None:
