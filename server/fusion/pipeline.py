@@ -89,11 +89,13 @@ class FusionSettings:
     ignore_echo: bool = True
     # Joints the feedback flagged occluded in a view (the map's ray test) are left out of that
     # view's association and triangulation in the next frameset (occluded.py; mission §2). Measured
-    # on the furnished lab (8 cameras, 4 persons, map from 40 s of clouds, 150 framesets, one run):
-    # sensors using feedback already replace flagged joints by the feedback (echoes, ignored), MPJPE
-    # 92.84 mm with and without; sensors ignoring feedback 90.83 → 91.51 mm, 0 → 2 ID switches —
-    # detections matched their tracks 124/124, but only 12 of 98 flags were occluded in the sim's
-    # truth (first 60 framesets), so the flags' precision limits this, not the matching.
+    # on the furnished lab (8 cameras, 4 persons, map from 40 s of clouds, 150 framesets, one run)
+    # with its hallucinating detector (occluded joints at 0.30-0.60, furniture.HALLUCINATING_DETECTOR):
+    # sensors using feedback MPJPE 91.0 → 88.9 mm, ID switches 2 → 0, 2D 5.76 → 5.71 px; sensors
+    # ignoring feedback 92.5 → 92.2 mm, 4 → 2. With observe's default detector (occluded joints mostly
+    # below 0.30) no gain: 92.8 mm both with feedback, 90.8 → 91.5 mm without. Detections matched
+    # their tracks 124/124, but only 12 of 98 flags were occluded in the sim's truth (first 60
+    # framesets, default detector): the flags' precision limits this, not the matching.
     drop_occluded: bool = True
 
 
