@@ -82,6 +82,9 @@ def _bench(sub: argparse._SubParsersAction) -> None:
     shelf.add_argument("--no-feedback", action="store_true", help="run with the feedback loop off")
     shelf.add_argument("--out", default=None, help="write fused poses as JSON lines")
     shelf.add_argument("--json", action="store_true", help="print only the JSON summary")
+    shelf.add_argument("--offline", action="store_true",
+                       help="the same perception ⇄ fusion loop in one process, no sockets (deterministic; "
+                            "reports the fusion thread's CPU time)")
     shelf.set_defaults(func=lambda a: __import__("smartedge.bench.shelf", fromlist=["x"]).main(a))
 
     edge = bsub.add_parser("edge", help="edge perception on real images: per-stage latency and frames/s")

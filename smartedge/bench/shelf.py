@@ -200,8 +200,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"no Shelf data at {data} (expected calibration.json, detection/, {GT_FILE})", file=sys.stderr)
         return 2
     feedback = not args.no_feedback
-    # --offline (when the CLI offers it): the in-process loop of run_offline instead of processes.
-    offline = bool(getattr(args, "offline", False))
+    # --offline: the in-process loop of run_offline instead of processes.
+    offline = bool(args.offline)
     load_start = _load()
     if offline:
         if not args.json:
