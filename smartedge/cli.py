@@ -6,6 +6,7 @@ Subcommands import their modules lazily so `smartedge --help` stays instant.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 from collections.abc import Sequence
@@ -28,19 +29,15 @@ def _server(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda a: __import__("smartedge.commands", fromlist=["x"]).run_server(a))
 
 
-def _sensor(sub: argparse._SubParsersAction) -> None:
-    from edge_client.cli import add_sensor_arguments
-
+def _sensor(sub: argparse._SubParsersAction, wanted: bool) -> None:
     p = sub.add_parser("sensor", help="run one edge sensor: source → perception → backend link",
                        description="Run one smart edge sensor. It never sends images: only percepts.")
+    if not wanted:
+        return
+    from edge_client.cli import add_sensor_arguments, run_from_args
+
     add_sensor_arguments(p)
-
-    def run(a: argparse.Namespace) -> int:
-        from edge_client.cli import run_from_args
-
-        return run_from_args(a)
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=run_from_args)
 
 
 def _demo(sub: argparse._SubParsersAction) -> None:
@@ -62,7 +59,7 @@ def _demo(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda a: __import__("smartedge.demo", fromlist=["x"]).run_demo(a))
 
 
-def _bench(sub: argparse._SubParsersAction) -> None:
+def _bench(sub: argparse._SubParsersAction, wanted_bench: str | None) -> None:
     p = sub.add_parser("bench", help="benchmarks: each prints a table and a last line of JSON")
     bsub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
 
@@ -87,24 +84,16 @@ def _bench(sub: argparse._SubParsersAction) -> None:
                             "reports the fusion thread's CPU time)")
     shelf.set_defaults(func=lambda a: __import__("smartedge.bench.shelf", fromlist=["x"]).main(a))
 
-    edge = bsub.add_parser("edge", help="edge perception on real images: per-stage latency and frames/s")
-    from smartedge.bench import edge as edge_bench
-
-    edge_bench.add_arguments(edge)
-    edge.set_defaults(func=edge_bench.main)
-
-    calib = bsub.add_parser("calib", help="online extrinsic calibration on the simulated lab: pose errors")
-    from smartedge.bench import calib as calib_bench
-
-    calib_bench.add_arguments(calib)
-    calib.set_defaults(func=calib_bench.main)
-
-    map_p = bsub.add_parser("map", help="semantic voxel map: points/s, rays/s, IoU vs truth, carving, "
-                            "occlusion-aware 2D error")
-    from smartedge.bench import map as map_bench
-
-    map_bench.add_arguments(map_p)
-    map_p.set_defaults(func=map_bench.main)
+    for name, help_text in (
+        ("edge", "edge perception on real images: per-stage latency and frames/s"),
+        ("calib", "online extrinsic calibration on the simulated lab: pose errors"),
+        ("map", "semantic voxel map: points/s, rays/s, IoU vs truth, carving, occlusion-aware 2D error"),
+    ):
+        bench_p = bsub.add_parser(name, help=help_text)
+        if wanted_bench in (None, name):  # its module (onnxruntime, numba) loads only when asked for
+            module = importlib.import_module(f"smartedge.bench.{name}")
+            module.add_arguments(bench_p)
+            bench_p.set_defaults(func=module.main)
 
     sim = bsub.add_parser("sim", help="simulated world: MPJPE, ID switches, framesets/s, 2D error")
     sim.add_argument("--cameras", type=int, default=16)
@@ -115,19 +104,15 @@ def _bench(sub: argparse._SubParsersAction) -> None:
     sim.set_defaults(func=lambda a: __import__("smartedge.bench.sim", fromlist=["x"]).main(a))
 
 
-def _detect(sub: argparse._SubParsersAction) -> None:
-    from edge_client.detect_cli import add_detect_arguments
-
+def _detect(sub: argparse._SubParsersAction, wanted: bool) -> None:
     p = sub.add_parser("detect", help="run the sensor's person detector and pose model on still images",
                        description="Detect persons and their 17 COCO keypoints in images (greyscale works).")
+    if not wanted:
+        return
+    from edge_client.detect_cli import add_detect_arguments, run_detect
+
     add_detect_arguments(p)
-
-    def run(a: argparse.Namespace) -> int:
-        from edge_client.detect_cli import run_detect
-
-        return run_detect(a)
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=run_detect)
 
 
 def _calibrate(sub: argparse._SubParsersAction) -> None:
@@ -145,7 +130,12 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The full parser; given the command line, only the chosen command's heavy modules (onnxruntime,
+    numba: about 0.6–1.1 s CPU each) are imported to add its options, so every other command starts fast."""
+    words = None if argv is None else [w for w in argv if not w.startswith("-")]
+    command = None if words is None else (words[0] if words else "")
+    bench = None if words is None else (words[1] if len(words) > 1 and command == "bench" else "")
     parser = argparse.ArgumentParser(
         prog="smartedge",
         description="Smart edge sensors and the backend that fuses their percepts into one live 3D "
@@ -153,10 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _server(sub)
-    _sensor(sub)
+    _sensor(sub, command in (None, "sensor"))
     _demo(sub)
-    _bench(sub)
-    _detect(sub)
+    _bench(sub, bench)
+    _detect(sub, command in (None, "detect"))
     _calibrate(sub)
     return parser
 
@@ -165,7 +155,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # BLAS threads fight over 2 cores on tiny matrices (fusion p95 12.3 → 8.6 ms with one thread);
     # set before numpy loads. The caller's own setting wins.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
