@@ -85,7 +85,9 @@ class SceneState(_Body):
 
     frameset_id: int
     capture_time_s: float | None
-    fusion_ms: float | None = None
+    fusion_ms: float | None = Field(default=None, description="wall time of the pipeline for this frameset")
+    fusion_cpu_ms: float | None = Field(
+        default=None, description="the pipeline thread's CPU time for it (wall minus waiting for a core)")
     persons: list[Person3D]
     sensors_in_frameset: list[SensorId] = Field(default_factory=list)
     source_frame: int | None = Field(

@@ -51,6 +51,11 @@ log = logging.getLogger(__name__)
 FramesetListener = Callable[[Frameset, Mapping[str, CameraModel]], None]
 
 
+def _timing(output: FusionOutput) -> dict[str, float | None]:
+    """The pipeline's wall and thread-CPU time for the scene (CPU None where the pipeline did not measure it)."""
+    return {"fusion_ms": output.fusion_ms, "fusion_cpu_ms": output.fusion_cpu_ms or None}
+
+
 class SensorLink(Protocol):
     """What the hub needs of a connected sensor session."""
 
@@ -355,7 +360,7 @@ class Hub:
 
     def _from_worker(self, output: FusionOutput) -> None:
         if self._scene_log is not None:
-            self._scene_log.write(output.scene.model_copy(update={"fusion_ms": output.fusion_ms}))
+            self._scene_log.write(output.scene.model_copy(update=_timing(output)))
         if self._loop is not None and not self._loop.is_closed():
             with contextlib.suppress(RuntimeError):  # loop closing during shutdown
                 self._loop.call_soon_threadsafe(self._deliver, output)
@@ -367,7 +372,7 @@ class Hub:
                 link = self._links.get(sid)
                 if link is not None:
                     link.send(feedback)
-        self.scene = output.scene.model_copy(update={"fusion_ms": output.fusion_ms})
+        self.scene = output.scene.model_copy(update=_timing(output))
         self.fusion_ms = output.fusion_ms
         self.metrics.fusion_s.observe(output.fusion_ms / 1e3)
         self._latest_feedback.update(output.feedback)

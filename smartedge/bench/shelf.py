@@ -64,10 +64,11 @@ def scene_predictions(scene_log: Path) -> dict[int, list[tuple[int, np.ndarray]]
     return {frame: persons for frame, (_, persons) in sorted(best.items())}
 
 
-def fusion_times_ms(scene_log: Path) -> list[float]:
+def fusion_times_ms(scene_log: Path, key: str = "fusion_ms") -> list[float]:
+    """Per-frameset fusion times from the scene log: wall ("fusion_ms") or thread CPU ("fusion_cpu_ms")."""
     out = []
     for line in scene_log.read_text().splitlines():
-        ms = json.loads(line).get("fusion_ms")
+        ms = json.loads(line).get(key)
         if ms is not None:
             out.append(float(ms))
     return out
@@ -217,6 +218,7 @@ def main(args: argparse.Namespace) -> int:
         scene_log, fb_logs = run_live(data, work, feedback)
         predictions = scene_predictions(scene_log)
         fusion, latency = percentiles(fusion_times_ms(scene_log)), percentiles(feedback_latencies_ms(fb_logs))
+        cpu_ms = fusion_times_ms(scene_log, "fusion_cpu_ms")
     if args.out:
         with open(args.out, "w", encoding="utf-8") as f:
             for frame, persons in predictions.items():
@@ -228,9 +230,10 @@ def main(args: argparse.Namespace) -> int:
     # beyond its 2 cores (lost framesets, late views) are told apart from regressions by it.
     summary = {"pcp": scores, "fusion_ms": fusion, "feedback_latency_ms": latency, "feedback": feedback,
                "framesets": len(predictions), "load_avg": [round(load_start, 1), round(_load(), 1)]}
-    if offline:  # in-process loop: also the fusion thread's CPU time, which the load does not inflate
+    # The fusion thread's CPU time beside the wall time, which a loaded machine inflates.
+    summary["fusion_cpu_ms"] = percentiles(cpu_ms) if cpu_ms else None
+    if offline:
         summary["offline"] = True
-        summary["fusion_cpu_ms"] = percentiles(cpu_ms)
     if not args.json:
         def fmt(v: float | None) -> str:
             return "—" if v is None else f"{v:.1f}"
@@ -239,6 +242,8 @@ def main(args: argparse.Namespace) -> int:
             ("PCP actor1 / actor2 / actor3", " / ".join(fmt(scores[a]) for a in ACTORS)),
             ("PCP average", f"{fmt(scores['avg'])} (published: 96.9 without / 97.4 with feedback)"),
             ("fusion ms p50 / p95", f"{fusion['p50']} / {fusion['p95']} (target ≤ 5 / ≤ 10)"),
+            ("fusion CPU ms p50 / p95", "—" if summary["fusion_cpu_ms"] is None else
+             f"{summary['fusion_cpu_ms']['p50']} / {summary['fusion_cpu_ms']['p95']}"),
             ("feedback latency ms p50 / p95", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 30)"),
             ("framesets scored", str(len(predictions))),
             ("feedback", "on" if feedback else "off"),
