@@ -39,9 +39,14 @@ class FakeWorld:
 
 
 def take(source: SimSource, n: int) -> list[Any]:
+    return [f for f, _ in take_timed(source, n)]
+
+
+def take_timed(source: SimSource, n: int) -> list[tuple[Any, float]]:
+    """n frames, each with the wall time (time.time(), s) at which the consumer received it."""
     out = []
     for f in source.frames():
-        out.append(f)
+        out.append((f, time.time()))
         if len(out) == n:
             source.close()
     return out
@@ -52,19 +57,42 @@ def test_frames_sit_on_the_epoch_grid_and_are_paced() -> None:
     epoch_s = time.time() - 100.0
     source = SimSource("room", "cam_1", rate_hz=50.0, world_epoch_s=epoch_s, world=world)
     assert source.intrinsics == INTRINSICS and source.extrinsics_guess == EXTRINSICS
-    t_start = time.time()
-    frames = take(source, 6)
-    elapsed_s = time.time() - t_start
-    # Paced: six frames span at least four periods. No upper bound: a loaded CI machine may be slow.
-    assert elapsed_s >= 4 / 50.0, "real-time paced"
+    timed = take_timed(source, 6)
+    frames = [f for f, _ in timed]
+    # Paced: no frame reaches the consumer before its capture instant (the first one lies in the
+    # future when the source is made). Judged on the capture times produced, not on how fast they
+    # arrived: a loaded machine may deliver late, and then the source skips to the newest instant.
+    assert all(received_s >= f.capture_time_s for f, received_s in timed), "never delivered early"
     ticks = [f.frame_index for f in frames]
-    assert ticks == list(range(ticks[0], ticks[0] + 6))
-    assert [f.capture_time_s for f in frames] == pytest.approx([epoch_s + k / 50.0 for k in ticks])
-    assert all(f.capture_time_s <= time.time() for f in frames), "never delivered before its capture"
-    assert [c[1] for c in world.calls] == pytest.approx([f.capture_time_s - epoch_s for f in frames])
+    gaps = np.diff(ticks)
+    assert (gaps >= 1).all(), ticks
+    assert int((gaps - 1).sum()) == source.skipped_frames, "every missed instant is counted"
+    # Relative to the epoch: pytest.approx's relative tolerance on absolute times (~1.7e9 s) is ~30 min.
+    assert [f.capture_time_s - epoch_s for f in frames] == pytest.approx([k / 50.0 for k in ticks], abs=1e-6)
+    assert [c[1] for c in world.calls] == pytest.approx([f.capture_time_s - epoch_s for f in frames], abs=1e-9)
     assert all(c[0] == "cam_1" and c[2] == f.frame_index for c, f in zip(world.calls, frames, strict=True))
     assert all(isinstance(f.payload[0], TopDownCandidates) for f in frames)
     assert frames[0].extra["observation"].gt_xyz_world_m is not None, "ground truth stays in extra"
+
+
+def test_a_late_source_skips_to_the_newest_instant_and_keeps_the_grid() -> None:
+    # A clock that jumps 3.5 periods ahead after the first frame: the simulator stalled.
+    rate_hz, epoch_s = 50.0, 1000.0
+    now_s = [epoch_s + 10.0]
+    source = SimSource("room", "cam_0", rate_hz=rate_hz, world_epoch_s=epoch_s, world=FakeWorld(),
+                       clock=lambda: now_s[0])
+    frames = source.frames()
+    first = next(frames)
+    assert first.capture_time_s == now_s[0] and source.skipped_frames == 0
+    now_s[0] = first.capture_time_s + 3.5 / rate_hz
+    second = next(frames)
+    # Frames 1 and 2 were missed (a real camera would not have taken them); 3 is the newest due.
+    assert second.frame_index == first.frame_index + 3 and source.skipped_frames == 2
+    assert second.capture_time_s == pytest.approx(epoch_s + second.frame_index / rate_hz)
+    now_s[0] = second.capture_time_s + 1.0 / rate_hz
+    third = next(frames)
+    assert third.frame_index == second.frame_index + 1 and source.skipped_frames == 2, "back on pace"
+    source.close()
 
 
 def test_two_sensors_of_one_world_capture_the_same_instants() -> None:
