@@ -3,8 +3,8 @@
 `server.main.LiveServer` on loopback and the real sensor daemon in-process with
 `sim:lab-furnished?depth=1` (SimSource with its depth capability): keypoints at 10 Hz and a
 semantic cloud about once a second from a worker thread. Checks: the hello announced
-`semantic_cloud`, GET /api/v1/map shows occupied voxels of the lab within a few seconds, the
-clouds never cost a percept, and their size on the wire.
+`semantic_cloud`, GET /api/v1/map shows occupied voxels of the lab, the clouds never cost a
+percept on the link, the sensor kept perceiving, and the clouds' size on the wire.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ from server.settings import Settings as ServerSettings
 
 ADMIN = "admin-token-for-tests-0123456789"
 SENSOR = "cam_0"
-MAP_TIMEOUT_S = 30.0
+# Polled, so it costs nothing when the map fills quickly (~5 s idle); at load 13 on 2 cores it took 24 s.
+MAP_TIMEOUT_S = 120.0
 # Occupied needs 3 net occupied readings (ring sum > 2): a few clouds of one camera's view of the lab
 # (floor, walls, a table and chairs) are needed.
 MIN_OCCUPIED = 1000
@@ -72,10 +73,17 @@ def test_a_simulated_depth_sensor_fills_the_map_over_the_socket(tmp_path: Path) 
     # The lab's floor lies at z = 0 and its ceiling below 4 m: every voxel is inside the room.
     assert voxels["z"].min() > -0.2 and voxels["z"].max() < 4.0
     link = summary.link
-    assert summary.clouds_made >= 3 and link["clouds_sent"] >= 3 and summary.cloud_errors == 0
+    # Clouds yield to percepts (dropped while percepts wait or when stale): under load few are sent
+    # whole (2 of 7 made at load 17), yet their messages fill the map, as checked above.
+    assert link["clouds_sent"] >= 1 and summary.clouds_made >= link["clouds_sent"]
+    assert summary.cloud_errors == 0
     # Clouds are lower priority than keypoints: no percept was dropped for them.
     assert link["percepts_dropped_full"] == 0 and link["percepts_dropped_stale"] == 0
-    assert summary.perception_errors == 0 and summary.frames_dropped <= 1
+    assert summary.perception_errors == 0
     assert summary.frames_perceived == summary.frames_captured - summary.frames_dropped
+    # Frames dropped (newest wins, tests/edge_client/test_sensor_daemon.py) measure the CPU share the
+    # sensor got, not the clouds: 0-1 on an idle machine, 14 at load 16, 65 of 244 at load 13 and
+    # 187 of 303 at load 17 on 2 cores. So only: the sensor kept perceiving while clouds were made.
+    assert summary.frames_perceived >= 10, summary
     bytes_per_cloud = link["cloud_bytes_up"] / link["clouds_sent"]
     assert 10_000 < bytes_per_cloud < 12 * 4096 * 16, bytes_per_cloud
