@@ -33,13 +33,18 @@ PRIOR_SIGMA_DEG: Final = 30.0
 # OUTLIER_FACTOR × the median over all views and OUTLIER_MIN_PX.
 OUTLIER_FACTOR: Final = 4.0
 OUTLIER_MIN_PX: Final = 8.0
+# A landmark prior far wider than any room: only keeps the marginals computable when the robust kernel
+# has switched off all views of a joint (at 0.50 m / 20°, seed 0, the end solve's marginals failed
+# without it and the run reported the pose prior's 1 m / 30° as its σ).
+LANDMARK_PRIOR_SIGMA_M: Final = 10.0
 
 
 @dataclass(frozen=True)
 class BundleResult:
     """Refined poses (C, 4, 4), marginal covariances (C, 6, 6) [ω, v], projection factors per camera
     (C,), cameras sharing a landmark (C, C), mean reprojection error (px) before and after, the
-    hypotheses of the final solve and how many views were dropped as outliers."""
+    hypotheses of the final solve and how many views were dropped as outliers; marginals_ok False
+    when the marginals could not be computed (cov is then the weak prior's, not an uncertainty)."""
 
     T_world_camera: NDArray[np.float64]
     cov: NDArray[np.float64]
@@ -49,6 +54,7 @@ class BundleResult:
     reproj_px_after: float
     hypotheses: int
     views_dropped: int
+    marginals_ok: bool
 
 
 def outlier_views(
@@ -86,7 +92,8 @@ def bundle_adjust(
     dropped = 0
     before = float("nan")
     for r in range(rounds):
-        res = solve_cycle(current, T, P_prior, ref_index, focal_px, robust_k, max_iterations)
+        res = solve_cycle(current, T, P_prior, ref_index, focal_px, robust_k, max_iterations,
+                          LANDMARK_PRIOR_SIGMA_M)
         if r == 0:
             before = res.reproj_px_before
         T = res.T_world_camera
@@ -103,4 +110,5 @@ def bundle_adjust(
             if kept is not None:
                 nxt.append(kept)
         current = nxt
-    return BundleResult(T, res.cov, res.n_obs, res.co_observed, before, res.reproj_px_after, len(current), dropped)
+    return BundleResult(T, res.cov, res.n_obs, res.co_observed, before, res.reproj_px_after, len(current), dropped,
+                        res.marginals_ok)

@@ -250,7 +250,8 @@ class CalibrationEngine:
         upd[self.ref_index] = False
         T_new = self.T_world_camera.copy()
         T_new[upd] = res.T_world_camera[upd]
-        self.P[upd] = res.cov[upd]
+        if res.marginals_ok:  # else the filters keep their covariance
+            self.P[upd] = res.cov[upd]
         T_new, _ = match_initial_scale(T_new, self.T_initial, self.ref_index)
         step = invert(self.T_world_camera) @ T_new
         self.T_world_camera = T_new

@@ -68,7 +68,8 @@ class CycleResult:
     n_obs (C,) projection factors per camera; co_observed (C, C) cameras sharing a landmark;
     reproj_px_before / after: mean reprojection error over all factors, pixels; view_px (H, C):
     median reprojection error (px) of each hypothesis' joints in each camera after the solve (NaN
-    where not observed)."""
+    where not observed); marginals_ok: False when the marginals could not be computed (cov is then
+    the prior's)."""
 
     T_world_camera: NDArray[np.float64]
     cov: NDArray[np.float64]
@@ -78,6 +79,7 @@ class CycleResult:
     reproj_px_after: float
     n_landmarks: int
     view_px: NDArray[np.float64] | None = None
+    marginals_ok: bool = True
 
 
 def reprojection_px(
@@ -134,8 +136,14 @@ def robust_width(
 def solve_cycle(
     hyps: Sequence[Hypothesis], T_est: NDArray[np.float64], P_prior: NDArray[np.float64],
     ref_index: int, focal_px: NDArray[np.float64], robust_k: float, max_iterations: int,
+    landmark_prior_sigma_m: float | None = None,
 ) -> CycleResult:
-    """Build and solve one graph. T_est: (C, 4, 4); P_prior: (C, 6, 6) prior covariance per camera."""
+    """Build and solve one graph. T_est: (C, 4, 4); P_prior: (C, 6, 6) prior covariance per camera.
+
+    landmark_prior_sigma_m: a weak prior on every landmark at its solved position, added after the
+    solve (None: none), so that a landmark whose views the robust kernel has all but switched off
+    keeps the marginals computable (large graphs: bundle.py). In the solve itself it shifted the
+    result (the mixed-view test: 0.015 m off instead of < 0.01 m)."""
     C = T_est.shape[0]
     obs = stack_observations(hyps, C)
     xyz0 = triangulate(obs.xn, obs.conf, projection_matrices(T_est))  # (H, 17, 3)
@@ -182,10 +190,16 @@ def solve_cycle(
     for k in np.unique(landmark).tolist():
         xyz[k // 17, k % 17] = result.atPoint3(L(k))
     cov = np.array(P_prior, copy=True)
+    marginals_ok = False
+    if landmark_prior_sigma_m is not None:  # after the solve: for the marginals only, at the solution
+        lm_noise = gtsam.noiseModel.Isotropic.Sigma(3, landmark_prior_sigma_m)
+        for k in np.unique(landmark).tolist():
+            graph.add(gtsam.PriorFactorPoint3(L(k), result.atPoint3(L(k)), lm_noise))
     try:
         marginals = gtsam.Marginals(graph, result)
         for c in range(C):
             cov[c] = marginals.marginalCovariance(X(c))
+        marginals_ok = True
     except RuntimeError:  # indeterminant system: keep the priors' covariance
         pass
     n_obs = used.sum(axis=(0, 2)).astype(np.int64)
@@ -195,4 +209,5 @@ def solve_cycle(
         seen_any = np.any(np.isfinite(err), axis=2)
         view_px[seen_any] = np.nanmedian(err[seen_any], axis=-1)
     after = float(np.nanmean(err)) if np.any(np.isfinite(err)) else float("nan")
-    return CycleResult(T_out, cov, n_obs, co, before, after, int(np.unique(landmark).size), view_px)
+    return CycleResult(T_out, cov, n_obs, co, before, after, int(np.unique(landmark).size), view_px,
+                       marginals_ok)

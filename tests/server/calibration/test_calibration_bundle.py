@@ -58,6 +58,9 @@ def test_final_bundle_adjustment_recovers_the_shape_from_exact_keypoints(
     stats = engine.finish()
     assert stats is not None and stats.final and stats.hypotheses >= 50
     assert engine.finish() is None  # once
+    # The filters restart from the solve's marginals, not from its weak pose prior (1 m / 30°).
+    sig_m, sig_deg = engine.sigma()
+    assert sig_m[seen].max() < 0.1 and sig_deg[seen].max() < 3.0
     T_final = engine.T_world_camera[seen]
     pos, rot = rigid_alignment_errors(T_final, truth[seen])
     assert stats.reproj_px_after < 0.5
