@@ -11,7 +11,10 @@ Pipeline per frame:
    detection does, the two peaks would merge into one local maximum of a rendered fused heatmap,
    so the detection (re-scored) stands for both — this is what keeps duplicate persons out.
    Occluded feedback joints drop the detections they explain and always add their peak, scored
-   with the feedback confidence.
+   with the feedback confidence; with the optional gate (`FeedbackSettings.occlusion_gate_chi2`,
+   off by default) a flagged joint that a detection of its type agrees with under both
+   covariances is fused as if unflagged, as in topdown.py. A detection far from a flagged joint
+   stays a candidate: without boxes it belongs to no person yet, and assembly decides.
 4. Affinity model. Each candidate has a membership to each feedback person: E_np for detections,
    1 for a feedback peak of its own person. A limb's affinity is
    A(x, y) = max(PAF(x, y), ρ·max_p m_xp·m_yp), ρ = 0.5 — below typical true PAF scores (0.6–0.9),
@@ -46,6 +49,7 @@ from edge_client.perception.feedback_fusion import (
     JOINT_CONF_THRESHOLD,
     FeedbackArrays,
     FeedbackSettings,
+    agrees_with_feedback,
     cov_iso,
     feedback_arrays,
     feedback_density_at,
@@ -176,16 +180,21 @@ def fuse_frame(
                             float(np.hypot(cap_px, model.sigma_max_px)))
     E = E * f_valid[:T, None, :] * (C > 0)[:, :, None]  # (T, N, P)
     explained = E.max(axis=1) >= settings.explain_threshold if N else np.zeros((T, P), dtype=bool)
-    occ = f_occ[:T] & f_valid[:T] if fs.occlusion else np.zeros((T, P), dtype=bool)
-    # Occluded joints drop the detections they explain and take the feedback.
-    drop = np.any((E >= settings.explain_threshold) & occ[:, None, :], axis=2)  # (T, N)
-    add = f_valid[:T] & (~explained | occ)  # (T, P)
-
     # Covariances for every (type, candidate) at once; the loop below only picks rows. A detection
     # keeps the spread of its own confidence (feedback re-scores it, it does not move it); an added
     # feedback peak carries the feedback's covariance (as in topdown.py).
     R = regularised_cov(f_cov[:T], floor_px2, cap_px)  # (T, P, 2, 2)
     cov_fb_all = np.stack([R[..., 0, 0], R[..., 0, 1], R[..., 1, 1]], axis=-1)  # (T, P, 3)
+    occ = f_occ[:T] & f_valid[:T] if fs.occlusion else np.zeros((T, P), dtype=bool)
+    # With a gate, a flagged joint that some detection of its type (≥ the part threshold) agrees
+    # with under both covariances (as topdown.py) is fused as if unflagged.
+    agree = agrees_with_feedback(U[:, :, None, :], cov_iso(S)[:, :, None, :], f_uv[:T, None, :, :],
+                                 cov_fb_all[:, None, :, :], fs.occlusion_gate_chi2)  # (T, N, P)
+    agree = agree & (C >= settings.conf_threshold)[:, :, None]
+    occ = occ & ~agree.any(axis=1)
+    # The other flagged joints drop the detections they explain and take the feedback.
+    drop = np.any((E >= settings.explain_threshold) & occ[:, None, :], axis=2)  # (T, N)
+    add = f_valid[:T] & (~explained | occ)  # (T, P)
     sc_fb_all = np.where(occ, f_conf[:T], fused.fb_score)  # (T, P)
     cov_det_all = cov_iso(S)  # (T, N, 3)
     uv_out, sc_out, cov_out, fbp_out, mem_out, keep_idx = [], [], [], [], [], []

@@ -42,6 +42,7 @@ FEEDBACK_FLOOR_HM_PX2 = 1.5  # added to the projected covariance's diagonal, hea
 FEEDBACK_SIGMA_CAP_HM_PX = 10.0  # σ capped at 10 heatmap px
 FEEDBACK_TRUNCATE_SIGMA = 3.0  # drawn to 3σ
 JOINT_CONF_THRESHOLD = 0.30  # part confidence threshold
+CHI2_2D_99 = 9.21  # χ²₂ 99 % quantile: gate of a detection agreeing with an occluded joint's feedback
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,20 @@ class FeedbackSettings:
     max_age_s: feedback whose capture time differs from the frame's by more is ignored.
     min_iou: box IoU below which a feedback person does not match a detection.
     floor_hm_px2, sigma_cap_hm_px: feedback Gaussian floor (heatmap px²) and σ cap (heatmap px).
-    occlusion: joints flagged occluded drop the local detection and take the feedback.
+    occlusion: joints flagged occluded drop the local detection and take the feedback (unless
+        the gate below says they agree).
+    occlusion_gate_chi2: a flagged joint's detection agrees with the feedback when its squared
+        Mahalanobis distance under (feedback covariance + detection covariance) is below this; an
+        agreeing detection is fused as if the joint were not flagged, so a false flag on a visible
+        joint costs nothing. Default 0: every flagged joint takes the feedback (the issue's rule).
+        Measured (`bench map`, hallucinating detector, seeds 0/1/2, one map): overall 2D error
+        5.629 / 5.234 / 5.878 px with 0 (5.891 / 5.253 / 6.105 without flags), 5.803 / 5.253 / 6.221
+        with χ²₂ 99 % (9.21); gating with the feedback covariance alone: 5.714 / 5.234 / 6.122. The candidate σ
+        model (σ₁/c, wide at the hallucinations' 0.30–0.60) lets nearly every hallucination agree
+        (behind furniture and detected: 13–15 px, as without flags), and the visible joints gain
+        nothing (4.738 vs 4.740 px on seed 0): the flags' precision is 0.97–0.98. Applied by the
+        candidate paths (topdown.py, bottomup.py); `fuse_person_heatmaps` (real heatmaps) does not
+        gate: there every flagged joint takes the feedback.
     add_unmatched: feedback persons with no local detection are added as percepts.
     added_conf_scale: confidence multiplier for those added persons' joints (0.5: a joint the
         backend is fully sure of arrives at 0.5, and only feedback joints ≥ 0.6 survive the 0.30
@@ -71,6 +85,7 @@ class FeedbackSettings:
     floor_hm_px2: float = FEEDBACK_FLOOR_HM_PX2
     sigma_cap_hm_px: float = FEEDBACK_SIGMA_CAP_HM_PX
     occlusion: bool = True
+    occlusion_gate_chi2: float = 0.0
     add_unmatched: bool = True
     added_conf_scale: float = 0.5
     enabled: bool = True
@@ -79,6 +94,8 @@ class FeedbackSettings:
         check_gains(self.alpha, self.beta)
         if self.max_age_s < 0 or not 0 <= self.min_iou <= 1:
             raise ValueError("max_age_s must be ≥ 0 and min_iou in [0, 1]")
+        if not self.occlusion_gate_chi2 >= 0:
+            raise ValueError("occlusion_gate_chi2 must be ≥ 0 (0: flags always win)")
         if self.floor_hm_px2 < 0 or self.sigma_cap_hm_px <= 0 or not 0 <= self.added_conf_scale <= 1:
             raise ValueError("floor ≥ 0, sigma cap > 0 and added_conf_scale in [0, 1] required")
 
@@ -119,6 +136,27 @@ def fuse_person_heatmaps(
         occ = np.asarray(occluded, dtype=bool) & (np.asarray(fb_conf) > 0)
         H = np.where(occ[:, None, None], H_fb * np.asarray(fb_conf)[:, None, None], H)
     return H
+
+
+def agrees_with_feedback(
+    uv_det_px: ArrayLike,
+    cov_det_px2: ArrayLike,
+    uv_fb_px: ArrayLike,
+    cov_fb_px2: ArrayLike,
+    gate_chi2: float = CHI2_2D_99,
+) -> NDArray[np.bool_]:
+    """Whether detections agree with the feedback: dᵀ(Σ_fb + Σ_det)⁻¹d < gate_chi2, d = u_det − u_fb.
+
+    uv_det_px, uv_fb_px: (..., 2); cov_det_px2, cov_fb_px2: (..., 3) as (xx, xy, yy), same pixels,
+    broadcastable. Non-finite inputs or a singular sum give False; gate 0 gives False. Returns (...) bool.
+    """
+    d = np.asarray(uv_det_px, dtype=np.float64) - np.asarray(uv_fb_px, dtype=np.float64)
+    c = np.asarray(cov_det_px2, dtype=np.float64) + np.asarray(cov_fb_px2, dtype=np.float64)
+    sxx, sxy, syy = c[..., 0], c[..., 1], c[..., 2]
+    det = sxx * syy - sxy**2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m2 = (syy * d[..., 0] ** 2 - 2 * sxy * d[..., 0] * d[..., 1] + sxx * d[..., 1] ** 2) / det
+    return np.isfinite(m2) & (det > 0) & (m2 < gate_chi2)
 
 
 def regularised_cov(

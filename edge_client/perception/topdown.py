@@ -4,7 +4,8 @@ Per detected person: match feedback persons by box IoU (Hungarian, min IoU), re-
 candidates with the fusion formula, add the feedback peak as a candidate for joints the detector
 has no candidate ≥ 0.30 for, take the best per joint, threshold at 0.30. A detected joint gets an
 isotropic covariance from its own (unfused) confidence (`candidate_fusion` documents both models), a
-recovered one the feedback's covariance. Occluded joints take the feedback; unmatched feedback
+recovered one the feedback's covariance. Joints flagged occluded take the feedback (with the optional
+gate `FeedbackSettings.occlusion_gate_chi2`: unless the detector's own top candidate agrees with it); unmatched feedback
 persons are added. Without usable feedback the result is exactly the plain top-1 candidate.
 Recovered joints are the backend's own prediction: the backend recognises and ignores them
 (server/fusion/echo.py), they serve the sensor's own interpretation.
@@ -32,6 +33,7 @@ from edge_client.perception.feedback_fusion import (
     JOINT_CONF_THRESHOLD,
     FeedbackArrays,
     FeedbackSettings,
+    agrees_with_feedback,
     cov_iso,
     feedback_arrays,
     feedback_person_percept,
@@ -124,7 +126,15 @@ def topdown_joints(
         fb_cov = cov_wire(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
         cov = np.where(from_fb[:, None], fb_cov, cov_iso(model.sigma(c_own)))
         if fs.occlusion:
-            occ = fb.occluded[p] & fb.valid[p]
+            # A flagged joint drops the detector's own top candidate and takes the feedback; with
+            # a gate (off by default, FeedbackSettings documents why) only when the two disagree,
+            # a detection agreeing under both covariances keeping the normal fusion.
+            top = np.argmax(conf, axis=1) if K else np.zeros(N_COCO, dtype=np.int64)
+            c_top = conf[j, top] if K else np.zeros(N_COCO)
+            uv_top = uv[j, top] if K else np.zeros((N_COCO, 2))
+            agree = (c_top >= settings.conf_threshold) & agrees_with_feedback(
+                uv_top, cov_iso(model.sigma(c_top)), fb.uv_px[p], fb_cov, fs.occlusion_gate_chi2)
+            occ = fb.occluded[p] & fb.valid[p] & ~agree
             uv_best = np.where(occ[:, None], fb.uv_px[p], uv_best)
             score = np.where(occ, fb.conf[p], score)
             cov = np.where(occ[:, None], fb_cov, cov)

@@ -3,8 +3,9 @@ import numpy as np
 
 from api.joints import BODY25_TO_COCO17, N_COCO
 from api.messages import Feedback, FeedbackPerson
-from edge_client.perception.bottomup import BODY25_LIMBS, BottomUpPerception, assemble_persons
+from edge_client.perception.bottomup import BODY25_LIMBS, BottomUpPerception, BottomUpSettings, assemble_persons
 from edge_client.perception.candidates import BottomUpCandidates
+from edge_client.perception.feedback_fusion import CHI2_2D_99, FeedbackSettings
 from edge_client.sources.base import SourceFrame
 
 TEMPLATE = np.array([
@@ -98,3 +99,39 @@ def test_hidden_feedback_person_is_added():
     np.testing.assert_allclose(out[2].uv_px, coco_of(TEMPLATE + np.array([600.0, 0.0])), atol=1e-3)
 
 
+
+
+def test_gated_flagged_joint_whose_detection_agrees_is_fused_as_if_unflagged():
+    c = two_people()
+    occ = [j == L_WRIST_COCO for j in range(N_COCO)]
+    uv_fb = coco_of(TEMPLATE) + 2.0  # a visible wrist, falsely flagged
+    gated = BottomUpPerception(BottomUpSettings(feedback=FeedbackSettings(occlusion_gate_chi2=CHI2_2D_99)))
+    flagged = by_x(gated.perceive(frame(c), feedback_for(uv_fb, occluded=occ)))
+    plain = by_x(BottomUpPerception().perceive(frame(c), feedback_for(uv_fb)))
+    assert len(flagged) == len(plain) == 2
+    for f, p in zip(flagged, plain, strict=True):
+        np.testing.assert_allclose(f.uv_px, p.uv_px, atol=1e-9)
+        np.testing.assert_allclose(f.confidence, p.confidence, atol=1e-9)
+        np.testing.assert_allclose(f.cov_px2, p.cov_px2, atol=1e-9)
+    np.testing.assert_allclose(flagged[0].uv_px[L_WRIST_COCO], TEMPLATE[L_WRIST_B25], atol=1e-3)
+    # Without the gate (the default) the detection is dropped and the prediction taken at its confidence.
+    strict = BottomUpPerception()
+    s = by_x(strict.perceive(frame(c), feedback_for(uv_fb, occluded=occ)))[0]
+    np.testing.assert_allclose(s.uv_px[L_WRIST_COCO], uv_fb[L_WRIST_COCO], atol=1e-3)
+    assert abs(s.confidence[L_WRIST_COCO] - 0.9) < 1e-3
+
+
+def test_flagged_joint_with_a_far_weakly_linked_detection_takes_the_feedback():
+    c = two_people()
+    i = c.uv_px[L_WRIST_B25][:, 0].argmin()  # the first person's wrist candidate
+    c.uv_px[L_WRIST_B25][i] = TEMPLATE[L_WRIST_B25] + [90.0, 60.0]  # hallucinated, far off …
+    for l, (_, b) in enumerate(BODY25_LIMBS):  # … with weak limb evidence
+        if b == L_WRIST_B25:
+            c.paf[l][:, i] = np.minimum(c.paf[l][:, i], 0.2)
+    occ = [j == L_WRIST_COCO for j in range(N_COCO)]
+    uv_fb = coco_of(TEMPLATE) + 2.0
+    for gate in (0.0, CHI2_2D_99):  # the default (every flag wins) and the gated rule
+        perc = BottomUpPerception(BottomUpSettings(feedback=FeedbackSettings(occlusion_gate_chi2=gate)))
+        out = by_x(perc.perceive(frame(c), feedback_for(uv_fb, occluded=occ)))[0]
+        np.testing.assert_allclose(out.uv_px[L_WRIST_COCO], uv_fb[L_WRIST_COCO], atol=1e-3)
+        assert abs(out.confidence[L_WRIST_COCO] - 0.9) < 1e-3

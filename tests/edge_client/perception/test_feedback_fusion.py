@@ -103,3 +103,17 @@ def test_stale_feedback_is_ignored():
     assert fresh_feedback(f, 8.5, s) == []
     assert fresh_feedback(f, 10.0, FeedbackSettings(enabled=False)) == []
     assert fresh_feedback(None, 10.0, s) == []
+
+
+def test_agrees_with_feedback_is_the_chi2_gate_on_the_summed_covariance():
+    from edge_client.perception.feedback_fusion import CHI2_2D_99, agrees_with_feedback
+
+    cov_det, cov_fb = np.array([3.0, 0.0, 3.0]), np.array([1.0, 0.0, 1.0])  # sum σ² = 4 px² per axis
+    r = 2.0 * np.sqrt(CHI2_2D_99)  # the gate's radius, px
+    uv = np.array([[r - 0.01, 0.0], [r + 0.01, 0.0], [0.0, 0.0], [np.nan, 0.0]])
+    np.testing.assert_array_equal(agrees_with_feedback(uv, cov_det, np.zeros(2), cov_fb),
+                                  [True, False, True, False])
+    # An elongated covariance gates along its axes: 6 px along x passes where σx = 4, not along y (σy = 1).
+    long_x = np.array([15.0, 0.0, 0.0])
+    np.testing.assert_array_equal(agrees_with_feedback([[6.0, 0.0], [0.0, 6.0]], long_x, np.zeros(2), cov_fb),
+                                  [True, False])

@@ -5,7 +5,7 @@ from api.joints import N_COCO
 from api.messages import Feedback, FeedbackPerson
 from edge_client.perception.candidate_fusion import CandidateSigmaModel, detection_heatmap_at, fuse_candidates
 from edge_client.perception.candidates import TopDownCandidates
-from edge_client.perception.feedback_fusion import FeedbackSettings
+from edge_client.perception.feedback_fusion import CHI2_2D_99, FeedbackSettings
 from edge_client.perception.topdown import TopDownPerception, TopDownSettings, heatmap_px
 from edge_client.sources.base import SourceFrame
 
@@ -121,3 +121,41 @@ def test_feedback_peak_recovers_only_undetected_joints_with_the_feedback_covaria
     np.testing.assert_allclose(out.uv_px[9], uv_fb[9], atol=1e-3)
     assert out.confidence[9] > 0.3
     assert out.cov_px2[9][0] == pytest.approx(9.0 + 1.5 * hm**2, rel=1e-3)
+
+
+def _flag(*joints):
+    return [j in joints for j in range(N_COCO)]
+
+
+def test_flagged_joint_with_a_far_hallucinated_detection_takes_the_feedback():
+    rng = np.random.default_rng(6)
+    d = person(rng)
+    d.conf[:, 0], d.conf[:, 1], d.conf[:, 2] = 0.9, 0.0, 0.0
+    d.conf[9, 0] = 0.45  # hallucinated wrist behind a desk, moderate confidence …
+    uv_fb = d.uv_px[:, 0].copy()
+    uv_fb[9] = d.uv_px[9, 0] + [150.0, 120.0]  # … far from where the backend sees it
+    for gate in (0.0, CHI2_2D_99):  # the default (every flag wins) and the gated rule
+        out = TopDownPerception(FeedbackSettings(occlusion_gate_chi2=gate)).perceive(
+            frame([d]), fb_of(uv_fb, conf=0.8, occluded=_flag(9)))[0]
+        np.testing.assert_allclose(out.uv_px[9], uv_fb[9], atol=1e-3)
+        assert out.confidence[9] == pytest.approx(0.8, abs=1e-3)
+    unflagged = TopDownPerception().perceive(frame([d]), fb_of(uv_fb, conf=0.8))[0]
+    np.testing.assert_allclose(unflagged.uv_px[9], d.uv_px[9, 0], atol=1e-3)  # without the flag: the detection
+
+
+def test_gated_flagged_joint_whose_detection_agrees_is_fused_as_if_unflagged():
+    rng = np.random.default_rng(7)
+    d = person(rng)
+    d.conf[:, 0], d.conf[:, 1], d.conf[:, 2] = 0.9, 0.2, 0.0
+    uv_fb = d.uv_px[:, 0] + [4.0, -3.0]  # a visible wrist, falsely flagged: detection and feedback agree
+    gated = TopDownPerception(FeedbackSettings(occlusion_gate_chi2=CHI2_2D_99))
+    flagged = gated.perceive(frame([d]), fb_of(uv_fb, conf=0.8, occluded=_flag(9, 10)))[0]
+    plain = TopDownPerception().perceive(frame([d]), fb_of(uv_fb, conf=0.8))[0]
+    np.testing.assert_allclose(flagged.uv_px, plain.uv_px, atol=1e-9)
+    np.testing.assert_allclose(flagged.confidence, plain.confidence, atol=1e-9)
+    np.testing.assert_allclose(flagged.cov_px2, plain.cov_px2, atol=1e-9)
+    np.testing.assert_allclose(flagged.uv_px[9], d.uv_px[9, 0], atol=1e-3)
+    # Gate off: the false flag replaces the good detection with the prediction.
+    strict = TopDownPerception(FeedbackSettings(occlusion_gate_chi2=0.0))
+    np.testing.assert_allclose(strict.perceive(frame([d]), fb_of(uv_fb, conf=0.8, occluded=_flag(9)))[0].uv_px[9],
+                               uv_fb[9], atol=1e-3)
