@@ -21,8 +21,12 @@
    top-down models do; `--detector sim-default` (or `both`, the default) also runs observe's
    default model, under which the 0.30 threshold already drops nearly all occluded joints. The
    flags' precision / recall against the sim's furniture occlusion are measured on the true joints.
+   `--occlusion-gate` sets the sensors' agreement gate (FeedbackSettings.occlusion_gate_chi2; default
+   0: every flagged joint takes the feedback). The runs repeat over `--seeds` seeds (people, their paths and the
+   detector noise differ; the furniture and the map do not): the overall figure is the mean of the
+   per-seed means, shown with the per-seed values; the other breakdowns pool the seeds' joints.
 Last line JSON: points_per_s, rays_per_s, miou, occupancy_iou, carve_s, reproj_px (the hallucinating
-detector's overall means), with details beside them.
+detector's overall means, mean over the seeds; reproj_px_seeds per seed), with details beside them.
 """
 
 from __future__ import annotations
@@ -62,7 +66,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=50.0,
                    help="simulated seconds of 1 Hz clouds (the chair moves at 20 s; 10 free readings flip a voxel)")
     p.add_argument("--persons", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the map world and the first reprojection seed")
+    p.add_argument("--seeds", type=int, default=3,
+                   help="reprojection runs over seeds seed … seed+seeds−1 (people and detector noise differ, "
+                        "the furniture does not); reproj_px is the mean of the per-seed means")
+    p.add_argument("--occlusion-gate", type=float, default=FeedbackSettings().occlusion_gate_chi2,
+                   help="χ²₂ gate below which a flagged joint's own detection agrees with the feedback and keeps "
+                        "the normal fusion (FeedbackSettings.occlusion_gate_chi2; 0: every flag takes the feedback)")
+    p.add_argument("--skip-throughput", action="store_true",
+                   help="skip the points/s and rays/s measurements (for iterating on the reprojection part)")
     p.add_argument("--frames", type=int, default=90, help="30 Hz framesets per reprojection run")
     p.add_argument("--pose-cameras", type=int, default=8, help="lab cameras in the reprojection runs")
     p.add_argument("--detector", choices=("hallucinating", "sim-default", "both"), default="both",
@@ -279,6 +291,10 @@ class JointErrors:
     furniture: list[bool]
     detected: list[bool]  # the sensor's own detector reported the joint (≥ 0.30), not only feedback
 
+    def extend(self, other: JointErrors) -> None:
+        for f in ("err_px", "joint", "hidden", "furniture", "detected"):
+            getattr(self, f).extend(getattr(other, f))
+
     def mean(self, mask: NDArray[np.bool_] | None = None) -> float | None:
         e = np.asarray(self.err_px)
         e = e if mask is None else e[mask]
@@ -291,6 +307,17 @@ class JointErrors:
                 "occluded_by_furniture": self.mean(f), "n_occluded_by_furniture": int(f.sum()),
                 "furniture_detected": self.mean(f & d), "n_furniture_detected": int((f & d).sum()),
                 "per_class": {k: self.mean(np.isin(j, v)) for k, v in JOINT_CLASSES.items()}}
+
+
+def _round(x: float) -> int | None:
+    """A throughput figure for the JSON line; None when it was not measured (--skip-throughput)."""
+    return None if np.isnan(x) else round(x)
+
+
+def _mean_of_seeds(means: list[float | None]) -> float | None:
+    """Mean of per-seed mean errors (each seed weighs the same), px."""
+    m = [v for v in means if v is not None]
+    return round(float(np.mean(m)), 3) if m else None
 
 
 def _score_joints(persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_in_image: NDArray[np.bool_],
@@ -329,12 +356,20 @@ class FlagQuality:
     n_furniture_hidden: int
 
 
+def _mean_flags(runs: list[FlagQuality]) -> FlagQuality:
+    """Flag quality over several seeds: precision / recall weighted by the seeds' hidden joint-views."""
+    w = np.array([max(1, r.n_furniture_hidden) for r in runs], dtype=np.float64)
+    avg = lambda xs: float(np.average(xs, weights=w))  # noqa: E731
+    return FlagQuality(avg([r.precision for r in runs]), avg([r.recall for r in runs]),
+                       avg([r.recall_all_hidden for r in runs]), sum(r.n_furniture_hidden for r in runs))
+
+
 def _reproj(world: FurnishedLab, args: argparse.Namespace, feedback: bool,
             vmap: SemanticVoxelMap | None) -> tuple[JointErrors, FlagQuality | None]:
     ids = sorted(world.cameras, key=lambda c: int(c.split("_")[-1]))[: args.pose_cameras]
     cameras = {cid: world.cameras[cid].model for cid in ids}
-    perception = {cid: TopDownPerception(TopDownSettings(feedback=FeedbackSettings(enabled=feedback)))
-                  for cid in ids}
+    fs = FeedbackSettings(enabled=feedback, occlusion_gate_chi2=args.occlusion_gate)
+    perception = {cid: TopDownPerception(TopDownSettings(feedback=fs)) for cid in ids}
     occlusion = None
     if vmap is not None:
         from server.mapping.occlusion import occluded  # noqa: PLC0415
@@ -389,7 +424,7 @@ def _reproj_runs(world: FurnishedLab, args: argparse.Namespace, vmap: SemanticVo
 
 def main(args: argparse.Namespace) -> int:
     world = FurnishedLab(args.persons, args.seed)
-    tp = _throughput(world)
+    tp = Throughput(*[float("nan")] * 10) if args.skip_throughput else _throughput(world)
     wire = _wire(world, 1.0)
 
     vmap = SemanticVoxelMap()
@@ -441,13 +476,27 @@ def main(args: argparse.Namespace) -> int:
         detectors["hallucinating"] = HALLUCINATING_DETECTOR
     if args.detector in ("sim-default", "both"):
         detectors["sim-default"] = NoiseModel()
-    reproj_by: dict[str, dict[str, dict[str, object]]] = {}
+    seeds = list(range(args.seed, args.seed + max(1, args.seeds)))
+    reproj_by: dict[str, dict[str, dict[str, object]]] = {}  # pooled over the seeds
+    seeds_by: dict[str, dict[str, list[float | None]]] = {}  # per seed, overall means
     flags_by: dict[str, FlagQuality] = {}
     for name, noise in detectors.items():
-        runs, flags_by[name] = _reproj_runs(FurnishedLab(args.persons, args.seed, noise=noise), args, vmap)
-        reproj_by[name] = {k: e.summary() for k, e in runs.items()}
+        pooled: dict[str, JointErrors] = {}
+        per_seed: dict[str, list[float | None]] = {}
+        flag_runs = []
+        for seed in seeds:
+            runs, flags_s = _reproj_runs(FurnishedLab(args.persons, seed, noise=noise), args, vmap)
+            flag_runs.append(flags_s)
+            for k, e in runs.items():
+                pooled.setdefault(k, JointErrors([], [], [], [], [])).extend(e)
+                per_seed.setdefault(k, []).append(e.mean())
+            print(f"reproj [{name}] seed {seed}: " + " / ".join(f"{k} {e.mean()}" for k, e in runs.items()),
+                  flush=True)
+        reproj_by[name] = {k: e.summary() for k, e in pooled.items()}
+        seeds_by[name] = per_seed
+        flags_by[name] = _mean_flags(flag_runs)
     main_detector = next(iter(reproj_by))
-    reproj = {k: v["all"] for k, v in reproj_by[main_detector].items()}
+    reproj = {k: _mean_of_seeds(v) for k, v in seeds_by[main_detector].items()}
     flags = flags_by[main_detector]
 
     print_table([
@@ -481,21 +530,27 @@ def main(args: argparse.Namespace) -> int:
         ("occlusion flags on true joints vs furniture occlusion: precision / recall",
          f"{flags.precision:.3f} / {flags.recall:.3f} ({flags.n_furniture_hidden} hidden joint-views)"),
         ("occlusion flags: recall of all hidden joints (people, own head included)", f"{flags.recall_all_hidden:.3f}"),
-        *[(f"2D error px [{det}] {run}: all / visible / behind furniture / … and detected (n)",
+        ("occlusion gate: a flagged joint's detection agreeing below this χ²₂ keeps the normal fusion (0: off)",
+         f"{args.occlusion_gate:g}"),
+        *[(f"2D error px [{det}] {run} (pooled over seeds): all / visible / behind furniture / … and detected (n)",
            f"{r['all']} / {r['visible']} / {r['occluded_by_furniture']} / {r['furniture_detected']} "
            f"({r['n']}, {r['n_occluded_by_furniture']}, {r['n_furniture_detected']})")
           for det, runs in reproj_by.items() for run, r in runs.items()],
-        *[(f"2D error px [{det}] {run} per class", " ".join(f"{c} {v}" for c, v in r["per_class"].items()))
+        *[(f"2D error px [{det}] {run}: mean of seeds {seeds} (per seed)",
+           f"{_mean_of_seeds(v)} ({' / '.join(str(x) for x in v)})")
+          for det, runs in seeds_by.items() for run, v in runs.items()],
+        *[(f"2D error px [{det}] {run} per class (pooled over seeds)",
+           " ".join(f"{c} {v}" for c, v in r["per_class"].items()))
           for det, runs in reproj_by.items() for run, r in runs.items()],
     ], "semantic voxel map, simulated lab")
-    print_summary({"points_per_s": round(tp.points_per_s), "rays_per_s": round(tp.rays_per_s),
-                   "rays_per_s_threads": round(tp.rays_per_s_threads),
-                   "rays_per_s_one_thread": round(tp.rays_per_s_one_thread),
-                   "rays_per_s_serial": round(tp.rays_per_s_serial),
-                   "rays_per_cpu_s": round(tp.rays_per_cpu_s),
-                   "rays_per_cpu_s_one_thread": round(tp.rays_per_cpu_s_one_thread),
-                   "rays_per_cpu_s_serial": round(tp.rays_per_cpu_s_serial),
-                   "points_per_s_with_carving": round(tp.points_per_s_with_carving),
+    print_summary({"points_per_s": _round(tp.points_per_s), "rays_per_s": _round(tp.rays_per_s),
+                   "rays_per_s_threads": _round(tp.rays_per_s_threads),
+                   "rays_per_s_one_thread": _round(tp.rays_per_s_one_thread),
+                   "rays_per_s_serial": _round(tp.rays_per_s_serial),
+                   "rays_per_cpu_s": _round(tp.rays_per_cpu_s),
+                   "rays_per_cpu_s_one_thread": _round(tp.rays_per_cpu_s_one_thread),
+                   "rays_per_cpu_s_serial": _round(tp.rays_per_cpu_s_serial),
+                   "points_per_s_with_carving": _round(tp.points_per_s_with_carving),
                    "bytes_per_cloud": round(wire.bytes_per_cloud), "bytes_per_point": round(wire.bytes_per_point, 2),
                    "points_per_cloud": round(wire.points_per_cloud), "miou": round(miou, 4),
                    "occupancy_iou": round(occ_iou, 4),
@@ -506,7 +561,8 @@ def main(args: argparse.Namespace) -> int:
                    "carved_share_end": {"observable": round(carving.final_share_observable, 3),
                                         "crossed": round(carving.final_share_crossed, 3),
                                         "all": round(carving.final_share_all, 3)},
-                   "reproj_px": reproj, "reproj_detector": main_detector,
+                   "reproj_px": reproj, "reproj_detector": main_detector, "reproj_seeds": seeds,
+                   "reproj_px_seeds": seeds_by, "occlusion_gate_chi2": args.occlusion_gate,
                    "reproj_px_detail": reproj_by,
                    "occlusion_flags": {"precision": round(flags.precision, 3), "recall": round(flags.recall, 3),
                                        "recall_all_hidden": round(flags.recall_all_hidden, 3)},
