@@ -88,7 +88,9 @@ def test_streams_every_frame_takes_feedback_records_and_says_bye(tmp_path: Path)
     assert backend.messages(SensorStatus), "status about every status_period_s"
     s = sensor.summary
     assert s.frames_captured == 30 and s.frames_perceived + s.frames_dropped == 30
-    assert s.frames_perceived >= 20, "an idle perception keeps up with 30 Hz (a loaded CI box may drop some)"
+    # An idle perception keeps up with 30 Hz; a loaded machine drops frames (newest wins), so only:
+    # enough were perceived for the feedback loop below.
+    assert s.frames_perceived >= 3
     assert s.link["percepts_sent"] == s.frames_perceived
     assert s.link["feedback_received"] >= s.frames_perceived - 1
     # Feedback: measured delay moved off its initial 0.10 s towards the loopback round trip.
@@ -121,7 +123,8 @@ def test_keeps_perceiving_without_a_backend_and_resumes_when_it_comes() -> None:
 
     sensor, backend = asyncio.run(scenario())
     s = sensor.summary
-    assert s.frames_perceived + s.frames_dropped == 60 and s.frames_perceived >= 40
+    # At least the 15 perceived before the backend came (35 of 60 at load 17: newest wins when late).
+    assert s.frames_perceived + s.frames_dropped == 60 and s.frames_perceived >= 15
     delivered = [p.frame_index for p in backend.messages(Percepts)]
     assert len(delivered) == s.frames_perceived and delivered == sorted(delivered)
     assert delivered[0] == 0, "percepts from before the backend came were buffered and delivered"
@@ -157,7 +160,8 @@ def test_duration_and_max_frames_stop_the_sensor() -> None:
     assert by_frames.summary.frames_perceived == 5
     # Stops by time (lower bound); the wait_for above bounds it from above without a wall-clock test.
     assert elapsed_s >= 0.3
-    assert 5 <= by_time.summary.frames_perceived <= 40
+    # Paced at 100 Hz: no more frames than its lifetime allows (a loaded machine perceives fewer).
+    assert 1 <= by_time.summary.frames_perceived <= 100 * elapsed_s + 1
 
 
 def test_feedback_delay_is_a_moving_average_from_0_1_s() -> None:
@@ -192,19 +196,22 @@ def test_a_recording_replays_into_the_same_percepts(tmp_path: Path) -> None:
     asyncio.run(record())
     original = list(iter_percepts(tmp_path / "rec.jsonl"))
 
-    async def replay() -> FakeBackend:
+    async def replay() -> tuple[FakeBackend, Sensor]:
         backend = FakeBackend(token=TOKEN)
         await backend.start()
         source = ReplaySource(tmp_path / "rec.jsonl", realtime=True)
         sensor = Sensor(settings(backend.url, encoding="json"), source, RecordedPerception())
-        await asyncio.wait_for(sensor.run(), 5.0)
+        await asyncio.wait_for(sensor.run(), 30.0)
         await backend.stop()
-        return backend
+        return backend, sensor
 
     t_start = time.time()
-    backend = asyncio.run(replay())
+    backend, sensor = asyncio.run(replay())
     replayed = backend.messages(Percepts)
-    assert len(replayed) >= len(original) // 2
+    # Every recorded frame was replayed: sent, or dropped by the sensor (newest wins) under load.
+    assert original and replayed
+    assert sensor.summary.frames_captured == len(original)
+    assert len(replayed) == sensor.summary.frames_perceived == len(original) - sensor.summary.frames_dropped
     # Replay frame k is recording line k (a frame dropped under load leaves a gap, never a mix-up).
     assert all(p.persons == original[p.frame_index].persons for p in replayed)
     start_s = replayed[0].capture_time_s - (original[replayed[0].frame_index].capture_time_s

@@ -26,6 +26,9 @@ from server.settings import Settings
 # name{labels} value — the sample line grammar of the text format (0.0.4).
 SAMPLE = re.compile(r'^([a-zA-Z_:][a-zA-Z0-9_:]*)(\{(?:[a-zA-Z_]\w*="(?:[^"\\]|\\.)*",?)*\})? (\S+)$')
 
+# CPU the busy thread uses before it is read (s): well above the /proc clock's 10 ms tick.
+SPIN_CPU_S = 0.1
+
 
 def parse(text: str) -> dict[str, float]:
     """`name{labels}` -> value; checks every line is a comment or a well-formed sample."""
@@ -103,24 +106,27 @@ def test_metrics_route(server_settings: Settings) -> None:
 
 
 def test_thread_cpu_seconds_reads_a_busy_thread_by_name() -> None:
-    stop = threading.Event()
+    stop, spun = threading.Event(), threading.Event()
 
     def spin() -> None:
         while not stop.is_set():
             sum(range(1000))
+            if time.thread_time() >= SPIN_CPU_S:
+                spun.set()
 
     thread = threading.Thread(target=spin, name="metrics-test-spin", daemon=True)
     started_s = time.monotonic()
     thread.start()
     try:
-        time.sleep(0.3)
+        # Until the thread has used SPIN_CPU_S by its own clock, however long a loaded machine takes.
+        assert spun.wait(60.0), "the spinning thread never got the CPU"
         cpu = thread_cpu_seconds(("metrics-test-spin", "not-running"))
         wall_s = time.monotonic() - started_s
     finally:
         stop.set()
         thread.join()
     assert set(cpu) == {"metrics-test-spin"}
-    # It is that thread's own clock: it ran, and a thread cannot use more CPU than the wall time it
-    # lived (a loaded machine may stretch the 0.3 s sleep, so the bound is the measured wall time).
-    assert 0.02 < cpu["metrics-test-spin"] <= wall_s + 0.01
+    # It is that thread's own clock: at least what it had used (less the clock's 10 ms tick), and a
+    # thread cannot use more CPU than the wall time it lived.
+    assert SPIN_CPU_S - 0.02 <= cpu["metrics-test-spin"] <= wall_s + 0.01
     assert thread_cpu_seconds(("metrics-test-spin",)) == {}
