@@ -17,8 +17,11 @@ from server.dashboard.synthetic import ring_cameras, walking_scene
 
 
 class RecordingSink:
-    def __init__(self, draw_s: float = 0.0, fail_on: set[int] | None = None) -> None:
+    def __init__(self, draw_s: float = 0.0, fail_on: set[int] | None = None,
+                 hold: threading.Event | None = None) -> None:
         self.draw_s = draw_s
+        self.hold = hold  # when given, a draw lasts until it is set
+        self.entered = threading.Event()
         self.fail_on = fail_on or set()
         self.frameset_ids: list[int] = []
         self.threads: set[str] = set()
@@ -30,14 +33,17 @@ class RecordingSink:
     ) -> None:
         self.percepts, self.feedback = percepts, feedback
         self.threads.add(threading.current_thread().name)
+        self.entered.set()
         time.sleep(self.draw_s)
+        if self.hold is not None:
+            self.hold.wait()
         if scene.frameset_id in self.fail_on:
             raise RuntimeError(f"bad frameset {scene.frameset_id}")
         self.frameset_ids.append(scene.frameset_id)
         self.drawn.set()
 
 
-def wait_until(predicate: Callable[[], object], timeout_s: float = 5.0) -> None:
+def wait_until(predicate: Callable[[], object], timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         if time.monotonic() > deadline:
@@ -78,19 +84,24 @@ def test_many_submits_coalesce_to_the_newest_at_the_throttled_rate(cameras: dict
 
 
 def test_submit_never_waits_for_a_slow_sink(cameras: dict[str, CameraModel]) -> None:
-    sink = RecordingSink(draw_s=0.3)
+    release = threading.Event()
+    sink = RecordingSink(hold=release)  # its draw lasts until released: a waiting submit would hang
     with running(DashboardFeeder(sink, max_rate_hz=100.0)) as feeder:
         feeder.submit(cameras, walking_scene(0, 0.0), {})
-        time.sleep(0.05)  # the sink is now mid-draw
-        worst_s = 0.0
-        for k in range(1, 200):
-            t = time.perf_counter()
-            feeder.submit(cameras, walking_scene(k, 0.0), {})
-            worst_s = max(worst_s, time.perf_counter() - t)
+        assert sink.entered.wait(30.0), "the first state was never drawn"
+
+        def submit_all() -> None:
+            for k in range(1, 200):
+                feeder.submit(cameras, walking_scene(k, 0.0), {})
+
+        producer = threading.Thread(target=submit_all)
+        producer.start()
+        producer.join(30.0)  # generous for a loaded machine; the sink is still mid-draw meanwhile
+        submitted_while_held = not producer.is_alive()
+        release.set()
+        producer.join()
         wait_until(lambda: sink.frameset_ids[-1:] == [199])
-    # A submit that waited for the sink would take the rest of its 0.3 s draw; half of that leaves
-    # room for a loaded machine's scheduling without letting a wait through.
-    assert worst_s < 0.15
+    assert submitted_while_held, "a submit waited for the sink"
     assert sink.frameset_ids == [0, 199]
 
 
@@ -106,14 +117,15 @@ def test_a_failing_update_is_counted_and_the_feeder_keeps_going(cameras: dict[st
 
 def test_stop_ends_the_thread_and_is_idempotent(cameras: dict[str, CameraModel]) -> None:
     sink = RecordingSink()
-    feeder = DashboardFeeder(sink, max_rate_hz=1.0)
+    feeder = DashboardFeeder(sink, max_rate_hz=0.01)
     feeder.start()
     feeder.submit(cameras, walking_scene(1, 0.0), {})
     wait_until(lambda: sink.frameset_ids == [1])
-    feeder.submit(cameras, walking_scene(2, 0.0), {})  # waits out the 1 s interval ...
+    feeder.submit(cameras, walking_scene(2, 0.0), {})  # waits out the 100 s interval ...
     t = time.monotonic()
     feeder.stop()  # ... which stop cuts short, dropping the pending state
-    assert time.monotonic() - t < 0.5
+    # Generous for a loaded machine, and far below the 100 s a stop that waited would take.
+    assert time.monotonic() - t < 30.0
     assert sink.frameset_ids == [1]
     assert not any(th.name == "dashboard-feeder" for th in threading.enumerate())
     feeder.stop()
