@@ -88,7 +88,7 @@ def test_a_late_source_skips_to_the_newest_instant_and_keeps_the_grid() -> None:
     second = next(frames)
     # Frames 1 and 2 were missed (a real camera would not have taken them); 3 is the newest due.
     assert second.frame_index == first.frame_index + 3 and source.skipped_frames == 2
-    assert second.capture_time_s == pytest.approx(epoch_s + second.frame_index / rate_hz)
+    assert second.capture_time_s == pytest.approx(epoch_s + second.frame_index / rate_hz, abs=1e-9)
     now_s[0] = second.capture_time_s + 1.0 / rate_hz
     third = next(frames)
     assert third.frame_index == second.frame_index + 1 and source.skipped_frames == 2, "back on pace"

@@ -91,15 +91,15 @@ def test_hello_ack_in_both_encodings_and_feedback_per_frameset(live: LiveServer)
             assert isinstance(raw_b, bytes)  # msgpack socket gets binary frames
             fb = decode(raw_b)
             assert isinstance(fb, Feedback) and fb.frameset_id == fa.frameset_id
-            assert fa.source_capture_time_s == pytest.approx(t) and fa.persons == []
-            assert fa.capture_time_s == pytest.approx(t + 0.10)  # default pipeline delay
+            assert fa.source_capture_time_s == pytest.approx(t, abs=1e-6) and fa.persons == []
+            assert fa.capture_time_s == pytest.approx(t + 0.10, abs=1e-6)  # default pipeline delay
             frameset_ids.append(fa.frameset_id)
         assert frameset_ids == sorted(set(frameset_ids))
         await b.send(encode(SensorStatus(fps=29.5, feedback_delay_s=0.04), Encoding.msgpack))
         t = t0 + 5 / 30
         await b.send(encode(percepts(5, t), Encoding.msgpack))
         fb = decode(await asyncio.wait_for(b.recv(), TIMEOUT_S))
-        assert fb.capture_time_s == pytest.approx(t + 0.04)  # predicted by the reported delay
+        assert fb.capture_time_s == pytest.approx(t + 0.04, abs=1e-6)  # predicted by the reported delay
         frameset_ids.append(fb.frameset_id)
         await asyncio.sleep(1.2)  # a falls silent; b's next view is not held back waiting for it
         await b.send(encode(percepts(6, t + 1.2), Encoding.msgpack))
