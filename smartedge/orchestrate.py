@@ -30,13 +30,9 @@ def free_port() -> int:
 def smartedge_command(*args: str) -> list[str]:
     """The `smartedge` CLI run by this interpreter (works without the console script on PATH).
 
-    `sensor` runs `python -m edge_client.cli` — the same command line and code — because the
-    `smartedge` parser imports every benchmark to build its help (the map bench pulls in numba):
-    1.4 vs 0.5 s CPU per start, measured; 16 sensors starting together kept both cores busy for
-    seconds into `bench loop`'s measurement.
+    Its parser imports only the chosen command's modules, so 16 sensors starting together cost
+    0.5 s CPU each, not 1.4 s with every benchmark's numba and onnxruntime (measured).
     """
-    if args and args[0] == "sensor":
-        return [sys.executable, "-m", "edge_client.cli", *args[1:]]
     return [sys.executable, "-m", "smartedge.cli", *args]
 
 
