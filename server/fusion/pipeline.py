@@ -94,8 +94,9 @@ class FusionSettings:
     # sensors using feedback MPJPE 91.0 → 88.9 mm, ID switches 2 → 0, 2D 5.76 → 5.71 px; sensors
     # ignoring feedback 92.5 → 92.2 mm, 4 → 2. With observe's default detector (occluded joints mostly
     # below 0.30) no gain: 92.8 mm both with feedback, 90.8 → 91.5 mm without. Detections matched
-    # their tracks 124/124, but only 12 of 98 flags were occluded in the sim's truth (first 60
-    # framesets, default detector): the flags' precision limits this, not the matching.
+    # their tracks 124/124. (That run counted 12 of 98 flags as occluded in the sim's truth; it was
+    # before the cloud outlier fix c3bfac7, and `bench map` now measures flag precision 0.97 /
+    # recall 0.91 against the furniture occlusion truth.)
     drop_occluded: bool = True
 
 
