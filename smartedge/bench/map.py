@@ -56,7 +56,7 @@ from server.mapping.raytrace import carve_rows, carve_rows_serial, use_threads
 from server.mapping.service import cloud_points
 from server.mapping.voxels import SemanticVoxelMap
 from smartedge.bench.report import print_summary, print_table
-from smartedge.bench.sim import MATCH_GATE_2D_PX, _match
+from smartedge.bench.sim import match_percepts_2d
 
 DEPTH_CAMERAS = ("cam_0", "cam_1", "cam_2", "cam_3")
 CARVED_SHARE = 0.9
@@ -328,14 +328,8 @@ def _score_joints(persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_i
     (N, 17): per percept, the detector's own top candidate passed the part threshold."""
     if not persons or len(gt_uv) == 0:
         return
-    uv = np.array([p.uv_px for p in persons], dtype=np.float64)  # (N, 17, 2)
-    valid = np.array([p.confidence for p in persons], dtype=np.float64) > 0
-    d = np.linalg.norm(gt_uv[:, None] - uv[None], axis=-1)  # (P, N, 17)
-    use = gt_in_image[:, None] & valid[None]
-    with np.errstate(invalid="ignore"):
-        cost = np.where(use.sum(-1) >= 3, np.nansum(np.where(use, d, 0), -1) / np.maximum(use.sum(-1), 1),
-                        np.inf)
-    for gi, ni in _match(cost, MATCH_GATE_2D_PX):
+    d, valid, pairs = match_percepts_2d(persons, gt_uv, gt_in_image)
+    for gi, ni in pairs:
         j = np.flatnonzero(gt_in_image[gi] & valid[ni])
         out.err_px += d[gi, ni, j].tolist()
         out.joint += j.tolist()

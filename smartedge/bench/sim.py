@@ -75,19 +75,29 @@ def _score_3d(scene: SceneState, gt_xyz: NDArray[np.float64], stats: RunStats) -
         stats.last_track[gi] = tid
 
 
-def _score_2d(persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_in_image: NDArray[np.bool_],
-              stats: RunStats) -> None:
-    """2D error of the sensor's percepts against the true projections of the persons it saw."""
-    if not persons or len(gt_uv) == 0:
-        return
-    uv = np.array([p.uv_px for p in persons], dtype=np.float64)  # (N, 17, 2)
-    valid = np.array([p.confidence for p in persons], dtype=np.float64) > 0
+def match_percepts_2d(
+    persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_in_image: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[tuple[int, int]]]:
+    """A sensor's percepts against the true projections of the persons: per-joint distances d
+    (P, N, 17) px, the percepts' valid joints (N, 17), and the (true, percept) pairs matched by mean
+    joint distance over ≥ 3 shared joints (Hungarian, MATCH_GATE_2D_PX gate)."""
+    uv = np.array([p.uv_px for p in persons], dtype=np.float64).reshape(len(persons), N_COCO, 2)
+    valid = np.array([p.confidence for p in persons], dtype=np.float64).reshape(len(persons), N_COCO) > 0
     d = np.linalg.norm(gt_uv[:, None] - uv[None], axis=-1)  # (P, N, 17)
     use = gt_in_image[:, None] & valid[None]
     with np.errstate(invalid="ignore"):
         cost = np.where(use.sum(-1) >= 3, np.nansum(np.where(use, d, 0), -1) / np.maximum(use.sum(-1), 1),
                         np.inf)
-    for gi, ni in _match(cost, MATCH_GATE_2D_PX):
+    return d, valid, _match(cost, MATCH_GATE_2D_PX)
+
+
+def _score_2d(persons: list[PersonPercept], gt_uv: NDArray[np.float64], gt_in_image: NDArray[np.bool_],
+              stats: RunStats) -> None:
+    """2D error of the sensor's percepts against the true projections of the persons it saw."""
+    if not persons or len(gt_uv) == 0:
+        return
+    d, valid, pairs = match_percepts_2d(persons, gt_uv, gt_in_image)
+    for gi, ni in pairs:
         inside = gt_in_image[gi]
         box_h = np.ptp(gt_uv[gi, inside, 1]) if inside.sum() >= 2 else 0.0
         ok = inside & valid[ni]
