@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -70,9 +71,13 @@ def run_detect(args: argparse.Namespace) -> int:
     perception = ImagePerception(ImagePipelineSettings(threads=args.threads))
     status = 0
     for path in args.images:
+        if not os.path.isfile(path):  # say so ourselves rather than through OpenCV's warning
+            print(f"{path}: no such file", file=sys.stderr)
+            status = 2
+            continue
         image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
         if image is None:
-            print(f"{path}: cannot read image", file=sys.stderr)
+            print(f"{path}: cannot read image (not an image format OpenCV decodes)", file=sys.stderr)
             status = 2
             continue
         if image.dtype != np.uint8:  # 16-bit PNGs

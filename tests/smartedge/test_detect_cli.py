@@ -43,3 +43,8 @@ def test_text_output_and_bad_file(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert run_detect(parse([str(DATA / "grace_hopper.jpg"), str(bad)])) == 2
     cap = capsys.readouterr()
     assert "1 person(s)" in cap.out and "l_shoulder" in cap.out and "cannot read" in cap.err
+
+
+def test_missing_file_is_named_as_missing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run_detect(parse([str(tmp_path / "absent.png")])) == 2
+    assert "absent.png: no such file" in capsys.readouterr().err
