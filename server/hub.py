@@ -244,7 +244,8 @@ class Hub:
 
     def running_calibration(self) -> CalibrationRunState | None:
         """The state of the calibration run now running (it is a frameset listener), else None.
-        Safe from any thread; waits for the run's lock (at most one optimisation cycle)."""
+        Safe from any thread, the event loop too: a copy of the run's latest snapshot (the engine
+        solves in the run's child process)."""
         from server.calibration.run import CalibrationRun
 
         for listener in list(self._frameset_listeners):

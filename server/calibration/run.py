@@ -1,21 +1,27 @@
-"""The live calibration job: an engine on its own thread, fed by the hub's frameset listener.
+"""The live calibration job: an engine in a child process, fed by the hub's frameset listener.
 
     run = CalibrationRun(1, hub.cameras, T_initial, settings)
     hub.add_frameset_listener(run.on_frameset)   # only enqueues, on the event loop
-    run.start()                                  # thread: filter → associate → cycles
-    run.state()                                  # CalibrationRunState snapshot (thread-safe)
-    run.stop(); run.result_extrinsics()
+    run.start()                                  # child process: filter → associate → cycles
+    run.state()                                  # CalibrationRunState of the latest snapshot
+    run.stop(); run.result_extrinsics()          # stop: the child's bundle adjustment (blocks)
 
-`process(frameset)` runs the same work synchronously (benchmarks, tests).
+GTSAM holds the GIL while it solves, so the engine must not share the server's interpreter: a
+forwarding thread sends framesets to the child (server.calibration.process) and keeps the latest
+snapshot it sends back; state() and result_extrinsics() copy that snapshot under a lock that is
+never held during a solve.
+
+`process(frameset)` runs the same work synchronously in this process (benchmarks, tests, the child).
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
-from collections.abc import Mapping
-from typing import Final
+from collections.abc import Callable, Mapping
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,15 +30,21 @@ from api.camera import CameraModel, Extrinsics
 from api.rest import CalibrationRunState, CameraCalibrationState
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import CalibrationEngine, CycleStats
+from server.calibration.process import CONTEXT, RunSnapshot, child_main
 from server.fusion.types import Frameset
 from server.logs import kv
 
 log = logging.getLogger(__name__)
 
-# Framesets waiting for the calibration thread; beyond this the oldest are dropped (a cycle can
+# Framesets waiting for the calibration process; beyond this the oldest are dropped (a cycle can
 # take longer than the frame period; calibration does not need every frameset).
 INBOX_LEN: Final = 64
 TERMINAL: Final = frozenset({"converged", "finished", "stopped", "failed", "applied"})
+POLL_S: Final = 0.1
+# stop() waits this long for the child's final bundle adjustment (10-200 s measured) before it
+# kills the child and reports the run failed (the last snapshot's poses stay available).
+STOP_TIMEOUT_S: Final = 900.0
+JOIN_S: Final = 10.0
 
 
 class RunNotReadyError(RuntimeError):
@@ -43,23 +55,32 @@ class CalibrationRun:
     def __init__(
         self, run_id: int, cameras: Mapping[str, CameraModel], T_initial: Mapping[str, NDArray[np.float64]],
         settings: CalibrationSettings | None = None, reference_camera: str | None = None,
+        engine_factory: Callable[..., Any] = CalibrationEngine,
     ) -> None:
         self.run_id = run_id
-        self.engine = CalibrationEngine(cameras, T_initial, settings, reference_camera)
+        # Here for process() and the state before the child's first snapshot; a started run's
+        # engine is the child's (built from the same arguments, so it starts identical).
+        self.engine = engine_factory(cameras, T_initial, settings, reference_camera)
+        self._child_args = (run_id, dict(cameras), dict(T_initial), settings, reference_camera, engine_factory)
         self.status = "running"
         self.error: str | None = None
         self.applied_version: int | None = None
         self.dropped_framesets = 0
+        self.child_pid: int | None = None  # pid the child reports (the engine's process)
         self._lock = threading.Lock()
         self._inbox: queue.Queue[Frameset] = queue.Queue(INBOX_LEN)
+        self._accepting = True
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._ended = threading.Event()  # the forwarder is done (final snapshot, or the child died)
+        self._forwarder: threading.Thread | None = None
+        self._child: Any = None  # multiprocessing (spawn) Process
+        self._snapshot: RunSnapshot | None = None
         self._revision = 0
 
     # feeding -----------------------------------------------------------------------------------
     def on_frameset(self, frameset: Frameset, cameras: Mapping[str, CameraModel]) -> None:
         """Hub frameset listener: enqueue only (runs on the event loop)."""
-        if self.status != "running":
+        if self.status != "running" or not self._accepting:
             return
         try:
             self._inbox.put_nowait(frameset)
@@ -93,56 +114,112 @@ class CalibrationRun:
             self.engine.finish()
             self._revision += 1
 
-    # thread ------------------------------------------------------------------------------------
+    # child process -----------------------------------------------------------------------------
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name=f"calibration-run-{self.run_id}", daemon=True)
-        self._thread.start()
+        """Start the child that owns the live engine, and the thread that feeds it."""
+        parent_conn, child_conn = CONTEXT.Pipe(duplex=True)
+        self._child = CONTEXT.Process(target=child_main, args=(child_conn, *self._child_args),
+                                      name=f"calibration-run-{self.run_id}", daemon=True)
+        self._child.start()
+        child_conn.close()  # ours is closed: the child's death shows as EOF on parent_conn
+        self._forwarder = threading.Thread(target=self._forward, args=(parent_conn,),
+                                           name=f"calibration-run-{self.run_id}", daemon=True)
+        self._forwarder.start()
 
-    def _loop(self) -> None:
-        while not self._stop.is_set() and self.status == "running":
-            try:
-                frameset = self._inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            try:
-                self.process(frameset)
-            except Exception as exc:  # report, don't kill the server
-                log.exception(kv("calibration_run_failed", run=self.run_id))
-                with self._lock:
-                    self.status, self.error = "failed", f"{type(exc).__name__}: {exc}"
+    def _forward(self, conn: Any) -> None:
+        outstanding = False  # a frameset is with the child (one at a time: the inbox drops meanwhile)
+        stop_sent = False
+        try:
+            while True:
+                if self._stop.is_set() and not stop_sent and not outstanding:
+                    conn.send(("stop",))
+                    stop_sent = True
+                waiting = outstanding or stop_sent
+                if not waiting:
+                    try:
+                        conn.send(("frameset", self._inbox.get(timeout=POLL_S)))
+                        outstanding = waiting = True
+                    except queue.Empty:
+                        pass
+                if conn.poll(POLL_S if waiting else 0):
+                    kind, snapshot = conn.recv()
+                    self._take(snapshot)
+                    if kind == "final":
+                        break
+                    outstanding = outstanding and kind != "snapshot"
+                elif not self._child.is_alive() and not conn.poll(0):
+                    raise EOFError
+        except (EOFError, OSError) as exc:
+            self._child.join(JOIN_S)
+            self._fail(f"calibration process ended unexpectedly (exit code {self._child.exitcode}): "
+                       f"{type(exc).__name__}")
+        finally:
+            conn.close()
+            self._ended.set()
+        self._child.join(JOIN_S)
+        if self._child.is_alive():
+            self._child.terminate()
+        log.info(kv("calibration_run_ended", run=self.run_id, status=self.status, pid=self.child_pid,
+                    cycles=self._snapshot.state.cycles if self._snapshot else 0))
+
+    def _take(self, snapshot: RunSnapshot) -> None:
+        with self._lock:
+            self._snapshot = snapshot
+            self.child_pid = snapshot.pid
+            if self.status != "applied":
+                self.status, self.error = snapshot.state.status, snapshot.state.error
+            self._revision += 1
+
+    def _fail(self, reason: str) -> None:
+        log.error(kv("calibration_run_failed", run=self.run_id, reason=reason))
+        with self._lock:
+            if self.status != "applied":
+                self.status, self.error = "failed", reason
+            self._revision += 1
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """Stop taking framesets and run the final bundle adjustment; returns when it is done (or
+        the child failed). Blocks: call it off the event loop."""
+        self._accepting = False
+        if self._child is None:  # never started: in this process
+            with self._lock:
+                if self.status == "running":
+                    self.status = "stopped"
+                    self.engine.finish()
                     self._revision += 1
-        log.info(kv("calibration_run_ended", run=self.run_id, status=self.status,
-                    cycles=len(self.engine.cycles)))
-
-    def stop(self) -> None:
-        """Stop taking framesets (the estimate so far stays available)."""
-        with self._lock:
-            if self.status == "running":
-                self.status = "stopped"
-                self._revision += 1
+            return
         self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(10.0)
-        with self._lock:
-            if self.status == "stopped":
-                self.engine.finish()
-                self._revision += 1
+        if not self._ended.wait(timeout_s):
+            self._child.terminate()
+            self._ended.wait(JOIN_S)
+            self._fail(f"the final bundle adjustment did not end within {timeout_s:.0f} s")
+
+    def close(self) -> None:
+        """Server shutdown: end the child now (no bundle adjustment)."""
+        self._accepting = False
+        if self._child is None:
+            return
+        self._stop.set()
+        if self._child.is_alive():
+            self._child.terminate()
+        self._ended.wait(JOIN_S)
+        self._child.join(JOIN_S)
 
     @property
     def revision(self) -> int:
-        """Increases with every processed frameset or status change (for progress streaming)."""
+        """Increases with every snapshot or status change (for progress streaming)."""
         return self._revision
 
     # results -----------------------------------------------------------------------------------
     def result_extrinsics(self) -> tuple[dict[str, Extrinsics], dict[str, str]]:
         """(extrinsics of the constrained cameras, {unconstrained camera: reason}).
         Raises RunNotReadyError before the first optimisation cycle."""
-        with self._lock:
-            if not self.engine.cycles:
-                raise RunNotReadyError("no optimisation cycle has run yet (too few person hypotheses)")
-            bad = self.engine.unconstrained()
-            poses = self.engine.poses()
-        return {sid: Extrinsics.from_matrix(T) for sid, T in poses.items() if sid not in bad}, bad
+        snapshot = self._latest()
+        if snapshot.state.cycles == 0:
+            raise RunNotReadyError("no optimisation cycle has run yet (too few person hypotheses)")
+        bad = snapshot.unconstrained
+        return {sid: Extrinsics.from_matrix(T) for sid, T in snapshot.poses_world_camera.items()
+                if sid not in bad}, dict(bad)
 
     def mark_applied(self, version: int) -> None:
         with self._lock:
@@ -150,6 +227,18 @@ class CalibrationRun:
             self._revision += 1
 
     def state(self) -> CalibrationRunState:
+        snapshot = self._latest()
+        with self._lock:
+            update = {"status": self.status, "error": self.error, "applied_version": self.applied_version}
+        return snapshot.state.model_copy(update=update)
+
+    def _latest(self) -> RunSnapshot:
+        with self._lock:
+            latest = self._snapshot
+        return latest if latest is not None else self.snapshot()
+
+    def snapshot(self) -> RunSnapshot:
+        """The state of this process's engine (in-process runs, the child, before the first snapshot)."""
         with self._lock:
             e = self.engine
             bad = e.unconstrained()
@@ -164,7 +253,7 @@ class CalibrationRun:
             ]
             last = e.cycles[-1] if e.cycles else None
             reproj = last.reproj_px_after if last is not None and np.isfinite(last.reproj_px_after) else None
-            return CalibrationRunState(
+            state = CalibrationRunState(
                 run_id=self.run_id, status=self.status, reference_camera=e.reference_camera,  # type: ignore[arg-type]
                 elapsed_s=e.elapsed_s, framesets_seen=e.framesets_seen, framesets_used=e.framesets_used,
                 hypotheses_total=e.queue.added_total, hypotheses_queued=len(e.queue),
@@ -174,6 +263,8 @@ class CalibrationRun:
                 converged_after_s=e.converged_at_s, cameras=cams, unconstrained=bad,
                 applied_version=self.applied_version, error=self.error,
             )
+            poses = e.poses() if e.cycles else {}
+            return RunSnapshot(state=state, poses_world_camera=poses, unconstrained=dict(bad), pid=os.getpid())
 
 
 class RunRegistry:
@@ -200,3 +291,8 @@ class RunRegistry:
 
     def running(self) -> CalibrationRun | None:
         return next((r for r in self._runs.values() if r.status == "running"), None)
+
+    def close(self) -> None:
+        """Server shutdown: end every run's child process."""
+        for run in self.all():
+            run.close()

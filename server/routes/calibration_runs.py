@@ -79,8 +79,8 @@ def get_run(run_id: int, registry: RegistryDep) -> CalibrationRunState:
 async def stop_run(run_id: int, hub: HubDep, registry: RegistryDep, _: AdminDep) -> CalibrationRunState:
     run = _run(registry, run_id)
     hub.remove_frameset_listener(run.on_frameset)
-    await asyncio.to_thread(run.stop)
-    return await asyncio.to_thread(run.state)
+    await asyncio.to_thread(run.stop)  # the child's final bundle adjustment: this request waits, not the loop
+    return run.state()
 
 
 @router.post("/{run_id}/apply", responses={404: {"description": "unknown run"},
@@ -99,8 +99,11 @@ async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: Reg
     if not ours:
         raise HTTPException(status.HTTP_409_CONFLICT, f"no camera is constrained: {unconstrained}")
     hub.remove_frameset_listener(run.on_frameset)
-    await asyncio.to_thread(run.stop)
-    state = await asyncio.to_thread(run.state)
+    await asyncio.to_thread(run.stop)  # the child's final bundle adjustment: this request waits, not the loop
+    ours, unconstrained = run.result_extrinsics()  # the poses after it
+    if not ours:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"no camera is constrained: {unconstrained}")
+    state = run.state()
     _, current = active_extrinsics(session)
     note = f"run {run_id}: {state.cycles} cycles, {state.hypotheses_used} hypotheses"
     if unconstrained:
@@ -127,8 +130,7 @@ async def progress(websocket: WebSocket, run_id: int) -> None:
         while True:
             if run.revision != seen:
                 seen = run.revision
-                # state() waits for a running cycle (up to ~0.5 s): off the event loop, which fusion shares
-                state = await asyncio.to_thread(run.state)
+                state = run.state()  # a copy of the child's latest snapshot: never waits for a solve
                 await websocket.send_text(state.model_dump_json())
                 if state.status in TERMINAL:
                     break

@@ -1,0 +1,22 @@
+"""A CalibrationEngine whose add_frameset waits for the test (importable by a spawned child)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from server.calibration.engine import CalibrationEngine, CycleStats
+from server.fusion.types import Frameset
+
+
+class GatedEngine(CalibrationEngine):
+    """Sets `busy`, then holds add_frameset until `release` is set (a solve the test controls)."""
+
+    def __init__(self, *args: Any, busy: Any, release: Any) -> None:
+        super().__init__(*args)
+        self.busy, self.release = busy, release
+
+    def add_frameset(self, frameset: Frameset) -> CycleStats | None:
+        self.busy.set()
+        if not self.release.wait(120.0):  # never hang a test run for good
+            raise TimeoutError("the test never released the gated engine")
+        return super().add_frameset(frameset)

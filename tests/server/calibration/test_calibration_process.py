@@ -1,0 +1,127 @@
+"""A started CalibrationRun solves in a child process: state() answers during a solve, a dead
+child fails the run, and the child's result is the in-process one."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from functools import partial
+
+import numpy as np
+import pytest
+from gated import GatedEngine
+from synthetic import perfect_frameset
+
+from api.rest import CalibrationRunState
+from edge_client.sim import World
+from server.calibration.config import CalibrationSettings
+from server.calibration.process import CONTEXT
+from server.calibration.run import CalibrationRun, RunNotReadyError
+from smartedge.bench.calib import perturb
+
+RATE_HZ = 5.0
+CAMERAS = ("cam_8", "cam_19", "cam_15", "cam_3", "cam_13")
+WAIT_S = 60.0  # only against hanging: a spawned child imports numpy and GTSAM first
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return World("lab", 2, 3)
+
+
+def _args(world: World) -> tuple[dict, dict, CalibrationSettings, str]:
+    T0 = perturb({c: world.cameras[c].T_world_camera for c in CAMERAS}, CAMERAS[0], 0.05, 2.0,
+                 np.random.default_rng(0))
+    settings = CalibrationSettings(min_queued=30, hypotheses_per_cycle=30, seed=1)
+    return {c: world.cameras[c].model for c in CAMERAS}, T0, settings, CAMERAS[0]
+
+
+def _until(condition: Callable[[], bool]) -> bool:
+    deadline = time.monotonic() + WAIT_S
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def _in_thread(call: Callable[[], object]) -> list[object]:
+    """call() on another thread; [] if it did not return within WAIT_S (so a block fails, not hangs)."""
+    out: list[object] = []
+    t = threading.Thread(target=lambda: out.append(call()), daemon=True)
+    t.start()
+    t.join(WAIT_S)
+    return out
+
+
+def test_state_answers_while_the_child_is_inside_a_solve(world: World) -> None:
+    busy, release = CONTEXT.Event(), CONTEXT.Event()
+    run = CalibrationRun(1, *_args(world), engine_factory=partial(GatedEngine, busy=busy, release=release))
+    run.start()
+    try:
+        run.on_frameset(perfect_frameset(world, CAMERAS, 0, RATE_HZ), {})
+        assert busy.wait(WAIT_S), "the child never took the frameset"
+        assert _until(lambda: run.child_pid is not None)
+        assert run.child_pid != os.getpid()  # the engine is in another process
+        answered = _in_thread(run.state)
+        assert not release.is_set()  # so the answer came while the child was still held in its solve
+        assert answered, "state() waited for the child's solve"
+        state = answered[0]
+        assert isinstance(state, CalibrationRunState)
+        assert state.status == "running" and state.framesets_seen == 0
+        revision = run.revision
+        release.set()
+        assert _until(lambda: run.state().framesets_seen == 1)
+        assert run.revision > revision
+    finally:
+        release.set()
+        run.close()
+
+
+def test_a_killed_child_fails_the_run_and_stop_returns(world: World) -> None:
+    run = CalibrationRun(1, *_args(world))
+    run.start()
+    try:
+        assert _until(lambda: run.child_pid is not None)
+        os.kill(run.child_pid, signal.SIGKILL)
+        assert _until(lambda: run.status == "failed"), run.state()
+        state = run.state()
+        assert state.status == "failed" and state.error is not None
+        assert f"exit code {-signal.SIGKILL}" in state.error
+        assert _in_thread(run.stop) == [None]  # no hang, and the failure stays
+        assert run.state().status == "failed"
+        run.on_frameset(perfect_frameset(world, CAMERAS, 0, RATE_HZ), {})  # ignored, no error
+        with pytest.raises(RunNotReadyError):
+            run.result_extrinsics()
+    finally:
+        run.close()
+
+
+def test_the_child_computes_what_process_computes(world: World) -> None:
+    framesets = [perfect_frameset(world, CAMERAS, f, RATE_HZ) for f in range(50)]
+    local = CalibrationRun(1, *_args(world))
+    for fs in framesets:
+        local.process(fs)
+    local.stop()
+    live = CalibrationRun(1, *_args(world))
+    live.start()
+    try:
+        for i, fs in enumerate(framesets):  # one at a time, so the inbox drops none
+            live.on_frameset(fs, {})
+            assert _until(lambda i=i: live.state().framesets_seen == i + 1)
+        assert live.status == "running" and live.state().cycles == len(local.engine.cycles) > 0
+        assert live.dropped_framesets == 0
+        assert _in_thread(live.stop) == [None]
+        assert live.status == "stopped"
+        ours, bad = live.result_extrinsics()
+        want, want_bad = local.result_extrinsics()
+        assert bad == want_bad and ours.keys() == want.keys()
+        for sid in ours:
+            np.testing.assert_allclose(ours[sid].matrix(), want[sid].matrix(), atol=1e-9)
+        assert live.state().model_dump(exclude={"cycle_s"}) == local.state().model_dump(exclude={"cycle_s"})
+    finally:
+        live.close()
+    assert not live._child.is_alive()  # joined, no orphan
