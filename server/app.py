@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -43,6 +44,8 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
         try:
             yield
         finally:
+            if (runs := getattr(app.state, "calibration_runs", None)) is not None:
+                await asyncio.to_thread(runs.close)  # end calibration child processes (no orphans)
             await app.state.hub.stop()
             engine.dispose()
 

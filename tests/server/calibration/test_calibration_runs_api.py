@@ -101,3 +101,24 @@ def test_run_lifecycle_apply_rollback_and_restart(server_settings: Settings) -> 
         assert c.post(f"/calibrations/{version}/activate", headers=admin).status_code == 200
     with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
         assert c.get(f"/cameras/{moved}").json()["calibration_version"] == version  # survives a restart
+
+
+def test_server_shutdown_ends_the_run_child_process(server_settings: Settings) -> None:
+    world = World("lab", 2, 3)
+    admin = _admin(server_settings)
+    with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
+        for sid in CAMERAS[:2]:
+            assert c.post("/sensors", json={"sensor_id": sid}, headers=admin).status_code == 201
+            body = {"intrinsics": world.cameras[sid].intrinsics.model_dump(),
+                    "extrinsics": Extrinsics.from_matrix(world.cameras[sid].T_world_camera).model_dump()}
+            with httpx.Client(base_url=server.base_url + "/api/v1", headers=admin) as ac:
+                assert put_camera(ac, sid, body).status_code == 200
+        r = c.post("/calibration/runs", json={"duration_s": 600, "auto_stop": False}, headers=admin)
+        assert r.status_code == 201, r.text
+        run = server._server.config.app.state.calibration_runs.get(r.json()["run_id"])
+        deadline = time.monotonic() + 60
+        while run.child_pid is None and time.monotonic() < deadline:  # the child has started
+            time.sleep(0.05)
+        assert run.child_pid is not None and run._child.is_alive()
+    assert not run._child.is_alive()  # the server's shutdown ended it
+    assert run.status != "running"
