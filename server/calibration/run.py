@@ -70,6 +70,7 @@ class CalibrationRun:
         self._lock = threading.Lock()
         self._inbox: queue.Queue[Frameset] = queue.Queue(INBOX_LEN)
         self._accepting = True
+        self._closing = False  # close(): the child's end is a shutdown, not a failure
         self._stop = threading.Event()
         self._ended = threading.Event()  # the forwarder is done (final snapshot, or the child died)
         self._forwarder: threading.Thread | None = None
@@ -151,8 +152,11 @@ class CalibrationRun:
                     raise EOFError
         except (EOFError, OSError) as exc:
             self._child.join(JOIN_S)
-            self._fail(f"calibration process ended unexpectedly (exit code {self._child.exitcode}): "
-                       f"{type(exc).__name__}")
+            if self._closing:
+                self._end("stopped", "the server shut down before the run ended")
+            else:
+                self._fail(f"calibration process ended unexpectedly (exit code {self._child.exitcode}): "
+                           f"{type(exc).__name__}")
         finally:
             conn.close()
             self._ended.set()
@@ -172,9 +176,12 @@ class CalibrationRun:
 
     def _fail(self, reason: str) -> None:
         log.error(kv("calibration_run_failed", run=self.run_id, reason=reason))
+        self._end("failed", reason)
+
+    def _end(self, status: str, reason: str) -> None:
         with self._lock:
             if self.status != "applied":
-                self.status, self.error = "failed", reason
+                self.status, self.error = status, reason
             self._revision += 1
 
     def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
@@ -199,6 +206,7 @@ class CalibrationRun:
         self._accepting = False
         if self._child is None:
             return
+        self._closing = True
         self._stop.set()
         if self._child.is_alive():
             self._child.terminate()

@@ -121,4 +121,4 @@ def test_server_shutdown_ends_the_run_child_process(server_settings: Settings) -
             time.sleep(0.05)
         assert run.child_pid is not None and run._child.is_alive()
     assert not run._child.is_alive()  # the server's shutdown ended it
-    assert run.status != "running"
+    assert run.status == "stopped" and "shut down" in (run.error or "")
