@@ -157,6 +157,9 @@ class CalibrationRun:
             else:
                 self._fail(f"calibration process ended unexpectedly (exit code {self._child.exitcode}): "
                            f"{type(exc).__name__}")
+        except Exception as exc:  # e.g. a frameset that does not pickle: fail the run, not the server
+            log.exception(kv("calibration_forwarder_failed", run=self.run_id))
+            self._fail(f"forwarding to the calibration process failed: {type(exc).__name__}: {exc}")
         finally:
             conn.close()
             self._ended.set()

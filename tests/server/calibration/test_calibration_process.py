@@ -125,3 +125,18 @@ def test_the_child_computes_what_process_computes(world: World) -> None:
     finally:
         live.close()
     assert not live._child.is_alive()  # joined, no orphan
+
+
+def test_a_frameset_that_cannot_be_sent_fails_the_run_and_ends_the_child(world: World) -> None:
+    run = CalibrationRun(1, *_args(world))
+    run.start()
+    try:
+        assert _until(lambda: run.child_pid is not None)
+        unpicklable = perfect_frameset(world, CAMERAS, 0, RATE_HZ)
+        object.__setattr__(unpicklable, "views", {"cam_8": lambda: None})
+        run.on_frameset(unpicklable, {})
+        assert _until(lambda: run.status == "failed"), run.state()
+        assert (run.error or "").startswith("forwarding to the calibration process failed")
+        assert _until(lambda: not run._child.is_alive())  # it saw its pipe close
+    finally:
+        run.close()
