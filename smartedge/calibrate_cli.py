@@ -19,6 +19,8 @@ import httpx
 
 API = "/api/v1"
 POLL_S = 0.5
+# stop and apply wait for the run's final bundle adjustment (the server gives it up to 900 s)
+FINISH_TIMEOUT_S = 960.0
 TERMINAL = {"converged", "finished", "stopped", "failed", "applied"}
 
 
@@ -71,7 +73,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         run_id = state["run_id"]
         while state["status"] not in TERMINAL:
             if deadline is not None and time.monotonic() > deadline:
-                state = client.post(f"/calibration/runs/{run_id}/stop").json()
+                print("\nstopping: the final bundle adjustment can take minutes …", file=sys.stderr, flush=True)
+                state = client.post(f"/calibration/runs/{run_id}/stop", timeout=FINISH_TIMEOUT_S).json()
                 break
             time.sleep(POLL_S)
             state = client.get(f"/calibration/runs/{run_id}").json()
@@ -88,7 +91,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
             return 1
         if args.no_apply:
             return 0
-        r = client.post(f"/calibration/runs/{run_id}/apply")
+        r = client.post(f"/calibration/runs/{run_id}/apply", timeout=FINISH_TIMEOUT_S)
         if r.status_code != 200:
             print(f"apply refused ({r.status_code}): {r.text}", file=sys.stderr)
             return 1

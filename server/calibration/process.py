@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import signal
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -55,6 +56,9 @@ def child_main(
     """Entry point of the child: an in-process CalibrationRun driven by the parent's messages."""
     from server.calibration.run import CalibrationRun
 
+    # The parent owns this process's lifetime (pipe, terminate, close): a Ctrl-C on the server's
+    # terminal reaches its whole process group, and must not end the run as a "failure" here.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     run = CalibrationRun(run_id, cameras, T_initial, settings, reference_camera, engine_factory=engine_factory)
     try:
         conn.send(("ready", run.snapshot()))

@@ -73,6 +73,7 @@ class CalibrationRun:
         self._closing = False  # close(): the child's end is a shutdown, not a failure
         self._stop = threading.Event()
         self._ended = threading.Event()  # the forwarder is done (final snapshot, or the child died)
+        self._final_received = False  # the child sent its final snapshot (the run ended as it should)
         self._forwarder: threading.Thread | None = None
         self._child: Any = None  # multiprocessing (spawn) Process
         self._snapshot: RunSnapshot | None = None
@@ -105,15 +106,24 @@ class CalibrationRun:
             elif s.duration_s is not None and self.engine.elapsed_s >= s.duration_s:
                 self.status = "finished"
             if self.status != "running":
-                self.engine.finish()
+                self._finish_engine()
             self._revision += 1
             return stats
 
     def finish(self) -> None:
         """End of the input (a replay or benchmark ran out of framesets): the final bundle adjustment."""
         with self._lock:
-            self.engine.finish()
+            self._finish_engine()
             self._revision += 1
+
+    def _finish_engine(self) -> None:
+        """The final bundle adjustment (lock held). If it fails, the run keeps its status and the online
+        filter's poses, and says why in `error`: a converged run is not turned into a failed one."""
+        try:
+            self.engine.finish()
+        except Exception as exc:
+            log.exception(kv("calibration_bundle_failed", run=self.run_id))
+            self.error = f"final bundle adjustment failed, the online estimate stands: {type(exc).__name__}: {exc}"
 
     # child process -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -146,6 +156,7 @@ class CalibrationRun:
                     kind, snapshot = conn.recv()
                     self._take(snapshot)
                     if kind == "final":
+                        self._final_received = True
                         break
                     outstanding = outstanding and kind != "snapshot"
                 elif not self._child.is_alive() and not conn.poll(0):
@@ -195,14 +206,15 @@ class CalibrationRun:
             with self._lock:
                 if self.status == "running":
                     self.status = "stopped"
-                    self.engine.finish()
+                    self._finish_engine()
                     self._revision += 1
             return
         self._stop.set()
         if not self._ended.wait(timeout_s):
             self._child.terminate()
             self._ended.wait(JOIN_S)
-            self._fail(f"the final bundle adjustment did not end within {timeout_s:.0f} s")
+            if not self._final_received:  # the final snapshot may have come in just before terminate()
+                self._fail(f"the final bundle adjustment did not end within {timeout_s:.0f} s")
 
     def close(self) -> None:
         """Server shutdown: end the child now (no bundle adjustment)."""

@@ -84,7 +84,7 @@ async def stop_run(run_id: int, hub: HubDep, registry: RegistryDep, _: AdminDep)
 
 
 @router.post("/{run_id}/apply", responses={404: {"description": "unknown run"},
-                                           409: {"description": "no result yet, or already applied"}})
+                                           409: {"description": "no result yet, already applied, or failed"}})
 async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: RegistryDep,
                     _: AdminDep) -> CalibrationVersionInfo:
     """Store the run's poses as a new active calibration version (the run stops). Unconstrained
@@ -100,6 +100,12 @@ async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: Reg
         raise HTTPException(status.HTTP_409_CONFLICT, f"no camera is constrained: {unconstrained}")
     hub.remove_frameset_listener(run.on_frameset)
     await asyncio.to_thread(run.stop)  # the child's final bundle adjustment: this request waits, not the loop
+    # Checked again after the wait (no await from here to mark_applied): a second apply of the same
+    # run that waited alongside finds it applied; a run whose process failed is not stored.
+    if run.status == "applied":
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run_id} was applied as version {run.applied_version}")
+    if run.status == "failed":
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run_id} failed: {run.error}")
     ours, unconstrained = run.result_extrinsics()  # the poses after it
     if not ours:
         raise HTTPException(status.HTTP_409_CONFLICT, f"no camera is constrained: {unconstrained}")

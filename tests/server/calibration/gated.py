@@ -20,3 +20,10 @@ class GatedEngine(CalibrationEngine):
         if not self.release.wait(120.0):  # never hang a test run for good
             raise TimeoutError("the test never released the gated engine")
         return super().add_frameset(frameset)
+
+
+class FailingBundleEngine(CalibrationEngine):
+    """An engine whose final bundle adjustment raises (a GTSAM error at the end of a good run)."""
+
+    def finish(self) -> None:
+        raise RuntimeError("indeterminant linear system")
