@@ -297,7 +297,8 @@ class FrameSync:
         frameset = Frameset(frameset_id=open_.frameset_id, capture_time_s=reference_s,
                             views=dict(views), late_sensor_ids=missing)
         self._open = None
-        self._last_first_arrival_s = open_.first_arrival_s
+        if open_.fused_time_s is None:  # a revision keeps its instant's first arrival: lateness counts from it
+            self._last_first_arrival_s = open_.first_arrival_s
         self._last_times = (self._last_times if open_.fused_time_s is not None else []) + open_.capture_times()
         self._last_fused = frozenset(fused)
         self._last_emitted_s = reference_s

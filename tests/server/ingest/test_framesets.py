@@ -322,3 +322,22 @@ def test_announced_sensor_is_waited_for_seconds_later_but_not_forever() -> None:
     sync.expect("c", 9.0)  # connects and never streams
     assert sync.active_sensors(9.0 + ANNOUNCED_TIMEOUT_S - 0.1) >= {"c"}
     assert "c" not in sync.active_sensors(9.0 + ANNOUNCED_TIMEOUT_S + 0.1)
+
+
+def test_lateness_after_a_revision_counts_from_the_instant_not_from_the_revision() -> None:
+    sync = make_sync()
+    times = [k / 30 for k in range(10)]
+    streaming(sync, ["a", "b", "c"], times)
+    t = times[-1] + 1 / 30
+    sync.add(view("a", t, t + 0.001), t + 0.001)
+    (alone,) = sync.poll(t + 0.001 + WAIT_S)  # b and c stalled: a's view goes alone
+    assert sensors_of(alone) == ["a"]
+    sync.add(view("b", t, t + 0.041), t + 0.041)  # 40 ms after a: a revision of that instant, waiting for c
+    (rev,) = sync.poll(t + 0.041 + WAIT_S)
+    assert sensors_of(rev) == ["b"]
+    sync.add(view("c", t, t + 0.056), t + 0.056)  # 55 ms after the instant's first view (15 after b's)
+    # Next instant: a and b on time, c missing. c was 55 ms late, so it is waited for max_wait, not 15 + 2 ms.
+    t2 = t + 1 / 30
+    sync.add(view("a", t2, t2 + 0.024), t2 + 0.024)
+    sync.add(view("b", t2, t2 + 0.025), t2 + 0.025)
+    assert sync.sync.deadline_s() - (T0_S + t2 + 0.024) == pytest.approx(WAIT_S, abs=1e-9)
