@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.calibration.hypotheses import Hypothesis
-from server.calibration.optimise import solve_cycle
+from server.calibration.optimise import CycleResult, solve_cycle
 from server.calibration.refine import pose_covariance
 
 # The pose prior of the bundle adjustment: wide against any plausible initial error, present only so
@@ -41,27 +41,21 @@ LANDMARK_PRIOR_SIGMA_M: Final = 10.0
 
 @dataclass(frozen=True)
 class BundleResult:
-    """Refined poses (C, 4, 4), marginal covariances (C, 6, 6) [ω, v], projection factors per camera
-    (C,), cameras sharing a landmark (C, C), mean reprojection error (px) before and after, the
-    hypotheses of the final solve and how many views were dropped as outliers; marginals_ok False
-    when the marginals could not be computed (cov is then the weak prior's, not an uncertainty)."""
+    """The last round's solve (poses, marginals, factors per camera, co-observation, its reprojection
+    error after), the mean reprojection error (px) before the first round, the hypotheses of the final
+    round and how many views were dropped as outliers."""
 
-    T_world_camera: NDArray[np.float64]
-    cov: NDArray[np.float64]
-    n_obs: NDArray[np.int64]
-    co_observed: NDArray[np.bool_]
+    solve: CycleResult
     reproj_px_before: float
-    reproj_px_after: float
     hypotheses: int
     views_dropped: int
-    marginals_ok: bool
 
 
 def outlier_views(
     view_px: NDArray[np.float64], factor: float, min_px: float
 ) -> NDArray[np.bool_]:
-    """Outlier views: view_px (V,) median reprojection error per view (px, NaN = none); True where it
-    is over max(factor × median, min_px)."""
+    """Outlier views: view_px (any shape, e.g. (H, C)) median reprojection error per view (px, NaN =
+    none); True where it is over max(factor × median, min_px)."""
     ok = np.isfinite(view_px)
     if not np.any(ok):
         return np.zeros(view_px.shape, dtype=bool)
@@ -110,5 +104,4 @@ def bundle_adjust(
             if kept is not None:
                 nxt.append(kept)
         current = nxt
-    return BundleResult(T, res.cov, res.n_obs, res.co_observed, before, res.reproj_px_after, len(current), dropped,
-                        res.marginals_ok)
+    return BundleResult(res, before, len(current), dropped)

@@ -242,7 +242,8 @@ class CalibrationEngine:
             centres = np.stack([h.centre_world_m for h in items])
             order = self.rng.permutation(len(items)).astype(np.int64)
             hyps = [items[i] for i in select_spaced(centres, order, s.bundle_hypotheses, s.min_spacing_m)]
-        res = bundle_adjust(hyps, self.T_world_camera, self.ref_index, self.focal_px, s.robust_k)
+        bundle = bundle_adjust(hyps, self.T_world_camera, self.ref_index, self.focal_px, s.robust_k)
+        res = bundle.solve
         label = components(res.co_observed | np.eye(len(self.camera_ids), dtype=bool))
         # A camera few hypotheses see is free to slide along its weak directions (the first solve, at
         # 30 s, put one 1.3 m off with a 3 px fit): it keeps the filter's estimate.
@@ -256,8 +257,8 @@ class CalibrationEngine:
         step = invert(self.T_world_camera) @ T_new
         self.T_world_camera = T_new
         stats = BundleStats(
-            time_s=time_s, wall_s=time.perf_counter() - t0, hypotheses=res.hypotheses,
-            views_dropped=res.views_dropped, reproj_px_before=res.reproj_px_before,
+            time_s=time_s, wall_s=time.perf_counter() - t0, hypotheses=bundle.hypotheses,
+            views_dropped=bundle.views_dropped, reproj_px_before=bundle.reproj_px_before,
             reproj_px_after=res.reproj_px_after,
             max_step_m=float(np.max(np.linalg.norm(step[:, :3, 3], axis=-1))),
             max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), final=final,

@@ -85,8 +85,8 @@ def test_bundle_adjustment_drops_views_of_another_person(
              if i in bad else h for i, h in enumerate(hyps)]
     res = bundle_adjust(mixed, truth, engine.ref_index, engine.focal_px, robust_k=2.0)
     assert res.views_dropped >= 15
-    pos, rot = rigid_alignment_errors(res.T_world_camera, truth)
-    seen = res.n_obs > 0
+    pos, rot = rigid_alignment_errors(res.solve.T_world_camera, truth)
+    seen = res.solve.n_obs > 0
     assert pos[seen].mean() < 0.01 and rot[seen].mean() < 0.1
 
 
