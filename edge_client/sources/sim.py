@@ -108,6 +108,8 @@ class SimSource:
         # The first grid instant at or after t0 (and not before the epoch: a future epoch is waited for).
         self._first_tick = max(0, math.ceil((start_s - self.world_epoch_s) * rate_hz - 1e-9))
         self.skipped_frames = 0
+        # Half a period: the render of frame k+1 falls between frame k's perception and k+1's instant.
+        self.render_lead_s = 0.5 / rate_hz
         self._closed = threading.Event()
 
     def capture_time_s(self, tick: int) -> float:
@@ -117,26 +119,37 @@ class SimSource:
         return self.capture_time_s(tick) - self.world_epoch_s
 
     def frames(self) -> Iterator[SourceFrame]:
+        """The frames on the grid, each delivered at its capture instant (never before).
+
+        Each frame is rendered (the world's state at its capture instant, its projection and the
+        simulated detector's output) `render_lead_s` ahead of that instant, and waits for it. A
+        camera forms its image and a detector's output comes from the image, so on a real sensor
+        none of this is the sensor daemon's work at the capture instant; done at the instant it
+        was (~1 ms of a 16-camera run's 2.2 ms per frame) on the capture → percept path that the
+        feedback latency measures, while the frames are between captures anyway. What is rendered
+        is the same: the world is a pure function of time.
+        """
         tick = self._first_tick
         prefetch = getattr(self.world, "prefetch", None)
         prefetched_end = tick
         while not self._closed.is_set():
-            wait_s = self.capture_time_s(tick) - self._clock()
-            if wait_s > 0:
-                if self._closed.wait(wait_s):
-                    return
-            else:
-                # A capture that is more than a frame late was missed (the simulator was slow):
-                # a real camera would not have taken it either.
-                behind = math.floor(-wait_s * self.nominal_rate_hz)
+            # A capture that is a frame or more late was missed (the simulator was slow): a real
+            # camera would not have taken it either.
+            late_s = self._clock() - self.capture_time_s(tick)
+            if late_s >= 1.0 / self.nominal_rate_hz:
+                behind = math.floor(late_s * self.nominal_rate_hz)
                 self.skipped_frames += behind
                 tick += behind
+            if not self._wait_until(self.capture_time_s(tick) - self.render_lead_s):
+                return
             if prefetch is not None and not tick < prefetched_end:
                 prefetch([self.sim_time_s(k) for k in range(tick, tick + PREFETCH_FRAMES)])
                 prefetched_end = tick + PREFETCH_FRAMES
             capture_time_s = self.capture_time_s(tick)
             sim_time_s = self.sim_time_s(tick)
             observation = self.world.observe(self.camera_id, sim_time_s, tick)
+            if not self._wait_until(capture_time_s):
+                return
             yield SourceFrame(
                 frame_index=tick,
                 capture_time_s=capture_time_s,
@@ -144,6 +157,11 @@ class SimSource:
                 extra={"sim_time_s": sim_time_s, "observation": observation},
             )
             tick += 1
+
+    def _wait_until(self, time_s: float) -> bool:
+        """Sleep until the clock reads `time_s`; False when closed meanwhile."""
+        wait_s = time_s - self._clock()
+        return not (wait_s > 0 and self._closed.wait(wait_s))
 
     def close(self) -> None:
         self._closed.set()

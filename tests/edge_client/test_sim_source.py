@@ -127,3 +127,33 @@ def test_real_world_frames_have_candidates() -> None:
     assert source.world.n_persons == 3
     assert all(isinstance(c, TopDownCandidates) for f in frames for c in f.payload)
     assert frames[0].extra["sim_time_s"] == pytest.approx(frames[0].capture_time_s - source.world_epoch_s)
+
+
+def test_frames_are_rendered_ahead_of_their_instant_and_delivered_at_it() -> None:
+    # A clock that only the source's waits move: each wait ends exactly at its deadline.
+    rate_hz, epoch_s = 50.0, 1000.0
+    now_s = [epoch_s + 10.0 - 0.3 / rate_hz]
+    rendered_at_s: list[float] = []
+
+    class ClockedWorld(FakeWorld):
+        def observe(self, camera_id: str, t: float, frame_index: int) -> FakeObservation:
+            rendered_at_s.append(now_s[0])
+            return super().observe(camera_id, t, frame_index)
+
+    source = SimSource("room", "cam_0", rate_hz=rate_hz, world_epoch_s=epoch_s, world=ClockedWorld(),
+                       clock=lambda: now_s[0])
+
+    def wait(timeout_s: float) -> bool:
+        now_s[0] += timeout_s
+        return False
+
+    source._closed.wait = wait  # type: ignore[method-assign]
+    frames = source.frames()
+    got = [next(frames) for _ in range(4)]
+    source.close()
+    ticks = [f.frame_index for f in got]
+    assert ticks == list(range(ticks[0], ticks[0] + 4)) and source.skipped_frames == 0
+    # The first instant was nearer than the lead: rendered at once. The others: half a period ahead.
+    assert rendered_at_s[0] == pytest.approx(epoch_s + 10.0 - 0.3 / rate_hz, abs=1e-9)
+    leads = [f.capture_time_s - r for f, r in zip(got[1:], rendered_at_s[1:], strict=True)]
+    assert leads == pytest.approx([0.5 / rate_hz] * 3, abs=1e-9)
