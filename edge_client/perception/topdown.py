@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from api.covariance import to_wire as cov_wire
 from api.joints import N_COCO
@@ -65,83 +65,125 @@ class TopDownSettings:
     crop_scale: float = CROP_SCALE
 
 
-def heatmap_px(box_px: NDArray[np.float64], crop_scale: float = CROP_SCALE) -> float:
-    """Image pixels per heatmap pixel for a person box (4,) x0, y0, x1, y1."""
-    w = max(float(box_px[2] - box_px[0]), 1.0)
-    h = max(float(box_px[3] - box_px[1]), 1.0)
-    return crop_scale * max(w / HEATMAP_W, h / HEATMAP_H)
+def heatmap_px(box_px: ArrayLike, crop_scale: float = CROP_SCALE) -> NDArray[np.float64]:
+    """Image pixels per heatmap pixel for person boxes (..., 4) x0, y0, x1, y1 → (...)."""
+    box = np.asarray(box_px, dtype=np.float64)
+    w = np.maximum(box[..., 2] - box[..., 0], 1.0)
+    h = np.maximum(box[..., 3] - box[..., 1], 1.0)
+    return crop_scale * np.maximum(w / HEATMAP_W, h / HEATMAP_H)
 
 
+def _sigma_model(box_px: ArrayLike, settings: TopDownSettings) -> CandidateSigmaModel:
+    """The candidates' σ(c) in image px for person boxes (..., 4): scales (..., 1) per person."""
+    hm = heatmap_px(box_px, settings.crop_scale)[..., None]
+    return CandidateSigmaModel(sigma1_px=settings.sigma1_hm_px * hm,  # type: ignore[arg-type]
+                               sigma_max_px=settings.feedback.sigma_cap_hm_px * hm)
 
 
-def topdown_joints(
-    det: TopDownCandidates,
-    fb: FeedbackArrays | None,
-    p: int | None,
+def _thresholded(
+    uv_px: NDArray[np.float64], score: NDArray[np.float64], cov_px2: NDArray[np.float64],
+    model: CandidateSigmaModel, settings: TopDownSettings,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Joints (..., 17) scoring below the part threshold get confidence 0 and the σ cap."""
+    ok = score >= settings.conf_threshold
+    confidence = np.where(ok, np.minimum(score, 1.0), 0.0)
+    cap = cov_iso(np.broadcast_to(model.sigma_max_px, score.shape))
+    return uv_px, confidence, np.where(ok[..., None], cov_px2, cap)
+
+
+def plain_joints(
+    box_px: NDArray[np.float64], uv_px: NDArray[np.float64], conf: NDArray[np.float64],
     settings: TopDownSettings,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """One person's keypoints from its candidates and (optionally) its matched feedback person p.
+    """Keypoints of N persons without feedback: each joint's top candidate, thresholded, with the
+    covariance of its confidence. box_px (N, 4), uv_px (N, 17, K, 2), conf (N, 17, K) →
+    uv_px (N, 17, 2), confidence (N, 17) in [0, 1] (0 = below threshold), cov_px2 (N, 17, 3)."""
+    model = _sigma_model(box_px, settings)
+    n, k = conf.shape[0], conf.shape[-1]
+    if k == 0:
+        score, uv_best = np.zeros((n, N_COCO)), np.zeros((n, N_COCO, 2))
+    else:
+        best = np.argmax(conf, axis=-1)[..., None]  # (N, 17, 1)
+        score = np.take_along_axis(conf, best, axis=-1)[..., 0]
+        uv_best = np.take_along_axis(uv_px, best[..., None], axis=-2)[..., 0, :]
+    return _thresholded(uv_best, score, cov_iso(model.sigma(score)), model, settings)
+
+
+def fused_joints(
+    det: TopDownCandidates,
+    fb: FeedbackArrays,
+    p: int,
+    settings: TopDownSettings,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One person's keypoints from its candidates and its matched feedback person p.
 
     Returns uv_px (17, 2), confidence (17,) in [0, 1] (0 = below threshold), cov_px2 (17, 3).
     """
     fs = settings.feedback
-    hm = heatmap_px(det.box_px, settings.crop_scale)
+    hm = float(heatmap_px(det.box_px, settings.crop_scale))
     model = CandidateSigmaModel(sigma1_px=settings.sigma1_hm_px * hm, sigma_max_px=fs.sigma_cap_hm_px * hm)
     uv = np.asarray(det.uv_px, dtype=np.float64).reshape(N_COCO, -1, 2)
     conf = np.asarray(det.conf, dtype=np.float64).reshape(N_COCO, -1)
     K = conf.shape[1]
     j = np.arange(N_COCO)
-    if fb is None or p is None:
-        best = np.argmax(conf, axis=1) if K else np.zeros(N_COCO, dtype=np.int64)
-        score = conf[j, best] if K else np.zeros(N_COCO)
-        uv_best = uv[j, best] if K else np.zeros((N_COCO, 2))
-        cov = cov_iso(model.sigma(score))
-    else:
-        floor_px2, cap_px = fs.floor_hm_px2 * hm**2, fs.sigma_cap_hm_px * hm
-        fused = fuse_candidates(
-            uv, conf, model.sigma(conf), fb.uv_px[p][:, None, :], fb.cov_px2[p][:, None, :],
-            fb.valid[p][:, None], fs.alpha, fs.beta, floor_px2, cap_px,
-        )
-        # A feedback peak that a detected candidate already explains is that candidate (as NMS on a
-        # fused heatmap would merge them): the detection keeps its own location, boosted. Without
-        # this the prediction replaces every nearby detection and the loop only echoes itself.
-        explained = fused.density.max(axis=1) >= EXPLAIN_DENSITY if K else np.zeros((N_COCO, 1), bool)
-        # The peak only recovers a joint the detector has no usable candidate for. Unexplained, it
-        # scores s·α (1.5 with the paper's gains) and would beat every detection that disagrees
-        # with the prediction. Measured on `bench sim` (16 cameras, 6 persons, 100 frames, the
-        # server ignoring echoed joints): MPJPE 45 → 62 → 70 mm over the run with it, 35 mm flat
-        # as without feedback with this rule.
-        detected = (conf >= settings.conf_threshold).any(axis=1) if K else np.zeros(N_COCO, bool)
-        fb_score = np.where(explained | detected[:, None], 0.0, fused.fb_score)
-        scores = np.concatenate([fused.score, fb_score], axis=1)  # (17, K+1)
-        uvs = np.concatenate([uv, fb.uv_px[p][:, None, :]], axis=1)
-        best = np.argmax(scores, axis=1)
-        score = scores[j, best]
-        uv_best = uvs[j, best]
-        # Covariance says where the point came from: a detection keeps the spread of its own
-        # (unfused) confidence — feedback re-scored it but did not move it; a recovered joint
-        # carries the prediction's projected covariance, not that of a confident detection.
-        from_fb = best == K
-        c_own = np.concatenate([conf, np.zeros((N_COCO, 1))], axis=1)[j, best]
-        fb_cov = cov_wire(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
-        cov = np.where(from_fb[:, None], fb_cov, cov_iso(model.sigma(c_own)))
-        if fs.occlusion:
-            # A flagged joint drops the detector's own top candidate and takes the feedback; with
-            # a gate (off by default, FeedbackSettings documents why) only when the two disagree,
-            # a detection agreeing under both covariances keeping the normal fusion.
-            top = np.argmax(conf, axis=1) if K else np.zeros(N_COCO, dtype=np.int64)
-            c_top = conf[j, top] if K else np.zeros(N_COCO)
-            uv_top = uv[j, top] if K else np.zeros((N_COCO, 2))
-            agree = (c_top >= settings.conf_threshold) & agrees_with_feedback(
-                uv_top, cov_iso(model.sigma(c_top)), fb.uv_px[p], fb_cov, fs.occlusion_gate_chi2)
-            occ = fb.occluded[p] & fb.valid[p] & ~agree
-            uv_best = np.where(occ[:, None], fb.uv_px[p], uv_best)
-            score = np.where(occ, fb.conf[p], score)
-            cov = np.where(occ[:, None], fb_cov, cov)
-    ok = score >= settings.conf_threshold
-    confidence = np.where(ok, np.minimum(score, 1.0), 0.0)
-    cov = np.where(ok[:, None], cov, cov_iso(np.full(N_COCO, model.sigma_max_px)))
-    return uv_best, confidence, cov
+    floor_px2, cap_px = fs.floor_hm_px2 * hm**2, fs.sigma_cap_hm_px * hm
+    fused = fuse_candidates(
+        uv, conf, model.sigma(conf), fb.uv_px[p][:, None, :], fb.cov_px2[p][:, None, :],
+        fb.valid[p][:, None], fs.alpha, fs.beta, floor_px2, cap_px,
+    )
+    # A feedback peak that a detected candidate already explains is that candidate (as NMS on a
+    # fused heatmap would merge them): the detection keeps its own location, boosted. Without
+    # this the prediction replaces every nearby detection and the loop only echoes itself.
+    explained = fused.density.max(axis=1) >= EXPLAIN_DENSITY if K else np.zeros((N_COCO, 1), bool)
+    # The peak only recovers a joint the detector has no usable candidate for. Unexplained, it
+    # scores s·α (1.5 with the paper's gains) and would beat every detection that disagrees
+    # with the prediction. Measured on `bench sim` (16 cameras, 6 persons, 100 frames, the
+    # server ignoring echoed joints): MPJPE 45 → 62 → 70 mm over the run with it, 35 mm flat
+    # as without feedback with this rule.
+    detected = (conf >= settings.conf_threshold).any(axis=1) if K else np.zeros(N_COCO, bool)
+    fb_score = np.where(explained | detected[:, None], 0.0, fused.fb_score)
+    scores = np.concatenate([fused.score, fb_score], axis=1)  # (17, K+1)
+    uvs = np.concatenate([uv, fb.uv_px[p][:, None, :]], axis=1)
+    best = np.argmax(scores, axis=1)
+    score = scores[j, best]
+    uv_best = uvs[j, best]
+    # Covariance says where the point came from: a detection keeps the spread of its own
+    # (unfused) confidence — feedback re-scored it but did not move it; a recovered joint
+    # carries the prediction's projected covariance, not that of a confident detection.
+    from_fb = best == K
+    c_own = np.concatenate([conf, np.zeros((N_COCO, 1))], axis=1)[j, best]
+    fb_cov = cov_wire(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
+    cov = np.where(from_fb[:, None], fb_cov, cov_iso(model.sigma(c_own)))
+    if fs.occlusion:
+        # A flagged joint drops the detector's own top candidate and takes the feedback; with
+        # a gate (off by default, FeedbackSettings documents why) only when the two disagree,
+        # a detection agreeing under both covariances keeping the normal fusion.
+        top = np.argmax(conf, axis=1) if K else np.zeros(N_COCO, dtype=np.int64)
+        c_top = conf[j, top] if K else np.zeros(N_COCO)
+        uv_top = uv[j, top] if K else np.zeros((N_COCO, 2))
+        agree = (c_top >= settings.conf_threshold) & agrees_with_feedback(
+            uv_top, cov_iso(model.sigma(c_top)), fb.uv_px[p], fb_cov, fs.occlusion_gate_chi2)
+        occ = fb.occluded[p] & fb.valid[p] & ~agree
+        uv_best = np.where(occ[:, None], fb.uv_px[p], uv_best)
+        score = np.where(occ, fb.conf[p], score)
+        cov = np.where(occ[:, None], fb_cov, cov)
+    return _thresholded(uv_best, score, cov, model, settings)
+
+
+def _plain_percepts(dets: Sequence[TopDownCandidates], settings: TopDownSettings) -> list[PersonPercept]:
+    """`plain_joints` over persons in batches of one candidate count K (a detector may vary it)."""
+    out: list[PersonPercept | None] = [None] * len(dets)
+    by_k: dict[int, list[int]] = {}
+    for i, det in enumerate(dets):
+        by_k.setdefault(int(np.size(det.conf)) // N_COCO, []).append(i)
+    for k, rows in by_k.items():
+        box = np.array([dets[i].box_px for i in rows], dtype=np.float64).reshape(-1, 4)
+        uv = np.array([dets[i].uv_px for i in rows], dtype=np.float64).reshape(-1, N_COCO, k, 2)
+        conf = np.array([dets[i].conf for i in rows], dtype=np.float64).reshape(-1, N_COCO, k)
+        uv_best, confidence, cov = plain_joints(box, uv, conf, settings)
+        for n, i in enumerate(rows):
+            out[i] = make_percept(dets[i].box_px, dets[i].score, uv_best[n], confidence[n], cov[n])
+    return [p for p in out if p is not None]
 
 
 class TopDownPerception:
@@ -162,9 +204,14 @@ class TopDownPerception:
         if fb is not None and dets:
             boxes = np.array([d.box_px for d in dets], dtype=np.float64)
             match = {int(i): int(p) for i, p in match_feedback(boxes, fb.box_px, fs.min_iou)}
+        # Persons without matched feedback in one batch; the matched ones fused one by one.
+        plain = iter(_plain_percepts([d for i, d in enumerate(dets) if i not in match], self.settings))
         out: list[PersonPercept] = []
         for i, det in enumerate(dets):
-            uv, conf, cov = topdown_joints(det, fb, match.get(i), self.settings)
+            if fb is None or i not in match:
+                out.append(next(plain))
+                continue
+            uv, conf, cov = fused_joints(det, fb, match[i], self.settings)
             out.append(make_percept(det.box_px, det.score, uv, conf, cov))
         if fb is not None and fs.add_unmatched:
             matched = set(match.values())
