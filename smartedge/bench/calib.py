@@ -166,6 +166,14 @@ SHELF_PASSES = 10  # replays of the 151 calibration framesets (6 s at 25 Hz, 12 
 # 2 of 19 persons of frame 451 pass the filter and the official calibration's held-out hypotheses
 # (19 in frames 451–500) reproject at a 50 px median (mostly mixed); with none, 105 at 2.9 px.
 SHELF_CROWD_GAP_PX = 0.0
+# The calibration run's keypoint confidence threshold on Shelf. OpenPose's torso confidences in the
+# reference camera ("0", fixed) sit just under the reference's 0.6 (hips: median 0.54 / 0.59): at 0.6
+# only 47 of its 441 persons of frames 300–450 pass and 20 of 283 hypotheses (6 under the run's
+# association) include it, so the whole rig's pose relative to it rested on a handful of views — the
+# final bundle's marginal σ was ≈ 4° for every other camera, and it landed 4–6° off the official
+# calibration while cameras 1–4 agreed with it to 0.3–1.1° among themselves. At 0.5: 188 of 326
+# hypotheses include it. The evaluation keeps the reference's 0.6 (the same observations as before).
+SHELF_MIN_CONFIDENCE = 0.5
 
 
 def shelf_framesets(data_dir: Path, frames: tuple[int, int]) -> tuple[dict[str, CameraModel], list[Frameset]]:
@@ -247,7 +255,8 @@ def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float, passes: i
     ids = sorted(cams)
     T_off = {sid: cams[sid].T_world_camera for sid in ids}
     T0 = perturb(T_off, ids[0], pos_m, rot_deg, np.random.default_rng([seed, 0x5E1F]))
-    run = CalibrationRun(0, cams, T0, CalibrationSettings(seed=seed, crowd_gap_px=SHELF_CROWD_GAP_PX),
+    settings = CalibrationSettings(seed=seed, crowd_gap_px=SHELF_CROWD_GAP_PX, min_confidence=SHELF_MIN_CONFIDENCE)
+    run = CalibrationRun(0, cams, T0, settings,
                          reference_camera=ids[0])
     span_s = calib_fs[-1].capture_time_s + 1.0 / 25.0
     for k in range(passes):  # replay: time keeps increasing across passes
