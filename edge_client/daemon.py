@@ -253,7 +253,8 @@ class Sensor:
                 if self._clock() >= frame.capture_time_s + period_s:
                     self.summary.frames_dropped += 1
                     continue
-                self._call_on_loop(self._maybe_start_cloud, frame)
+                if self.clouds is not None:  # else no wake-up of the loop before perceiving
+                    self._call_on_loop(self._maybe_start_cloud, frame)
                 percepts = self._perceive(frame, self.latest_feedback, self.feedback_delay.value)
                 if percepts is None:
                     continue
