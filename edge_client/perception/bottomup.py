@@ -16,11 +16,19 @@ Pipeline per frame:
    covariances is fused as if unflagged, as in topdown.py. A detection far from a flagged joint
    stays a candidate: without boxes it belongs to no person yet, and assembly decides.
 4. Affinity model. Each candidate has a membership to each feedback person: E_np for detections,
-   1 for a feedback peak of its own person. A limb's affinity is
-   A(x, y) = max(PAF(x, y), ρ·max_p m_xp·m_yp), ρ = 0.5 — below typical true PAF scores (0.6–0.9),
-   so image evidence wins, but enough to attach a recovered (occluded) joint to its own person and
-   to confirm a weak PAF between two detections the same fused person explains. Feedback peaks
-   carry no image affinity (PAF = 0).
+   1 for a feedback peak of its own person; M(x, y) = max_p m_xp·m_yp is the feedback's evidence
+   that one person holds both ends — a feedback "limb heatmap". Where the image has an affinity
+   (PAF > 0) the two are fused with the keypoints' formula, A = fuse(PAF, M) (≥ PAF, = PAF without
+   feedback), so between two limbs of similar PAF the one the feedback explains wins; and
+   A(x, y) = max(A, ρ·M), ρ = 0.5 — below typical true PAF scores (0.6–0.9), so image evidence
+   wins, but enough to attach a recovered (occluded) joint to its own person. Feedback peaks carry
+   no image affinity (PAF = 0). Why fused: OpenPose's PAF often scores a limb to another person's
+   nearby joint as high as the true one (Shelf frame 374, camera 1: knee → the neighbour's ankle
+   1.01, → its own 0.98, greedily taken); re-scoring the candidates alone does not help there,
+   because both ankles sit on a feedback joint (each on its own person's). Measured on Shelf
+   300–450 (offline loop, 3D error per Shelf joint against the ground truth, actors 1 and 3):
+   mean 52.32 mm with the max rule alone, 52.17 mm fused (50.87 mm without feedback); PCP 98.67
+   in all three.
 5. Persons are assembled greedily as OpenPose does: per limb in the file's order, connections
    sorted by affinity, each candidate used once per limb, joined to the person holding one end,
    two persons merged when a connection links them and their parts do not overlap, new persons
@@ -55,6 +63,7 @@ from edge_client.perception.feedback_fusion import (
     feedback_density_at,
     feedback_person_percept,
     fresh_feedback,
+    fuse_heatmaps,
     make_percept,
     regularised_cov,
 )
@@ -82,6 +91,7 @@ class BottomUpSettings:
     """feedback: fusion settings; heatmap_px: image px per heatmap px (floor/cap scale);
     sigma1_hm_px: σ of a c = 1 peak in heatmap px; fb_affinity: ρ of the affinity model;
     explain_threshold: overlap above which a detection explains a feedback peak;
+    fuse_affinity: image affinities fused with the feedback's same-person evidence (step 4);
     min_affinity, min_parts, min_mean_score: OpenPose assembly thresholds."""
 
     feedback: FeedbackSettings = field(default_factory=FeedbackSettings)
@@ -90,6 +100,7 @@ class BottomUpSettings:
     sigma1_hm_px: float = OPENPOSE_SIGMA1_NET_PX
     fb_affinity: float = 0.5
     explain_threshold: float = 0.5
+    fuse_affinity: bool = True
     min_affinity: float = MIN_AFFINITY
     min_parts: int = MIN_SUBSET_PARTS
     min_mean_score: float = MIN_SUBSET_MEAN_SCORE
@@ -214,8 +225,10 @@ def fuse_frame(
         A = np.zeros((len(sc_out[a]), len(sc_out[b])))
         A[: keep_idx[a].size, : keep_idx[b].size] = paf[np.ix_(keep_idx[a], keep_idx[b])]
         both = mem_out[a][:, None, :] * mem_out[b][None, :, :]  # (n_a, n_b, P)
-        fb_link = settings.fb_affinity * both.max(axis=-1, initial=0.0)
-        aff_out.append(np.maximum(A, fb_link))
+        same = both.max(axis=-1, initial=0.0)  # how surely one feedback person explains both ends
+        if settings.fuse_affinity:
+            A = np.where(A > 0, fuse_heatmaps(A, same, fs.alpha, fs.beta), 0.0)
+        aff_out.append(np.maximum(A, settings.fb_affinity * same))
     return FusedFrame(uv_out, sc_out, cov_out, fbp_out, mem_out, aff_out)
 
 

@@ -100,6 +100,32 @@ def test_hidden_feedback_person_is_added():
 
 
 
+L_KNEE_B25, L_ANKLE_B25, L_ANKLE_COCO = 13, 14, 15
+
+
+def test_feedback_resolves_a_limb_the_image_links_to_the_neighbours_joint():
+    c = two_people()
+    l = BODY25_LIMBS.index((L_KNEE_B25, L_ANKLE_B25))
+    knees = c.uv_px[L_KNEE_B25][:, 0].argsort()  # candidate index of person 0's, person 1's knee
+    ankles = c.uv_px[L_ANKLE_B25][:, 0].argsort()
+    paf = np.full((2, 2), 0.1)
+    paf[knees[0], ankles[1]] = 0.85  # person 0's knee links to person 1's ankle a little more …
+    paf[knees[0], ankles[0]] = paf[knees[1], ankles[1]] = 0.8  # … than to its own
+    c.paf[l] = paf
+    plain = by_x(BottomUpPerception().perceive(frame(c), None))
+    np.testing.assert_allclose(plain[0].uv_px[L_ANKLE_COCO], TEMPLATE[L_ANKLE_B25] + SHIFT, atol=1e-3)
+    one = feedback_for(coco_of(TEMPLATE) + 2.0)
+    other = feedback_for(coco_of(TEMPLATE + SHIFT) + 2.0)
+    both = one.model_copy(update={"persons": [*one.persons, *other.persons]})
+    fused = by_x(BottomUpPerception().perceive(frame(c), both))
+    assert len(fused) == 2
+    for p, shift in zip(fused, [np.zeros(2), SHIFT], strict=True):
+        np.testing.assert_allclose(p.uv_px[L_ANKLE_COCO], TEMPLATE[L_ANKLE_B25] + shift, atol=1e-3)
+    # The image affinity alone (the max rule) keeps the wrong limb.
+    unfused = BottomUpPerception(BottomUpSettings(fuse_affinity=False))
+    np.testing.assert_allclose(by_x(unfused.perceive(frame(c), both))[0].uv_px[L_ANKLE_COCO],
+                               TEMPLATE[L_ANKLE_B25] + SHIFT, atol=1e-3)
+
 
 def test_gated_flagged_joint_whose_detection_agrees_is_fused_as_if_unflagged():
     c = two_people()
