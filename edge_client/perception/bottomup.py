@@ -34,8 +34,20 @@ Pipeline per frame:
    two persons merged when a connection links them and their parts do not overlap, new persons
    started (not from the two redundant ear–shoulder limbs); persons with < 3 parts or a mean
    score < 0.4 dropped (OpenPose's minSubsetCnt / minSubsetScore).
-6. BODY25 → COCO-17, confidence threshold 0.30; a detected joint gets an isotropic covariance
-   from its own (unfused) confidence (σ model of `candidate_fusion` with σ₁ = 7 px at OpenPose's
+6. BODY25 → COCO-17, confidence threshold 0.30. A detected joint reports its own (unfused)
+   confidence: the fused score chose and assembled it, but it was raised by the backend's own
+   prediction, which the backend already holds (its tracks initialise and constrain the skeleton).
+   Reported, the raise counts that prediction twice, and with the paper's gains (s = 10) any
+   candidate within ~1σ of a feedback joint reaches ≥ 1: clipped to 1, every view's joint then
+   weighs the same in the triangulation and a sub-threshold candidate near another person's
+   feedback joint (Shelf 374, camera 1: the neighbour's ankle at 0.20, 80 px from the truth) is
+   triangulated at 1.0. Measured on Shelf 300–450 (offline loop, mean 3D error per Shelf joint
+   against the ground truth, actors 1 and 3, with the fused affinities of step 4): reporting the
+   fused score 52.17 mm, the own confidence where ≥ 0.30 and the fused score below 50.86 mm, the
+   own confidence always 50.67 mm (without feedback 50.87 mm; 22 joint-frames better by > 2 cm,
+   10 worse, both halves 300–375 / 376–450 better: 49.42 → 49.18, 53.70 → 53.58 mm); PCP 98.67
+   in all. `report_fused_conf` restores the fused score. A detected joint gets an isotropic
+   covariance from its own (unfused) confidence (σ model of `candidate_fusion` with σ₁ = 7 px at OpenPose's
    368 px net height: 7·776/368 ≈ 14.8 image px on Shelf), a joint taken from a feedback peak the
    feedback's covariance (the backend recognises such echoes and ignores them: server/fusion/
    echo.py); box = extent of the valid keypoints. A person assembled only from feedback peaks is
@@ -92,6 +104,7 @@ class BottomUpSettings:
     sigma1_hm_px: σ of a c = 1 peak in heatmap px; fb_affinity: ρ of the affinity model;
     explain_threshold: overlap above which a detection explains a feedback peak;
     fuse_affinity: image affinities fused with the feedback's same-person evidence (step 4);
+    report_fused_conf: a detected joint reports its fused score instead of its own (step 6);
     min_affinity, min_parts, min_mean_score: OpenPose assembly thresholds."""
 
     feedback: FeedbackSettings = field(default_factory=FeedbackSettings)
@@ -101,6 +114,7 @@ class BottomUpSettings:
     fb_affinity: float = 0.5
     explain_threshold: float = 0.5
     fuse_affinity: bool = True
+    report_fused_conf: bool = False
     min_affinity: float = MIN_AFFINITY
     min_parts: int = MIN_SUBSET_PARTS
     min_mean_score: float = MIN_SUBSET_MEAN_SCORE
@@ -142,7 +156,8 @@ class FusedFrame:
 
     uv[t]: (n_t, 2); score[t]: (n_t,) fused, unclipped; cov[t]: (n_t, 3); fb_person[t]: (n_t,)
     feedback person index of an added peak, −1 for a detection; member[t]: (n_t, P) memberships;
-    affinity[l]: (n_a, n_b) for limb l.
+    affinity[l]: (n_a, n_b) for limb l; own[t]: (n_t,) a detection's own confidence, an added
+    peak's score (what a percept reports by default, module docstring step 6).
     """
 
     uv: list[NDArray[np.float64]]
@@ -151,6 +166,7 @@ class FusedFrame:
     fb_person: list[NDArray[np.int64]]
     member: list[NDArray[np.float64]]
     affinity: list[NDArray[np.float64]]
+    own: list[NDArray[np.float64]]
 
 
 def fuse_frame(
@@ -168,7 +184,7 @@ def fuse_frame(
             uv=uv_d, score=c_d, cov=[cov_iso(model.sigma(np.minimum(c, 1.0))) for c in c_d],
             fb_person=[np.full(len(c), -1, dtype=np.int64) for c in c_d],
             member=[np.zeros((len(c), 0)) for c in c_d],
-            affinity=[np.asarray(a, dtype=np.float64) for a in cands.paf],
+            affinity=[np.asarray(a, dtype=np.float64) for a in cands.paf], own=c_d,
         )
     P = fb.n
     floor_px2, cap_px = fs.floor_hm_px2 * hm**2, fs.sigma_cap_hm_px * hm
@@ -208,7 +224,7 @@ def fuse_frame(
     add = f_valid[:T] & (~explained | occ)  # (T, P)
     sc_fb_all = np.where(occ, f_conf[:T], fused.fb_score)  # (T, P)
     cov_det_all = cov_iso(S)  # (T, N, 3)
-    uv_out, sc_out, cov_out, fbp_out, mem_out, keep_idx = [], [], [], [], [], []
+    uv_out, sc_out, cov_out, fbp_out, mem_out, own_out, keep_idx = [], [], [], [], [], [], []
     for t in range(T):
         n = len(c_d[t])
         keep = np.flatnonzero(~drop[t, :n])
@@ -219,6 +235,7 @@ def fuse_frame(
         cov_out.append(np.concatenate([cov_det_all[t, keep], cov_fb_all[t, ps]], axis=0))
         fbp_out.append(np.concatenate([np.full(keep.size, -1), ps]).astype(np.int64))
         mem_out.append(np.concatenate([E[t, keep], np.eye(P)[ps]], axis=0))
+        own_out.append(np.concatenate([c_d[t][keep], sc_fb_all[t, ps]]))
     aff_out = []
     for l, (a, b) in enumerate(cands.limbs):
         paf = np.asarray(cands.paf[l], dtype=np.float64).reshape(len(c_d[a]), len(c_d[b]))
@@ -229,7 +246,7 @@ def fuse_frame(
         if settings.fuse_affinity:
             A = np.where(A > 0, fuse_heatmaps(A, same, fs.alpha, fs.beta), 0.0)
         aff_out.append(np.maximum(A, settings.fb_affinity * same))
-    return FusedFrame(uv_out, sc_out, cov_out, fbp_out, mem_out, aff_out)
+    return FusedFrame(uv_out, sc_out, cov_out, fbp_out, mem_out, aff_out, own_out)
 
 
 def assemble_persons(
@@ -310,6 +327,7 @@ class BottomUpPerception:
         subsets = assemble_persons(ff.score, ff.affinity, cands.limbs, T, st.min_affinity,
                                    st.min_parts, st.min_mean_score)
         m = np.asarray(BODY25_TO_COCO17)
+        reported = ff.score if st.report_fused_conf else ff.own
         out: list[PersonPercept] = []
         for sub in subsets:
             idx = sub[m]  # (17,) candidate index per COCO joint
@@ -326,7 +344,7 @@ class BottomUpPerception:
             cov = cov_iso(np.full(N_COCO, st.feedback.sigma_cap_hm_px * st.heatmap_px))
             for i in np.flatnonzero(has):
                 t, c = m[i], idx[i]
-                uv[i], sc[i], cov[i] = ff.uv[t][c], ff.score[t][c], ff.cov[t][c]
+                uv[i], sc[i], cov[i] = ff.uv[t][c], reported[t][c], ff.cov[t][c]
             ok = sc >= st.conf_threshold
             conf = np.where(ok, np.minimum(sc, 1.0), 0.0)
             if not np.any(ok):

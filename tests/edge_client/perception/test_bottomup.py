@@ -81,9 +81,12 @@ def test_feedback_recovers_a_missed_joint_without_duplicating_the_person():
     p = fused[0]
     np.testing.assert_allclose(p.uv_px[L_WRIST_COCO], TEMPLATE[L_WRIST_B25] + 2.0, atol=1e-3)
     assert p.confidence[L_WRIST_COCO] > 0.3
-    # Every other joint of the person the feedback explains is raised; the other person untouched.
+    # The other joints the feedback explains report their own confidence (the raise ranked them; it
+    # is the backend's own prediction) unless the fused score is asked for; the other person untouched.
     others = [j for j in range(N_COCO) if j != L_WRIST_COCO]
-    assert np.all(np.array(p.confidence)[others] >= np.array(plain[0].confidence)[others])
+    np.testing.assert_allclose(np.array(p.confidence)[others], np.array(plain[0].confidence)[others])
+    raised = by_x(BottomUpPerception(BottomUpSettings(report_fused_conf=True)).perceive(frame(c), fb))[0]
+    assert np.all(np.array(raised.confidence)[others] > np.array(plain[0].confidence)[others])
     np.testing.assert_allclose(fused[1].confidence, plain[1].confidence)
     # Stale feedback changes nothing.
     stale = by_x(BottomUpPerception().perceive(frame(c, t=3.0), fb))
@@ -125,6 +128,19 @@ def test_feedback_resolves_a_limb_the_image_links_to_the_neighbours_joint():
     unfused = BottomUpPerception(BottomUpSettings(fuse_affinity=False))
     np.testing.assert_allclose(by_x(unfused.perceive(frame(c), both))[0].uv_px[L_ANKLE_COCO],
                                TEMPLATE[L_ANKLE_B25] + SHIFT, atol=1e-3)
+
+
+def test_a_weak_candidate_near_a_feedback_joint_is_not_reported_as_confident():
+    c = two_people()
+    c.conf[L_ANKLE_B25] = np.full(2, 0.2)  # both ankles below the part threshold
+    fb = feedback_for(coco_of(TEMPLATE) + 2.0)
+    out = by_x(BottomUpPerception().perceive(frame(c), fb))
+    # The feedback explains person 0's ankle (so no feedback peak replaces it) but the detection
+    # stays what the detector said: below the threshold, not sent.
+    assert out[0].confidence[L_ANKLE_COCO] == 0.0
+    fused = by_x(BottomUpPerception(BottomUpSettings(report_fused_conf=True)).perceive(frame(c), fb))
+    assert fused[0].confidence[L_ANKLE_COCO] == 1.0
+    np.testing.assert_allclose(fused[0].uv_px[L_ANKLE_COCO], TEMPLATE[L_ANKLE_B25], atol=1e-3)
 
 
 def test_gated_flagged_joint_whose_detection_agrees_is_fused_as_if_unflagged():
