@@ -10,6 +10,9 @@
 4. Per actor and frame with ground truth: the predicted person with the smallest mean joint error
    (over the Shelf-14 joints it has); none → all ten parts wrong.
 5. PCP (%) per actor 1–3 and their mean.
+
+Beside PCP (a pass/fail per part at half its ground-truth length, blind to any change that stays
+on one side of that line): `joint_error_mm`, the mean 3D error of the same matched persons' joints.
 """
 
 from __future__ import annotations
@@ -117,6 +120,19 @@ def mean_joint_error(pred15: NDArray[np.float64], gt15: NDArray[np.float64]) -> 
     return float(err[ok].mean()) if ok.any() else float("inf")
 
 
+def matched_prediction(
+    persons: Sequence[tuple[int, NDArray[np.float64]]], gt15: NDArray[np.float64]
+) -> NDArray[np.float64] | None:
+    """The prediction (15, 3) (`prediction_15`) with the smallest mean joint error to gt15, or None
+    when there is no person or none has a joint (step 4 of the protocol)."""
+    preds = [prediction_15(j) for _, j in persons]
+    if not preds:
+        return None
+    errs = [mean_joint_error(p, gt15) for p in preds]
+    k = int(np.argmin(errs))
+    return preds[k] if np.isfinite(errs[k]) else None
+
+
 def pcp(
     predictions: Predictions, gt: GroundTruth, actors: Iterable[int] = SCORED_ACTORS
 ) -> dict[str, float | None]:
@@ -134,16 +150,42 @@ def pcp(
                 continue
             g = persons[a]
             total += len(PARTS)
-            preds = [prediction_15(j) for _, j in predictions.get(frame, ())]
-            if not preds:
-                continue
-            errs = [mean_joint_error(p, g) for p in preds]
-            k = int(np.argmin(errs))
-            if np.isfinite(errs[k]):
-                correct += int(parts_correct(preds[k], g).sum())
+            best = matched_prediction(predictions.get(frame, ()), g)
+            if best is not None:
+                correct += int(parts_correct(best, g).sum())
         out[f"actor{a + 1}"] = 100.0 * correct / total if total else None
     vals = [v for v in out.values() if v is not None]
     out["avg"] = float(np.mean(vals)) if vals else None
+    return out
+
+
+def joint_error_mm(
+    predictions: Predictions, gt: GroundTruth, actors: Iterable[int] = SCORED_ACTORS
+) -> dict[str, float | int | None]:
+    """Mean 3D error (mm) of the Shelf-14 joints of each actor's matched prediction (as `pcp`
+    selects it), per actor ("actor1" …) and over all their joints ("all"); "missing": joints
+    without a prediction (no person, or a joint the person lacks), left out of the means. None for
+    an actor without any predicted joint.
+    """
+    out: dict[str, float | int | None] = {}
+    every: list[NDArray[np.float64]] = []
+    missing = 0
+    for a in actors:
+        errs: list[NDArray[np.float64]] = []
+        for frame, persons in gt.items():
+            if a not in persons:
+                continue
+            g = persons[a]
+            best = matched_prediction(predictions.get(frame, ()), g)
+            e = np.full(N_SHELF, np.nan) if best is None else np.linalg.norm(best[:N_SHELF] - g[:N_SHELF], axis=-1)
+            missing += int(np.isnan(e).sum())
+            errs.append(e[np.isfinite(e)])
+        got = np.concatenate(errs) if errs else np.zeros(0)
+        out[f"actor{a + 1}"] = 1e3 * float(got.mean()) if got.size else None
+        every.append(got)
+    got = np.concatenate(every) if every else np.zeros(0)
+    out["all"] = 1e3 * float(got.mean()) if got.size else None
+    out["missing"] = missing
     return out
 
 

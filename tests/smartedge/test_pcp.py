@@ -6,6 +6,7 @@ import pytest
 from api.joints import J
 from smartedge.bench.pcp import (
     coco17_to_shelf14,
+    joint_error_mm,
     load_ground_truth,
     pcp,
     pose_line,
@@ -71,6 +72,20 @@ def test_shifted_limb_and_closest_person_selection():
     assert pcp({300: [(2, far)]}, gt)["actor1"] == 0.0
     nan_person = np.full((17, 3), np.nan)
     assert pcp({300: [(3, nan_person)]}, gt)["actor1"] == 0.0
+
+
+def test_joint_error_of_the_matched_person_and_missing_joints():
+    gt = {300: {0: gt_of(coco_person()), 2: gt_of(coco_person((2, 0, 0)))}, 301: {0: gt_of(coco_person())}}
+    bad = coco_person()
+    bad[J["l_wrist"]] += [0.0, 0.0, -0.4]  # one of the 14 Shelf joints 0.4 m off
+    far = coco_person((2, 0, 0))
+    far[J["nose"]] = np.nan  # both head joints of actor 3's match unknown
+    r = joint_error_mm({300: [(1, far), (2, bad)]}, gt)  # frame 301: no person at all
+    assert r["actor1"] == pytest.approx(400.0 / 14) and r["actor2"] is None
+    assert r["actor3"] == pytest.approx(0.0, abs=1e-9)
+    assert r["all"] == pytest.approx(400.0 / 26) and r["missing"] == 14 + 2
+    # A worse match elsewhere does not change which person is scored.
+    assert joint_error_mm({300: [(2, bad), (3, coco_person((0.5, 0, 0)))]}, gt)["actor1"] == pytest.approx(400.0 / 14)
 
 
 def test_jsonl_round_trip(tmp_path):
