@@ -75,6 +75,12 @@ class CalibrationSettings:
     # associated under the 0.25 m / 10° guess put a well-seen camera 1.3–1.5 m off, while at 60 s the
     # solve took the run from 0.18–0.20 m to 0.07 m.
     archive_per_cycle: int = 10
+    # The solves re-associate archived frames instead (engine.bundle): `archive_frames_per_cycle` of
+    # the framesets that gave hypotheses since the previous cycle (at most `archive_frames_len`; 0:
+    # the sampled hypotheses instead), associated afresh before each of `bundle_rounds` solves.
+    archive_frames_per_cycle: int = 5
+    archive_frames_len: int = 2000
+    bundle_rounds: int = 2
     archive_len: int = 4000
     bundle_hypotheses: int = 600
     final_bundle_hypotheses: int = 4000

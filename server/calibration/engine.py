@@ -16,8 +16,9 @@ run's result (CalibrationRun calls finish() when the run finishes, converges or 
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,7 +28,7 @@ from server.calibration.associate import associate
 from server.calibration.bundle import bundle_adjust
 from server.calibration.checks import components, unconstrained_cameras
 from server.calibration.config import CalibrationSettings
-from server.calibration.filter import filter_frameset
+from server.calibration.filter import CalibrationDetections, filter_frameset
 from server.calibration.hypotheses import (
     Hypothesis,
     HypothesisQueue,
@@ -35,8 +36,9 @@ from server.calibration.hypotheses import (
     make_hypotheses,
     select_spaced,
 )
+from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
 from server.calibration.lie import angle_deg, invert, se3_log
-from server.calibration.optimise import solve_cycle
+from server.calibration.optimise import solve_cycle, stack_observations
 from server.calibration.refine import (
     PROCESS_SIGMA_DEG,
     PROCESS_SIGMA_M,
@@ -81,6 +83,11 @@ class BundleStats:
     max_step_m: float
     max_step_deg: float
     final: bool
+    # Re-associated solves (engine.bundle): the median reprojection (px) of the archived frames
+    # associated afresh under the estimate before / the solve's result, and whether it was taken.
+    consistency_px_before: float = float("nan")
+    consistency_px_after: float = float("nan")
+    accepted: bool = True
 
 
 class CalibrationEngine:
@@ -118,6 +125,11 @@ class CalibrationEngine:
         self.queue = HypothesisQueue(self.settings.queue_len)
         self.archive = HypothesisQueue(self.settings.archive_len)  # the bundle adjustment's sample
         self._arrived: list[Hypothesis] = []  # hypotheses since the previous cycle
+        # The final bundle's frames: a few filtered framesets per cycle, re-associated at the end
+        # under the estimate of then (not the guess of the time they arrived).
+        self.frame_archive: deque[CalibrationDetections] = deque(maxlen=self.settings.archive_frames_len)
+        self._arrived_frames: list[CalibrationDetections] = []
+        self._frame_rng = np.random.default_rng([self.settings.seed, 1])  # leaves self.rng's draws as they were
         self.bundles: list[BundleStats] = []
         self._last_bundle_s: float | None = None
         self.rng = np.random.default_rng(self.settings.seed)
@@ -153,6 +165,8 @@ class CalibrationEngine:
             self.mixed_total += sum(h.mixed for h in hyps)
             self.queue.extend(hyps)
             self._arrived.extend(hyps)
+            if hyps:
+                self._arrived_frames.append(det)
         due = self._last_cycle_s is None or t - self._last_cycle_s >= self.settings.cycle_period_s
         if due and len(self.queue) >= self.settings.min_queued:
             self._last_cycle_s = t
@@ -225,37 +239,113 @@ class CalibrationEngine:
             keep = select_spaced(centres, order, self.settings.archive_per_cycle, self.settings.min_spacing_m)
             self.archive.extend([arrived[i] for i in keep])
         self._arrived = []
+        frames = self._arrived_frames
+        if frames:
+            pick = self._frame_rng.permutation(len(frames))[: self.settings.archive_frames_per_cycle]
+            self.frame_archive.extend(frames[i] for i in np.sort(pick))
+        self._arrived_frames = []
+
+    def reassociated(self, T_world_camera: NDArray[np.float64] | None = None) -> list[Hypothesis]:
+        """The archived frames' hypotheses, associated afresh under T_world_camera (C, 4, 4; default:
+        the current estimate)."""
+        T = self.T_world_camera if T_world_camera is None else T_world_camera
+        out = []
+        for det in self.frame_archive:
+            out.extend(make_hypotheses(det, associate(det, T, self.settings), T))
+        return out
+
+    def consistency_px(self, T_world_camera: NDArray[np.float64]) -> float:
+        """Median keypoint reprojection error (px) of the archived frames associated afresh under
+        T_world_camera (C, 4, 4), each joint triangulated (DLT) and reprojected with it: a pose set
+        that fits the hypotheses it was solved on but not the people of the other frames (associated
+        under it) scores high."""
+        hyps = self.reassociated(T_world_camera)
+        if not hyps:
+            return float("inf")
+        obs = stack_observations(hyps, len(self.camera_ids))
+        P = projection_matrices(T_world_camera)
+        err = reprojection_norm(triangulate(obs.xn, obs.conf, P), obs.xn, P) * self.focal_px[None, :, None]
+        err = err[(obs.conf > 0) & np.isfinite(err)]
+        return float(np.median(err)) if err.size else float("inf")
 
     # bundle adjustment -------------------------------------------------------------------------
     def bundle(self, time_s: float, final: bool = False) -> BundleStats | None:
-        """Solve the archive's well-spread sample in one graph (bundle.py) and restart the filters from
-        its result: the poses and their marginal covariances (cameras tied to the reference only)."""
+        """Solve one graph over the run's hypotheses (bundle.py) and restart the filters from its
+        result: the poses and their marginal covariances (cameras tied to the reference only).
+
+        With archived frames (the default), the hypotheses are those frames re-associated under the
+        current estimate before each of `bundle_rounds` solves (a well-spread `bundle_hypotheses` of
+        them during the run, the newest `final_bundle_hypotheses` at the end): hypotheses associated
+        under the early, poorer estimate (another person's torso within the gate, a view missed)
+        would otherwise stay in the result. Shelf, frames 300–450 (no ground truth used): one solve
+        over the sampled hypotheses ended 0.054 m / 1.12° from the official calibration, two
+        re-associated ones 0.028 m / 0.76° (training median reprojection 2.90 → 2.80 px, official
+        2.91). The result is taken only if it explains the archived frames (consistency_px) no worse
+        than the estimate it started from: at 0.50 m / 20° (seed 2) the 60 s solve over hypotheses
+        associated under the guess took the mean error from 0.43 to 0.82 m (one camera 3 m off) and
+        the run never recovered (0.31 m at 180 s)."""
         s = self.settings
         self._last_bundle_s = time_s
-        items = self.archive.items()
-        if len(items) < s.min_queued or not self.cycles:
+        if not self.cycles:
             return None
+        if not self.frame_archive:  # the sampled hypotheses, associated when they arrived
+            items = self.archive.items()
+            if len(items) < s.min_queued:
+                return None
+            hyps = items[-s.final_bundle_hypotheses:] if final else self._spaced(items, s.bundle_hypotheses)
+            return self._commit(*self._solve_bundle(time_s, hyps, self.T_world_camera, final))
+        T, P, stats = self.T_world_camera, self.P, None
+        for _ in range(s.bundle_rounds):
+            items = self.reassociated(T)
+            hyps = items[-s.final_bundle_hypotheses:] if final else self._spaced(items, s.bundle_hypotheses)
+            if len(hyps) < s.min_queued:
+                break
+            T_c, P_c, st = self._solve_bundle(time_s, hyps, T, final, P)
+            T, P, stats = T_c, P_c, st
+        if stats is None:
+            return None
+        before, after = self.consistency_px(self.T_world_camera), self.consistency_px(T)
+        stats = replace(stats, consistency_px_before=before, consistency_px_after=after,
+                        accepted=bool(after <= before))
+        if not stats.accepted:
+            self.bundles.append(stats)
+            return stats
+        return self._commit(T, P, stats)
+
+    def _spaced(self, items: list[Hypothesis], n: int) -> list[Hypothesis]:
+        if not items:
+            return []
+        centres = np.stack([h.centre_world_m for h in items])
+        order = self.rng.permutation(len(items)).astype(np.int64)
+        return [items[i] for i in select_spaced(centres, order, n, self.settings.min_spacing_m)]
+
+    def _commit(self, T: NDArray[np.float64], P: NDArray[np.float64], stats: BundleStats) -> BundleStats:
+        self.T_world_camera, self.P = T, P
+        self.bundles.append(stats)
+        return stats
+
+    def _solve_bundle(
+        self, time_s: float, hyps: list[Hypothesis], T_start: NDArray[np.float64], final: bool,
+        P_start: NDArray[np.float64] | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], BundleStats]:
+        """One bundle solve from T_start: the new poses, covariances (P_start's where not updated) and
+        its stats; nothing committed."""
+        s = self.settings
         t0 = time.perf_counter()
-        if final:
-            hyps = items[-s.final_bundle_hypotheses:]
-        else:
-            centres = np.stack([h.centre_world_m for h in items])
-            order = self.rng.permutation(len(items)).astype(np.int64)
-            hyps = [items[i] for i in select_spaced(centres, order, s.bundle_hypotheses, s.min_spacing_m)]
-        bundle = bundle_adjust(hyps, self.T_world_camera, self.ref_index, self.focal_px, s.robust_k)
+        bundle = bundle_adjust(hyps, T_start, self.ref_index, self.focal_px, s.robust_k)
         res = bundle.solve
         label = components(res.co_observed | np.eye(len(self.camera_ids), dtype=bool))
         # A camera few hypotheses see is free to slide along its weak directions (the first solve, at
         # 30 s, put one 1.3 m off with a 3 px fit): it keeps the filter's estimate.
         upd = (res.n_obs >= s.bundle_min_factors) & (label == label[self.ref_index])
         upd[self.ref_index] = False
-        T_new = self.T_world_camera.copy()
+        T_new = T_start.copy()
         T_new[upd] = res.T_world_camera[upd]
+        P_new = (self.P if P_start is None else P_start).copy()
         if res.marginals_ok:  # else the filters keep their covariance
-            self.P[upd] = res.cov[upd]
+            P_new[upd] = res.cov[upd]
         T_new, _ = match_initial_scale(T_new, self.T_initial, self.ref_index)
         step = invert(self.T_world_camera) @ T_new
-        self.T_world_camera = T_new
         stats = BundleStats(
             time_s=time_s, wall_s=time.perf_counter() - t0, hypotheses=bundle.hypotheses,
             views_dropped=bundle.views_dropped, reproj_px_before=bundle.reproj_px_before,
@@ -263,8 +353,7 @@ class CalibrationEngine:
             max_step_m=float(np.max(np.linalg.norm(step[:, :3, 3], axis=-1))),
             max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), final=final,
         )
-        self.bundles.append(stats)
-        return stats
+        return T_new, P_new, stats
 
     def finish(self) -> BundleStats | None:
         """The run ends: the final bundle adjustment (settings.bundle_at_end), once."""
