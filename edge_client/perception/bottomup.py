@@ -46,8 +46,15 @@ Pipeline per frame:
    fused score 52.17 mm, the own confidence where ≥ 0.30 and the fused score below 50.86 mm, the
    own confidence always 50.67 mm (without feedback 50.87 mm; 22 joint-frames better by > 2 cm,
    10 worse, both halves 300–375 / 376–450 better: 49.42 → 49.18, 53.70 → 53.58 mm); PCP 98.67
-   in all. `report_fused_conf` restores the fused score. A detected joint gets an isotropic
-   covariance from its own (unfused) confidence (σ model of `candidate_fusion` with σ₁ = 7 px at OpenPose's
+   in all. `report_fused_conf` restores the fused score. A part the feedback gives to another
+   person is left out (`foreign_joints`): the assembled person's feedback identity is the feedback
+   person its parts are most explained by; a part that another feedback person explains (overlap
+   ≥ explain_threshold) and the identity does not is a neighbour's joint the greedy assembly
+   attached (Shelf 301, camera 1: one right hip between two persons, its knee and ankle taken
+   from the other person, 120 px off). Measured as above: 50.67 → 50.49 mm (29 joint-frames
+   better than without feedback by > 2 cm, 9 worse; halves 49.09 / 53.21 mm; per-view 2D joints
+   > 50 px from the truth 113 → 100, 116 without feedback); PCP 98.67. A detected joint gets an
+   isotropic covariance from its own (unfused) confidence (σ model of `candidate_fusion` with σ₁ = 7 px at OpenPose's
    368 px net height: 7·776/368 ≈ 14.8 image px on Shelf), a joint taken from a feedback peak the
    feedback's covariance (the backend recognises such echoes and ignores them: server/fusion/
    echo.py); box = extent of the valid keypoints. A person assembled only from feedback peaks is
@@ -105,6 +112,7 @@ class BottomUpSettings:
     explain_threshold: overlap above which a detection explains a feedback peak;
     fuse_affinity: image affinities fused with the feedback's same-person evidence (step 4);
     report_fused_conf: a detected joint reports its fused score instead of its own (step 6);
+    drop_foreign: parts the feedback explains as another person's are left out (step 6);
     min_affinity, min_parts, min_mean_score: OpenPose assembly thresholds."""
 
     feedback: FeedbackSettings = field(default_factory=FeedbackSettings)
@@ -115,6 +123,7 @@ class BottomUpSettings:
     explain_threshold: float = 0.5
     fuse_affinity: bool = True
     report_fused_conf: bool = False
+    drop_foreign: bool = True
     min_affinity: float = MIN_AFFINITY
     min_parts: int = MIN_SUBSET_PARTS
     min_mean_score: float = MIN_SUBSET_MEAN_SCORE
@@ -308,6 +317,26 @@ def assemble_persons(
     return np.stack([parts[k] for k in keep])
 
 
+def foreign_joints(sub: NDArray[np.int64], ff: FusedFrame, explain_threshold: float) -> NDArray[np.bool_]:
+    """Which parts of an assembled person (sub: (T,) candidate index per type, −1 = none) the
+    feedback gives to another person: the person's feedback identity is the feedback person with the
+    largest summed membership over its parts; a part is foreign when another feedback person
+    explains it (membership ≥ explain_threshold) and the identity does not. → (T,) bool."""
+    has = np.flatnonzero(sub >= 0)
+    P = ff.member[0].shape[1] if ff.member else 0
+    out = np.zeros(sub.shape, dtype=bool)
+    if P == 0 or has.size == 0:
+        return out
+    M = np.stack([ff.member[t][sub[t]] for t in has])  # (n, P)
+    total = M.sum(axis=0)
+    if total.max() <= 0:
+        return out
+    me = int(np.argmax(total))
+    others = np.delete(M, me, axis=1)
+    out[has] = (M[:, me] < explain_threshold) & (others.max(axis=1, initial=0.0) >= explain_threshold)
+    return out
+
+
 class BottomUpPerception:
     """Perception for SourceFrame.payload = BottomUpCandidates in BODY25 (Shelf replay)."""
 
@@ -345,6 +374,8 @@ class BottomUpPerception:
             for i in np.flatnonzero(has):
                 t, c = m[i], idx[i]
                 uv[i], sc[i], cov[i] = ff.uv[t][c], reported[t][c], ff.cov[t][c]
+            if fb is not None and st.drop_foreign:
+                sc = np.where(foreign_joints(sub, ff, st.explain_threshold)[m], 0.0, sc)
             ok = sc >= st.conf_threshold
             conf = np.where(ok, np.minimum(sc, 1.0), 0.0)
             if not np.any(ok):
