@@ -46,18 +46,23 @@ Pipeline per frame:
    fused score 52.17 mm, the own confidence where ≥ 0.30 and the fused score below 50.86 mm, the
    own confidence always 50.67 mm (without feedback 50.87 mm; 22 joint-frames better by > 2 cm,
    10 worse, both halves 300–375 / 376–450 better: 49.42 → 49.18, 53.70 → 53.58 mm); PCP 98.67
-   in all. `report_fused_conf` restores the fused score. A part the feedback gives to another
-   person is left out (`foreign_joints`): the assembled person's feedback identity is the feedback
-   person its parts are most explained by; a part that another feedback person explains (overlap
-   ≥ explain_threshold) and the identity does not is a neighbour's joint the greedy assembly
+   in all. `report_fused_conf` restores the fused score.
+   Optionally (`drop_foreign`, off by default) a part the feedback gives to another person is
+   left out (`foreign_joints`): the assembled person's feedback identity is the feedback person
+   its parts are most explained by; a part that another feedback person explains (overlap ≥
+   explain_threshold) and the identity does not is a neighbour's joint the greedy assembly
    attached (Shelf 301, camera 1: one right hip between two persons, its knee and ankle taken
    from the other person, 120 px off). Measured as above: 50.67 → 50.49 mm (29 joint-frames
    better than without feedback by > 2 cm, 9 worse; halves 49.09 / 53.21 mm; per-view 2D joints
-   > 50 px from the truth 113 → 100, 116 without feedback); PCP 98.67. A detected joint gets an
-   isotropic covariance from its own (unfused) confidence (σ model of `candidate_fusion` with σ₁ = 7 px at OpenPose's
-   368 px net height: 7·776/368 ≈ 14.8 image px on Shelf), a joint taken from a feedback peak the
-   feedback's covariance (the backend recognises such echoes and ignores them: server/fusion/
-   echo.py); box = extent of the valid keypoints. A person assembled only from feedback peaks is
+   > 50 px from the truth 113 → 100, 116 without feedback); PCP 98.67. Off because it can starve
+   a person the sensors see poorly: over 300–600 it lost a track for 8 framesets (458–462,
+   513–516; persons per frameset otherwise the same as without feedback) whose views kept their
+   > 8 joints only with a neighbour's leg — a wrong leg costs less than a missing person.
+   A detected joint gets an isotropic covariance from its own (unfused) confidence (σ model of
+   `candidate_fusion` with σ₁ = 7 px at OpenPose's 368 px net height: 7·776/368 ≈ 14.8 image px
+   on Shelf), a joint taken from a feedback peak the feedback's covariance (the backend
+   recognises such echoes and ignores them: server/fusion/echo.py); box = extent of the valid
+   keypoints. A person assembled only from feedback peaks is
    reported as the feedback person with scaled confidences (`feedback_person_percept`).
 """
 
@@ -123,7 +128,7 @@ class BottomUpSettings:
     explain_threshold: float = 0.5
     fuse_affinity: bool = True
     report_fused_conf: bool = False
-    drop_foreign: bool = True
+    drop_foreign: bool = False
     min_affinity: float = MIN_AFFINITY
     min_parts: int = MIN_SUBSET_PARTS
     min_mean_score: float = MIN_SUBSET_MEAN_SCORE
