@@ -2,8 +2,9 @@
 
 Binary layout: a message is a msgpack array `[type, field_1, field_2, …]` in the model's field
 order; nested models are arrays in the same way; fields marked `Packed` are raw little-endian
-bytes of their dtype (row-major). Both decoders validate through the same pydantic models, so a
-bad value is refused the same way whatever the encoding.
+bytes of their dtype (row-major). Both decoders validate by the same rules (the pydantic models and
+their ArrayField markers, api/arrays.py), so a bad value is refused the same way whatever the
+encoding; the persons of a binary message are decoded and checked as stacked arrays at once.
 """
 
 from __future__ import annotations
@@ -14,8 +15,11 @@ from typing import Any, get_args, get_origin
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, TypeAdapter
+from numpy.typing import NDArray
+from pydantic import BaseModel, TypeAdapter, ValidationError
+from pydantic_core import InitErrorDetails
 
+from api.arrays import array_field_of, models_from_arrays
 from api.messages import MESSAGE_BY_TYPE, Encoding, Message, Packed, _Msg
 
 _MESSAGE_ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
@@ -82,6 +86,21 @@ def _to_plain(model: BaseModel) -> list[Any]:
     return row
 
 
+def _packed_array(cls: type[BaseModel], name: str, packed: Packed, value: Any) -> NDArray[Any]:
+    """Packed bytes as an array (n,) or (n, cols); DecodeError when they cannot be one."""
+    if not isinstance(value, bytes):
+        raise DecodeError(f"{cls.__name__}.{name}: expected packed bytes")
+    dt = np.dtype(packed.dtype)
+    if len(value) % dt.itemsize:
+        raise DecodeError(f"{cls.__name__}.{name}: {len(value)} bytes is not a whole number of {dt.str}")
+    arr = np.frombuffer(value, dtype=dt)
+    if packed.cols:
+        if arr.size % packed.cols:
+            raise DecodeError(f"{cls.__name__}.{name}: not a multiple of {packed.cols} columns")
+        arr = arr.reshape(-1, packed.cols)
+    return arr
+
+
 def _from_plain(cls: type[BaseModel], row: Any) -> dict[str, Any]:
     spec = _spec(cls)
     if not isinstance(row, list) or len(row) != len(spec):
@@ -92,28 +111,70 @@ def _from_plain(cls: type[BaseModel], row: Any) -> dict[str, Any]:
         if value is None:
             out[name] = None
         elif packed is not None:
-            if not isinstance(value, bytes):
-                raise DecodeError(f"{cls.__name__}.{name}: expected packed bytes")
-            dt = np.dtype(packed.dtype)
-            if len(value) % dt.itemsize:
-                raise DecodeError(f"{cls.__name__}.{name}: {len(value)} bytes is not a whole number "
-                                  f"of {dt.str}")
-            arr = np.frombuffer(value, dtype=dt)
-            if packed.cols:
-                if arr.size % packed.cols:
-                    raise DecodeError(f"{cls.__name__}.{name}: not a multiple of {packed.cols} columns")
-                arr = arr.reshape(-1, packed.cols)
-            out[name] = arr.tolist()
+            arr = _packed_array(cls, name, packed, value)
+            # ArrayField fields take the array itself; plain list fields (SemanticCloud) lists.
+            out[name] = arr if array_field_of(cls.model_fields[name]) is not None else arr.tolist()
         elif nested is not None:
             if is_list:
                 if not isinstance(value, list):
                     raise DecodeError(f"{cls.__name__}.{name}: expected a list")
-                out[name] = [_from_plain(nested, v) for v in value]
+                if _has_arrays(nested):
+                    out[name] = _models_from_rows(nested, value, name)
+                else:
+                    out[name] = [_from_plain(nested, v) for v in value]
             else:
                 out[name] = _from_plain(nested, value)
         else:
             out[name] = value
     return out
+
+
+@cache
+def _has_arrays(cls: type[BaseModel]) -> bool:
+    return any(array_field_of(info) is not None for info in cls.model_fields.values())
+
+
+def _models_from_rows(cls: type[BaseModel], rows: list[Any], name: str) -> list[BaseModel]:
+    """The persons of one message at once: each array field's bytes of every row in one array, checked
+    by the same rules as one person (api/arrays.py), vectorised over the rows."""
+    spec = _spec(cls)
+    n = len(rows)
+    if n == 0:
+        return []
+    for r in rows:
+        if not isinstance(r, list) or len(r) != len(spec):
+            raise DecodeError(f"{cls.__name__}: expected {len(spec)} fields, got "
+                              f"{len(r) if isinstance(r, list) else type(r).__name__}")
+    arrays: dict[str, Any] = {}
+    scalars: dict[str, list[Any]] = {}
+    problems: list[tuple[int, str, str]] = []
+    absent: dict[str, list[bool]] = {}
+    for k, (field, packed, _, _) in enumerate(spec):
+        column = [r[k] for r in rows]
+        array = array_field_of(cls.model_fields[field])
+        if packed is None or array is None:
+            scalars[field] = column
+            continue
+        if all(v is None for v in column):
+            arrays[field] = None
+            continue
+        if array.optional and any(v is None for v in column):  # some rows without: zeros, then None
+            absent[field] = [v is None for v in column]
+            column = [bytes(np.dtype(packed.dtype).itemsize * int(np.prod(array.shape))) if v is None else v
+                      for v in column]
+        for i, v in enumerate(column):
+            part = _packed_array(cls, field, packed, v) if v is not None else None
+            if part is None or part.shape != array.shape:
+                problems.append((i, field, array.shape_text() if part is not None else "must be an array"))
+        if not problems:
+            # One concatenation and one dtype conversion per field for all rows.
+            joined = np.frombuffer(b"".join(column), dtype=packed.dtype)
+            arrays[field] = joined.reshape(n, *array.shape).astype(array.dtype)
+    if problems:
+        raise ValidationError.from_exception_data(cls.__name__, [
+            InitErrorDetails(type="value_error", loc=(name, i, field), input=None, ctx={"error": ValueError(text)})
+            for i, field, text in problems])
+    return models_from_arrays(cls, n, arrays, scalars, loc=(name,), absent=absent)
 
 
 def encode(message: _Msg, encoding: Encoding) -> str | bytes:

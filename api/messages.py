@@ -1,8 +1,10 @@
 """Every message that crosses a sensor socket, discriminated by its `type` literal.
 
-Arrays are plain lists so the JSON encoding is readable; each array field carries a `Packed`
-marker that tells the binary codec (api/codec.py) its dtype, so the binary encoding stays small
-(≈300 B per person). 2×2 covariances travel as their three unique entries (xx, xy, yy), px².
+Person arrays are numpy arrays whose rules live in an `ArrayField` marker (api/arrays.py), and
+nested lists in JSON, so the JSON encoding is readable; each array field carries a `Packed` marker
+that tells the binary codec (api/codec.py) its dtype, so the binary encoding stays small (≈300 B
+per person). Other arrays (SemanticCloud) are plain lists. 2×2 covariances travel as their three
+unique entries (xx, xy, yy), px².
 Times are seconds on the sensor's clock (`capture_time_s`) or the server's (`server_time_s`); the
 deployment keeps clocks in sync (NTP/PTP), as the published system did.
 """
@@ -14,8 +16,10 @@ from enum import StrEnum
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from api.arrays import ArrayField, models_from_arrays, psd_rows, same_fields, unordered_box
 from api.camera import Extrinsics, Intrinsics
 from api.joints import N_COCO
 from api.semantics import N_CLASSES, TOP_K_CLASSES
@@ -75,60 +79,79 @@ class _Msg(BaseModel):
     protocol_version: int = PROTOCOL_VERSION
 
 
-def _check_rows(v: list[list[float]], rows: int, cols: int, name: str) -> list[list[float]]:
-    if len(v) != rows or any(len(r) != cols for r in v):
-        raise ValueError(f"{name} must be {rows}×{cols}")
-    return v
+# The person fields' array rules, shared by every encoding (api/arrays.py).
+BOX = ArrayField((4,), rule=unordered_box, rule_text="box_px must be x0 ≤ x1 and y0 ≤ y1")
+UV = ArrayField((N_COCO, 2))
+COV = ArrayField((N_COCO, 3), rule=psd_rows, rule_text="cov_px2[{i}] is not positive semi-definite")
+UNIT = ArrayField((N_COCO,), lo=0.0, hi=1.0)
+DEPTH = ArrayField((N_COCO,), lo=0.0, hi=100.0, optional=True)
+FLAGS = ArrayField((N_COCO,), kind="bool")
+FloatArray = NDArray[np.float64]
 
 
-class PersonPercept(BaseModel):
-    """One person detected by a sensor: box, score and the 17 COCO keypoints with uncertainty."""
+class _ArrayModel(BaseModel):
+    """A message part with numpy array fields (ArrayField): equal when every field is."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
 
-    box_px: Annotated[list[Finite], Packed("<f4"), Field(min_length=4, max_length=4,
-                      description="x0, y0, x1, y1 in distorted image pixels")]
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return same_fields(self, other, tuple(type(self).model_fields))
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+class PersonPercept(_ArrayModel):
+    """One person detected by a sensor: box, score and the 17 COCO keypoints with uncertainty.
+
+    Array fields are float64 numpy arrays (nested lists in JSON); build one from arrays with
+    `from_arrays`, or all persons of a frame at once with `list_from_arrays` (same checks, vectorised).
+    """
+
+    box_px: Annotated[FloatArray, Packed("<f4"), BOX, Field(description="x0, y0, x1, y1 in distorted image pixels")]
     score: Annotated[float, Field(ge=0.0, le=1.0)]
-    uv_px: Annotated[list[list[Finite]], Packed("<f4", 2),
+    uv_px: Annotated[FloatArray, Packed("<f4", 2), UV,
                      Field(description="shape (17, 2): keypoint pixels (distorted image), COCO-17")]
-    confidence: Annotated[list[Annotated[float, Field(ge=0.0, le=1.0)]], Packed("<f2"),
+    confidence: Annotated[FloatArray, Packed("<f2"), UNIT,
                           Field(description="shape (17,): peak confidence; 0 = not detected")]
-    cov_px2: Annotated[list[list[Finite]], Packed("<f2", 3),
+    cov_px2: Annotated[FloatArray, Packed("<f2", 3), COV,
                        Field(description="shape (17, 3): 2×2 covariance as (xx, xy, yy), px²")]
-    depth_m: Annotated[list[Annotated[float, Field(ge=0.0, le=100.0)]] | None, Packed("<f2"),
+    depth_m: Annotated[FloatArray | None, Packed("<f2"), DEPTH,
                        Field(description="shape (17,): per-joint depth along +Z, m; 0 = none")] = None
-    depth_sigma_m: Annotated[list[Annotated[float, Field(ge=0.0, le=100.0)]] | None, Packed("<f2"),
+    depth_sigma_m: Annotated[FloatArray | None, Packed("<f2"), DEPTH,
                              Field(description="shape (17,): depth standard deviation, m")] = None
     local_track_id: Annotated[int, Field(ge=-1, lt=2**31)] = -1
 
-    @field_validator("uv_px")
     @classmethod
-    def _uv(cls, v: list[list[float]]) -> list[list[float]]:
-        return _check_rows(v, N_COCO, 2, "uv_px")
+    def from_arrays(
+        cls, box_px: ArrayLike, score: float, uv_px: ArrayLike, confidence: ArrayLike, cov_px2: ArrayLike,
+        depth_m: ArrayLike | None = None, depth_sigma_m: ArrayLike | None = None, local_track_id: int = -1,
+    ) -> PersonPercept:
+        """One person from arrays box (4,), uv (17, 2), confidence (17,), cov (17, 3), depth (17,);
+        the model's checks without its per-element list validation. Raises ValidationError."""
+        return cls.list_from_arrays(
+            np.asarray(box_px)[None], [score], np.asarray(uv_px)[None], np.asarray(confidence)[None],
+            np.asarray(cov_px2)[None], None if depth_m is None else np.asarray(depth_m)[None],
+            None if depth_sigma_m is None else np.asarray(depth_sigma_m)[None], [local_track_id],
+            indexed=False)[0]
 
-    @field_validator("cov_px2")
     @classmethod
-    def _cov(cls, v: list[list[float]]) -> list[list[float]]:
-        _check_rows(v, N_COCO, 3, "cov_px2")
-        for j, (xx, xy, yy) in enumerate(v):
-            # A PSD 2×2 has xx, yy ≥ 0 and xy² ≤ xx·yy; the tolerance absorbs float16 rounding.
-            if xx < 0 or yy < 0 or xy * xy > xx * yy * (1 + 5e-3) + 1e-6:
-                raise ValueError(f"cov_px2[{j}] is not positive semi-definite")
-        return v
+    def list_from_arrays(
+        cls, box_px: ArrayLike, score: ArrayLike, uv_px: ArrayLike, confidence: ArrayLike, cov_px2: ArrayLike,
+        depth_m: ArrayLike | None = None, depth_sigma_m: ArrayLike | None = None,
+        local_track_id: ArrayLike | None = None, *, indexed: bool = True,
+    ) -> list[PersonPercept]:
+        """P persons from stacked arrays: box (P, 4), score (P,), uv (P, 17, 2), confidence (P, 17),
+        cov (P, 17, 3), depth and its σ (P, 17) or None, local_track_id (P,) or None (all -1).
 
-    @field_validator("confidence", "depth_m", "depth_sigma_m")
-    @classmethod
-    def _len17(cls, v: list[float] | None) -> list[float] | None:
-        if v is not None and len(v) != N_COCO:
-            raise ValueError(f"must have {N_COCO} entries")
-        return v
-
-    @field_validator("box_px")
-    @classmethod
-    def _box(cls, v: list[float]) -> list[float]:
-        if v[2] < v[0] or v[3] < v[1]:
-            raise ValueError("box_px must be x0 ≤ x1 and y0 ≤ y1")
-        return v
+        Checked at once over all persons; raises ValidationError naming person and field
+        (loc (i, field)). Each person holds row views of the stacked float64 arrays."""
+        arrays = {"box_px": box_px, "uv_px": uv_px, "confidence": confidence, "cov_px2": cov_px2,
+                  "depth_m": depth_m, "depth_sigma_m": depth_sigma_m}
+        n = len(np.asarray(score).reshape(-1))
+        scalars = {"score": score, "local_track_id": [-1] * n if local_track_id is None else local_track_id}
+        return models_from_arrays(cls, n, arrays, scalars, indexed=indexed)
 
 
 class Hello(_Msg):
@@ -172,35 +195,20 @@ class Percepts(_Msg):
         default=-1, description="frame number of the recording being replayed (Shelf frame), -1 live")
 
 
-class FeedbackPerson(BaseModel):
-    """One fused person as the receiving sensor should see it at `Feedback.capture_time_s`."""
+class FeedbackPerson(_ArrayModel):
+    """One fused person as the receiving sensor should see it at `Feedback.capture_time_s`.
 
-    model_config = ConfigDict(extra="forbid")
+    Array fields are numpy arrays (nested lists in JSON)."""
 
     track_id: Annotated[int, Field(ge=0, lt=2**31)]
-    box_px: Annotated[list[Finite], Packed("<f4"), Field(min_length=4, max_length=4)]
-    uv_px: Annotated[list[list[Finite]], Packed("<f4", 2), Field(description="shape (17, 2), distorted px")]
-    cov_px2: Annotated[list[list[Finite]], Packed("<f2", 3), Field(description="shape (17, 3): xx, xy, yy")]
-    confidence: Annotated[list[Annotated[float, Field(ge=0.0, le=1.0)]], Packed("<f2"),
+    box_px: Annotated[FloatArray, Packed("<f4"), ArrayField((4,))]
+    uv_px: Annotated[FloatArray, Packed("<f4", 2), UV, Field(description="shape (17, 2), distorted px")]
+    cov_px2: Annotated[FloatArray, Packed("<f2", 3), ArrayField((N_COCO, 3)),
+                       Field(description="shape (17, 3): xx, xy, yy")]
+    confidence: Annotated[FloatArray, Packed("<f2"), UNIT,
                           Field(description="shape (17,): fused confidence; 0 = no estimate")]
-    occluded: Annotated[list[bool], Packed("|b1"), Field(description="shape (17,): ray blocked by the map")]
-
-    @field_validator("uv_px")
-    @classmethod
-    def _uv(cls, v: list[list[float]]) -> list[list[float]]:
-        return _check_rows(v, N_COCO, 2, "uv_px")
-
-    @field_validator("cov_px2")
-    @classmethod
-    def _cov(cls, v: list[list[float]]) -> list[list[float]]:
-        return _check_rows(v, N_COCO, 3, "cov_px2")
-
-    @field_validator("confidence", "occluded")
-    @classmethod
-    def _len17(cls, v: list) -> list:  # type: ignore[type-arg]
-        if len(v) != N_COCO:
-            raise ValueError(f"must have {N_COCO} entries")
-        return v
+    occluded: Annotated[NDArray[np.bool_], Packed("|b1"), FLAGS,
+                        Field(description="shape (17,): ray blocked by the map")]
 
 
 class Feedback(_Msg):

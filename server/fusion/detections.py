@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from itertools import chain
 from typing import Final
 
 import numpy as np
@@ -91,12 +90,9 @@ def _undistort_jacobian(
     return inv / (A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0])[..., None, None]
 
 
-def _floats(rows: list[list[float]] | list[list[list[float]]], shape: tuple[int, ...]) -> NDArray[np.float64]:
-    """Nested lists of floats -> array of `shape` (np.fromiter is ~3× faster than np.array here)."""
-    flat = rows
-    for _ in range(len(shape) - 1):
-        flat = chain.from_iterable(flat)  # type: ignore[assignment]
-    return np.fromiter(flat, dtype=np.float64, count=int(np.prod(shape))).reshape(shape)
+def _stacked(rows: list[NDArray[np.float64]], shape: tuple[int, ...]) -> NDArray[np.float64]:
+    """Per-person arrays (the messages' ArrayField fields) stacked -> array of `shape`."""
+    return np.stack(rows).astype(np.float64, copy=False) if rows else np.zeros(shape)
 
 
 def stack_detections(frameset: Frameset, cameras: Mapping[str, CameraModel]) -> Detections:
@@ -108,15 +104,15 @@ def stack_detections(frameset: Frameset, cameras: Mapping[str, CameraModel]) -> 
     P = np.stack([c.P_norm for c in cams]) if cams else np.zeros((0, 3, 4))
     times = np.array([frameset.views[s].percepts.capture_time_s for s in sensor_ids], dtype=np.float64)
     view = np.array([v for v, _ in persons], dtype=np.int64)
-    uv = _floats([p.uv_px for _, p in persons], (N, N_COCO, 2))
-    c = _floats([p.cov_px2 for _, p in persons], (N, N_COCO, 3))
-    conf = _floats([p.confidence for _, p in persons], (N, N_COCO))
-    zero = [0.0] * N_COCO
+    uv = _stacked([p.uv_px for _, p in persons], (N, N_COCO, 2))
+    c = _stacked([p.cov_px2 for _, p in persons], (N, N_COCO, 3))
+    conf = _stacked([p.confidence for _, p in persons], (N, N_COCO))
     if any(p.depth_m is not None or p.depth_sigma_m is not None for _, p in persons):
-        depth = _floats([p.depth_m if p.depth_m is not None else zero for _, p in persons], (N, N_COCO))
-        depth_sigma = _floats([p.depth_sigma_m if p.depth_sigma_m is not None else zero
-                               for _, p in persons], (N, N_COCO))
-    else:  # no sensor sent depth (the common case): skip flattening N rows of zeros twice
+        zero = np.zeros(N_COCO)
+        depth = _stacked([p.depth_m if p.depth_m is not None else zero for _, p in persons], (N, N_COCO))
+        depth_sigma = _stacked([p.depth_sigma_m if p.depth_sigma_m is not None else zero
+                                for _, p in persons], (N, N_COCO))
+    else:  # no sensor sent depth (the common case)
         depth, depth_sigma = np.zeros((N, N_COCO)), np.zeros((N, N_COCO))
     xn = np.empty_like(uv)
     for v, cam in enumerate(cams):  # one undistortion call per camera

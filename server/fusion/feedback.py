@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -112,9 +112,9 @@ def project_unscented(
 def _person_rows(
     uv_px: NDArray[np.float64], cov_px2: NDArray[np.float64], visible: NDArray[np.bool_],
     conf: NDArray[np.float64],
-) -> tuple[list[Any], list[Any], list[Any], list[Any], NDArray[np.bool_]]:
-    """Wire rows for tracks with any leading shape (..., T, 17): boxes, uv, cov (xx, xy, yy) and
-    confidence as nested lists (invisible joints zeroed), and which tracks have a visible joint."""
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Wire arrays for tracks with any leading shape (..., T, 17): boxes (..., T, 4), uv, cov
+    (xx, xy, yy) and confidence (invisible joints zeroed), and which tracks have a visible joint."""
     vis = visible
     uv = np.where(vis[..., None], uv_px, 0.0)
     # Scale the whole 2×2 down (not element-wise clipping, which breaks positive definiteness).
@@ -125,7 +125,7 @@ def _person_rows(
     lo = np.where(vis[..., None], uv, np.inf).min(axis=-2)
     hi = np.where(vis[..., None], uv, -np.inf).max(axis=-2)
     boxes = np.concatenate([lo, hi], axis=-1)
-    return boxes.tolist(), uv.tolist(), cov3.tolist(), c.tolist(), vis.any(axis=-1)
+    return boxes, uv, cov3, c, vis.any(axis=-1)
 
 
 def feedback_persons(
@@ -136,10 +136,9 @@ def feedback_persons(
     proj: one camera's (T, 17, …) arrays; conf: (T, 17) fused confidence; occluded: (T, 17).
     """
     boxes, uv, cov, c, any_vis = _person_rows(proj.uv_px, proj.cov_px2, proj.visible, conf)
-    occ = occluded.tolist()
-    # model_construct: every field is built here from finite, range-checked arrays.
+    # model_construct: every field is built here from finite, range-checked arrays (row views).
     return [FeedbackPerson.model_construct(track_id=int(track_ids[t]), box_px=boxes[t], uv_px=uv[t],
-                                           cov_px2=cov[t], confidence=c[t], occluded=occ[t])
+                                           cov_px2=cov[t], confidence=c[t], occluded=occluded[t])
             for t in np.flatnonzero(any_vis)]
 
 
@@ -152,7 +151,8 @@ def build_feedback_batch(
     """Feedback for S sensors from tracks predicted to each sensor's `capture_time_s`.
 
     xyz_m: (S, T, 17, 3), cov_m2: (S, T, 17, 3, 3) COCO joints of the T tracks as predicted for each
-    sensor; conf: (T, 17). The wire rows of all sensors are built in one vectorised pass.
+    sensor; conf: (T, 17). The wire arrays of all sensors are built in one vectorised pass; each
+    message person holds row views of them (no per-element Python lists).
     """
     T = len(track_ids)
     S = len(sensor_ids)
@@ -166,12 +166,12 @@ def build_feedback_batch(
             occ = np.stack([occlusion(sid, xyz_m[s]) for s, sid in enumerate(sensor_ids)])
         boxes, uv, cov, c, any_vis = _person_rows(proj.uv_px, proj.cov_px2, proj.visible,
                                                   np.broadcast_to(conf, (S, T, N_COCO)))
-        occ_l = occ.tolist()
+        ids = [int(i) for i in track_ids]
         for s, t in zip(*np.nonzero(any_vis), strict=True):
             # model_construct: every field is built here from finite, range-checked arrays.
             persons[s].append(FeedbackPerson.model_construct(
-                track_id=int(track_ids[t]), box_px=boxes[s][t], uv_px=uv[s][t], cov_px2=cov[s][t],
-                confidence=c[s][t], occluded=occ_l[s][t]))
+                track_id=ids[t], box_px=boxes[s, t], uv_px=uv[s, t], cov_px2=cov[s, t],
+                confidence=c[s, t], occluded=occ[s, t]))
     messages = {sid: Feedback.model_construct(
                 frameset_id=int(frameset_id), capture_time_s=float(capture_time_s[s]),
                 source_capture_time_s=float(source_capture_time_s[s]), server_time_s=float(now_s),

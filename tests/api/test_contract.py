@@ -199,3 +199,86 @@ def test_feedback_gains_are_checked() -> None:
     for alpha, beta in ((-0.1, 0.5), (0.5, -0.1), (0.5, 0.5), (0.6, 0.5), (math.nan, 0.1)):
         with pytest.raises(ValidationError):
             FeedbackGains(alpha=alpha, beta=beta)
+
+
+_BINARY_MUTATIONS = [  # (person row index of the field, replacement bytes of one person, field)
+    (0, np.array([10.0, 20.0, 5.0, 30.0], "<f4").tobytes(), "box_px"),
+    (1, 1.5, "score"),
+    (2, np.full((16, 2), 1.0, "<f4").tobytes(), "uv_px"),
+    (2, np.r_[np.full(33, 1.0), np.nan].astype("<f4").tobytes(), "uv_px"),
+    (3, np.r_[np.full(16, 0.5), 1.5].astype("<f2").tobytes(), "confidence"),
+    (4, np.tile([1.0, 5.0, 1.0], (17, 1)).astype("<f2").tobytes(), "cov_px2"),
+    (5, np.full(17, -1.0, "<f2").tobytes(), "depth_m"),
+]
+
+
+@pytest.mark.parametrize(("index", "value", "field"), _BINARY_MUTATIONS, ids=[m[2] for m in _BINARY_MUTATIONS])
+def test_invalid_binary_persons_name_person_and_field(index: int, value: object, field: str) -> None:
+    import msgpack
+
+    good = encode(Percepts(frame_index=1, capture_time_s=1.0, persons=[_person(True), _person(True)]),
+                  Encoding.msgpack)
+    row = msgpack.unpackb(good)
+    row[5][1][index] = value  # the second person's field
+    with pytest.raises(ValidationError) as err:
+        decode(msgpack.packb(row))
+    locs = [".".join(map(str, e["loc"])) for e in err.value.errors()]
+    assert f"persons.1.{field}" in locs, locs
+
+
+def test_binary_persons_with_and_without_depth_keep_none() -> None:
+    msg = Percepts(frame_index=1, capture_time_s=1.0, persons=[_person(), _person(True), _person()])
+    back = decode(encode(msg, Encoding.msgpack))
+    assert [p.depth_m is None for p in back.persons] == [True, False, True]
+    np.testing.assert_allclose(back.persons[1].depth_m, msg.persons[1].depth_m, rtol=1e-3)
+
+
+def test_from_arrays_is_the_constructor_without_lists() -> None:
+    p = _person(depth=True)
+    q = PersonPercept.from_arrays(p.box_px, p.score, p.uv_px, p.confidence, p.cov_px2, p.depth_m, p.depth_sigma_m,
+                                  p.local_track_id)
+    assert q == p and isinstance(q.uv_px, np.ndarray) and q.uv_px.dtype == np.float64
+    assert q.model_dump_json() == p.model_dump_json()
+    many = PersonPercept.list_from_arrays(np.stack([p.box_px] * 3), [p.score] * 3, np.stack([p.uv_px] * 3),
+                                          np.stack([p.confidence] * 3), np.stack([p.cov_px2] * 3))
+    assert len(many) == 3 and all(m.depth_m is None and m.local_track_id == -1 for m in many)
+    np.testing.assert_array_equal(many[2].uv_px, p.uv_px)
+    # a changed value makes the models differ, field by field
+    assert PersonPercept.from_arrays(p.box_px, p.score, p.uv_px + 1, p.confidence, p.cov_px2) != p
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"uv_px": np.ones((16, 2))}, "uv_px"),
+        ({"uv_px": np.full((17, 2), np.inf)}, "uv_px"),
+        ({"confidence": np.full(17, 1.5)}, "confidence"),
+        ({"cov_px2": np.tile([1.0, 5.0, 1.0], (17, 1))}, "cov_px2"),
+        ({"box_px": [5.0, 0.0, 1.0, 1.0]}, "box_px"),
+        ({"score": 2.0}, "score"),
+        ({"depth_m": np.full(17, 200.0)}, "depth_m"),
+    ],
+)
+def test_from_arrays_refuses_what_the_constructor_refuses(change: dict, field: str) -> None:
+    p = _person()
+    args = {"box_px": p.box_px, "score": p.score, "uv_px": p.uv_px, "confidence": p.confidence,
+            "cov_px2": p.cov_px2} | change
+    with pytest.raises(ValidationError) as by_arrays:
+        PersonPercept.from_arrays(**args)
+    with pytest.raises(ValidationError) as by_model:
+        PersonPercept(**{k: np.asarray(v).tolist() for k, v in args.items()})
+    assert [e["loc"] for e in by_arrays.value.errors()] == [(field,)]
+    assert [e["loc"] for e in by_model.value.errors()] == [(field,)]
+    assert by_arrays.value.errors()[0]["msg"] == by_model.value.errors()[0]["msg"]
+
+
+def test_json_wire_form_is_nested_lists() -> None:
+    import json
+
+    p = _person()
+    d = json.loads(encode(Percepts(frame_index=1, capture_time_s=1.0, persons=[p]), Encoding.json))["persons"][0]
+    assert d["uv_px"] == p.uv_px.tolist() and d["cov_px2"] == p.cov_px2.tolist()
+    assert d["box_px"] == [10.0, 20.0, 300.5, 410.25] and "depth_m" not in d
+    fb = json.loads(encode(Feedback(frameset_id=1, capture_time_s=1.0, source_capture_time_s=1.0,
+                                    server_time_s=1.0, persons=[_fb_person()]), Encoding.json))["persons"][0]
+    assert fb["occluded"] == [False] * 16 + [True]
