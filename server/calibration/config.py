@@ -77,10 +77,12 @@ class CalibrationSettings:
     archive_per_cycle: int = 10
     # The solves re-associate archived frames instead (engine.bundle): `archive_frames_per_cycle` of
     # the framesets that gave hypotheses since the previous cycle (at most `archive_frames_len`; 0:
-    # the sampled hypotheses instead), associated afresh before each of `bundle_rounds` solves.
+    # the sampled hypotheses instead), associated afresh before each solve (`bundle_rounds` of them at the end).
     archive_frames_per_cycle: int = 5
     archive_frames_len: int = 2000
     bundle_rounds: int = 2
+    # A bundle's marginals scaled by its variance of unit weight (optimise.variance_factor).
+    honest_covariance: bool = True
     archive_len: int = 4000
     bundle_hypotheses: int = 600
     final_bundle_hypotheses: int = 4000

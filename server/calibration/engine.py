@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,9 +36,8 @@ from server.calibration.hypotheses import (
     make_hypotheses,
     select_spaced,
 )
-from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
 from server.calibration.lie import angle_deg, invert, se3_log
-from server.calibration.optimise import solve_cycle, stack_observations
+from server.calibration.optimise import solve_cycle
 from server.calibration.refine import (
     PROCESS_SIGMA_DEG,
     PROCESS_SIGMA_M,
@@ -83,11 +82,8 @@ class BundleStats:
     max_step_m: float
     max_step_deg: float
     final: bool
-    # Re-associated solves (engine.bundle): the median reprojection (px) of the archived frames
-    # associated afresh under the estimate before / the solve's result, and whether it was taken.
-    consistency_px_before: float = float("nan")
-    consistency_px_after: float = float("nan")
-    accepted: bool = True
+    # The solve's actual / claimed keypoint σ (√ optimise.variance_factor).
+    sigma0: float = float("nan")
 
 
 class CalibrationEngine:
@@ -254,36 +250,22 @@ class CalibrationEngine:
             out.extend(make_hypotheses(det, associate(det, T, self.settings), T))
         return out
 
-    def consistency_px(self, T_world_camera: NDArray[np.float64]) -> float:
-        """Median keypoint reprojection error (px) of the archived frames associated afresh under
-        T_world_camera (C, 4, 4), each joint triangulated (DLT) and reprojected with it: a pose set
-        that fits the hypotheses it was solved on but not the people of the other frames (associated
-        under it) scores high."""
-        hyps = self.reassociated(T_world_camera)
-        if not hyps:
-            return float("inf")
-        obs = stack_observations(hyps, len(self.camera_ids))
-        P = projection_matrices(T_world_camera)
-        err = reprojection_norm(triangulate(obs.xn, obs.conf, P), obs.xn, P) * self.focal_px[None, :, None]
-        err = err[(obs.conf > 0) & np.isfinite(err)]
-        return float(np.median(err)) if err.size else float("inf")
-
     # bundle adjustment -------------------------------------------------------------------------
     def bundle(self, time_s: float, final: bool = False) -> BundleStats | None:
         """Solve one graph over the run's hypotheses (bundle.py) and restart the filters from its
         result: the poses and their marginal covariances (cameras tied to the reference only).
 
         With archived frames (the default), the hypotheses are those frames re-associated under the
-        current estimate before each of `bundle_rounds` solves (a well-spread `bundle_hypotheses` of
+        current estimate before each solve (`bundle_rounds` at the end; a well-spread `bundle_hypotheses` of
         them during the run, the newest `final_bundle_hypotheses` at the end): hypotheses associated
         under the early, poorer estimate (another person's torso within the gate, a view missed)
         would otherwise stay in the result. Shelf, frames 300–450 (no ground truth used): one solve
         over the sampled hypotheses ended 0.054 m / 1.12° from the official calibration, two
         re-associated ones 0.028 m / 0.76° (training median reprojection 2.90 → 2.80 px, official
-        2.91). The result is taken only if it explains the archived frames (consistency_px) no worse
-        than the estimate it started from: at 0.50 m / 20° (seed 2) the 60 s solve over hypotheses
-        associated under the guess took the mean error from 0.43 to 0.82 m (one camera 3 m off) and
-        the run never recovered (0.31 m at 180 s)."""
+        2.91). The solves during the run take one round (at 0.25 m / 10°, seed 0, a second 60 s
+        round went from 0.064 to 0.117 m). A gate that kept a solve only if it explained the
+        archived frames better (truncated reprojection of a fresh association) was tried and
+        dropped: it refused the end solve that took seed 0 from 0.057 to 0.010 m."""
         s = self.settings
         self._last_bundle_s = time_s
         if not self.cycles:
@@ -294,23 +276,15 @@ class CalibrationEngine:
                 return None
             hyps = items[-s.final_bundle_hypotheses:] if final else self._spaced(items, s.bundle_hypotheses)
             return self._commit(*self._solve_bundle(time_s, hyps, self.T_world_camera, final))
-        T, P, stats = self.T_world_camera, self.P, None
-        for _ in range(s.bundle_rounds):
-            items = self.reassociated(T)
+        rounds = s.bundle_rounds if final else 1
+        stats = None
+        for _ in range(rounds):
+            items = self.reassociated()
             hyps = items[-s.final_bundle_hypotheses:] if final else self._spaced(items, s.bundle_hypotheses)
             if len(hyps) < s.min_queued:
                 break
-            T_c, P_c, st = self._solve_bundle(time_s, hyps, T, final, P)
-            T, P, stats = T_c, P_c, st
-        if stats is None:
-            return None
-        before, after = self.consistency_px(self.T_world_camera), self.consistency_px(T)
-        stats = replace(stats, consistency_px_before=before, consistency_px_after=after,
-                        accepted=bool(after <= before))
-        if not stats.accepted:
-            self.bundles.append(stats)
-            return stats
-        return self._commit(T, P, stats)
+            stats = self._commit(*self._solve_bundle(time_s, hyps, self.T_world_camera, final))
+        return stats
 
     def _spaced(self, items: list[Hypothesis], n: int) -> list[Hypothesis]:
         if not items:
@@ -343,7 +317,11 @@ class CalibrationEngine:
         T_new[upd] = res.T_world_camera[upd]
         P_new = (self.P if P_start is None else P_start).copy()
         if res.marginals_ok:  # else the filters keep their covariance
-            P_new[upd] = res.cov[upd]
+            # Scaled by the solve's variance of unit weight: the keypoint covariances the detector
+            # claims are not the residuals' (the simulated lab's ≈ 2.7× too wide in σ), and with
+            # them the marginals never fell under the convergence bounds.
+            vf = res.variance_factor if s.honest_covariance and np.isfinite(res.variance_factor) else 1.0
+            P_new[upd] = vf * res.cov[upd]
         T_new, _ = match_initial_scale(T_new, self.T_initial, self.ref_index)
         step = invert(self.T_world_camera) @ T_new
         stats = BundleStats(
@@ -352,6 +330,7 @@ class CalibrationEngine:
             reproj_px_after=res.reproj_px_after,
             max_step_m=float(np.max(np.linalg.norm(step[:, :3, 3], axis=-1))),
             max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), final=final,
+            sigma0=float(np.sqrt(res.variance_factor)),
         )
         return T_new, P_new, stats
 

@@ -69,7 +69,8 @@ class CycleResult:
     reproj_px_before / after: mean reprojection error over all factors, pixels; view_px (H, C):
     median reprojection error (px) of each hypothesis' joints in each camera after the solve (NaN
     where not observed); marginals_ok: False when the marginals could not be computed (cov is then
-    the prior's)."""
+    the prior's); variance_factor: the a-posteriori variance of unit weight (variance_factor()),
+    actual over claimed keypoint variance."""
 
     T_world_camera: NDArray[np.float64]
     cov: NDArray[np.float64]
@@ -80,6 +81,7 @@ class CycleResult:
     n_landmarks: int
     view_px: NDArray[np.float64] | None = None
     marginals_ok: bool = True
+    variance_factor: float = float("nan")
 
 
 def reprojection_px(
@@ -99,6 +101,33 @@ def mean_reprojection_px(
     """Mean reprojection error in pixels (normalised error × the camera's focal length) over `used`."""
     err = reprojection_px(xyz_world_m, obs, T_world_camera, focal_px, used)
     return float(np.nanmean(err)) if np.any(used & np.isfinite(err)) else float("nan")
+
+
+def whitened_sq(
+    xyz_world_m: NDArray[np.float64], obs: Observations, T_world_camera: NDArray[np.float64],
+    used: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """Squared Mahalanobis residuals rᵀ Σ⁻¹ r (N,) of the `used` observations under their keypoint
+    covariances (normalised coordinates)."""
+    P = projection_matrices(T_world_camera)
+    pc = np.einsum("cab,hjb->hcja", P[:, :, :3], np.nan_to_num(xyz_world_m)) + P[None, :, None, :, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = pc[..., :2] / pc[..., 2:3] - obs.xn
+    r, cov = r[used], obs.cov_n[used]
+    d2 = np.einsum("ni,ni->n", r, np.linalg.solve(cov, r[..., None])[..., 0])
+    return d2[np.isfinite(d2)]
+
+
+def variance_factor(d2: NDArray[np.float64], n_landmarks: int, n_free_poses: int) -> float:
+    """Robust a-posteriori variance of unit weight from squared Mahalanobis residuals d2 (N,) of 2D
+    observations: median(d2) / median(χ²₂) (= 2 ln 2), robust to the mixed views, times
+    n / (n − p) for the dof the solve absorbed (2 per observation, 3 per landmark, 6 per free pose).
+    1 when the keypoint covariances are honest; the marginals scale with it."""
+    n = 2 * d2.size
+    dof = n - 3 * n_landmarks - 6 * n_free_poses
+    if d2.size == 0 or dof <= 0:
+        return float("nan")
+    return float(np.median(d2) / (2.0 * np.log(2.0)) * n / dof)
 
 
 def scale_anchor(
@@ -209,5 +238,6 @@ def solve_cycle(
         seen_any = np.any(np.isfinite(err), axis=2)
         view_px[seen_any] = np.nanmedian(err[seen_any], axis=-1)
     after = float(np.nanmean(err)) if np.any(np.isfinite(err)) else float("nan")
-    return CycleResult(T_out, cov, n_obs, co, before, after, int(np.unique(landmark).size), view_px,
-                       marginals_ok)
+    n_lm = int(np.unique(landmark).size)
+    vf = variance_factor(whitened_sq(xyz, obs, T_out, used & np.isfinite(err)), n_lm, int(np.sum(n_obs > 0)) - 1)
+    return CycleResult(T_out, cov, n_obs, co, before, after, n_lm, view_px, marginals_ok, vf)

@@ -149,6 +149,8 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "pos_online_m": float(pos_online.mean()), "rot_online_deg": float(rot_online.mean()),
             "bundle_s": final[-1].wall_s if final else float("nan"),
             "bundle_dropped": float(final[-1].views_dropped) if final else float("nan"),
+            # actual / claimed keypoint σ of the end solve (√ of its variance of unit weight)
+            "sigma0": final[-1].sigma0 if final else float("nan"),
             "init_pos_m": float(p0.mean()), "init_rot_deg": float(r0.mean()),
             "converge_s": float(e.converged_at_s) if e.converged_at_s is not None else float("nan"),
             "pos_at_converge_m": at_converge[0], "rot_at_converge_deg": at_converge[1],
@@ -327,7 +329,8 @@ def main(args: argparse.Namespace) -> int:
             rows.append((f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
                          f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}° "
                          f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
-                         f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped), "
+                         f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
+                         f"actual/claimed {r['sigma0']:.2f}), "
                          f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m, "
                          f"mixed {100 * r['mixed_rate']:.1f} %, final max σ {r['sigma_max_m']:.3f} m / "
                          f"{r['sigma_max_deg']:.2f}°"))
@@ -355,7 +358,7 @@ def main(args: argparse.Namespace) -> int:
     large = results.get((2, 0.50, 20.0))
     print_summary({
         "sim": _stats(main_rs, ("pos_err_m", "rot_err_deg", "converge_s", "cycle_s", "pos_at_converge_m",
-                                "mixed_rate", "pos_online_m", "rot_online_deg", "bundle_s")),
+                                "mixed_rate", "pos_online_m", "rot_online_deg", "bundle_s", "sigma0")),
         "sim_large_init": _stats(large, ("pos_err_m", "rot_err_deg", "mixed_rate", "pos_online_m",
                                          "rot_online_deg")) if large else None,
         "cases": {f"{n}p_{pm:.2f}m_{rd:.0f}deg": _stats(rs, ("pos_err_m", "rot_err_deg", "converge_s",

@@ -103,30 +103,16 @@ def test_a_view_less_hypothesis_keeps_at_least_two_views(
     assert without_views(h, drop) is None
 
 
-def test_archived_frames_explain_the_true_poses_better_than_the_guess(
+
+def test_the_final_solve_reassociates_the_archived_frames(
     archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
 ) -> None:
     engine, truth, T0 = archive_engine
     assert len(engine.frame_archive) >= 50
-    assert engine.consistency_px(truth) < 0.5  # exact keypoints
-    assert engine.consistency_px(T0) > 5.0 * max(engine.consistency_px(truth), 0.1)
-
-
-def test_a_bundle_result_that_explains_the_frames_worse_is_not_taken(
-    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray], monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    engine, truth, T0 = archive_engine
-    T_before, P_before = engine.T_world_camera.copy(), engine.P.copy()
-    solve = engine._solve_bundle
-
-    def to_the_guess(time_s: float, hyps: list, T_start: np.ndarray, final: bool, P_start: np.ndarray | None = None):
-        _, P, stats = solve(time_s, hyps, T_start, final, P_start)
-        return T0.copy(), P, stats  # as if the solve had landed at the 0.10 m / 4° guess
-
-    monkeypatch.setattr(engine, "_solve_bundle", to_the_guess)
-    n = len(engine.bundles)
-    stats = engine.bundle(100.0)
-    assert stats is not None and not stats.accepted and stats.consistency_px_after > stats.consistency_px_before
-    assert len(engine.bundles) == n + 1
-    np.testing.assert_array_equal(engine.T_world_camera, T_before)
-    np.testing.assert_array_equal(engine.P, P_before)
+    under_truth = engine.reassociated(truth)
+    assert len(under_truth) >= len(engine.frame_archive)  # every archived frame gave a hypothesis
+    assert not any(h.mixed for h in under_truth)
+    # The same frames, associated under another estimate, give other hypotheses (centres from it).
+    other = engine.reassociated(T0)
+    assert not np.allclose(np.stack([h.centre_world_m for h in under_truth[:20]]),
+                           np.stack([h.centre_world_m for h in other[:20]]))
