@@ -3,9 +3,10 @@
 1. The contract: every field of every sensor→server message (walked recursively from
    api.messages.SensorToServer) is a number, an enum/literal, a short bounded string, a nested
    model, or a list whose length the model bounds — arrays are keypoint-shaped (≤ 17 rows of
-   ≤ 4 columns, or ≤ 8 lens coefficients), model lists hold ≤ 64 persons. No bytes, dicts, Any or
-   unbounded strings/lists. Bounds are *probed*: a list one element longer than the largest
-   accepted length must be refused by validation.
+   ≤ 4 columns, or ≤ 8 lens coefficients), model lists hold ≤ 64 persons; a numpy array field
+   has the fixed, keypoint-shaped shape of its `api.arrays.ArrayField`. No bytes, dicts, Any or
+   unbounded strings/lists/arrays. Bounds are *probed*: a list one element longer than the largest
+   accepted length, or an array one row (or column) larger than its shape, must be refused.
    One reviewed exception: a semantic point cloud (`SemanticCloud`, when the contract has it) is
    3D geometry in metres plus class labels per point — no intensity or colour channel — so its
    per-point arrays may hold up to MAX_CLOUD_POINTS rows of ≤ 3 columns (`BULK_GEOMETRY`). A new
@@ -23,12 +24,14 @@ import typing
 from enum import Enum
 from typing import Any, get_args, get_origin
 
+import numpy as np
 import pytest
 from edge_fake_backend import FakeBackend
 from edge_samples import EXTRINSICS, INTRINSICS, person
 from pydantic import BaseModel, ValidationError
 
 import api.messages as contract
+from api.arrays import ArrayField
 from api.messages import Bye, Hello, Percepts, SensorStatus, SensorToServer
 from edge_client.daemon import Sensor
 from edge_client.settings import Settings
@@ -181,8 +184,38 @@ def check(top: type[BaseModel], data: dict[str, Any], tp: Any, path: list[Any], 
             if cols > MAX_ARRAY_COLS:
                 problems.append(f"{name}: rows of {cols} > {MAX_ARRAY_COLS}")
         return bound * per_item
+    if get_origin(base) is np.ndarray or base is np.ndarray:
+        return check_array(top, data, meta, path, name, problems)
     problems.append(f"{name}: type {base!r} could carry arbitrary data")
     return 0
+
+
+def check_array(top: type[BaseModel], data: dict[str, Any], meta: list[Any], path: list[Any], name: str,
+                problems: list[str]) -> int:
+    """A numpy array field: bounded only by its ArrayField's fixed shape, which is probed (one more
+    row, and for 2-D arrays one more column, must be refused)."""
+    fields = [m for m in meta if isinstance(m, ArrayField)]
+    if not fields:
+        problems.append(f"{name}: numpy array without an ArrayField shape could carry arbitrary data")
+        return 0
+    shape = fields[0].shape
+    value = get_path(data, path)
+    if value is None or len(value) == 0:
+        problems.append(f"{name}: the sample must hold the array to probe its bound")
+        return 0
+    probes = [[*value, value[-1]]]
+    if len(shape) == 2:
+        probes.append([[*row, row[-1]] for row in value])
+    for probe in probes:
+        mutated = _copy(data)
+        set_path(mutated, path, probe)
+        if not refuses(top, mutated):
+            problems.append(f"{name}: accepts shape {np.shape(probe)} beyond its ArrayField shape {shape}")
+    if len(shape) > 2 or shape[0] > max(MAX_ARRAY_ROWS, MAX_LENS_COEFFS):
+        problems.append(f"{name}: shape {shape} is not keypoint-shaped")
+    if len(shape) == 2 and (shape[0] > MAX_ARRAY_ROWS or shape[1] > MAX_ARRAY_COLS):
+        problems.append(f"{name}: shape {shape} > {MAX_ARRAY_ROWS}×{MAX_ARRAY_COLS}")
+    return int(np.prod(shape))
 
 
 def _copy(data: Any) -> Any:
