@@ -337,6 +337,30 @@ def cov_iso(sigma_px: ArrayLike) -> NDArray[np.float64]:
     return np.stack([s2, np.zeros_like(s2), s2], axis=-1)
 
 
+def make_percepts(
+    box_px: ArrayLike,
+    score: ArrayLike,
+    uv_px: ArrayLike,
+    conf: ArrayLike,
+    cov_px2: ArrayLike,
+) -> list[PersonPercept]:
+    """Build api PersonPercepts for P persons at once (checked together, no per-element lists),
+    clipping confidences and scores into [0, 1] and ordering the box corners.
+
+    box_px: (P, 4); score: (P,); uv_px: (P, 17, 2); conf: (P, 17); cov_px2: (P, 17, 3). Non-finite
+    values become 0 (invalid joint).
+    """
+    box, uv, cov = (np.asarray(a, dtype=np.float64) for a in (box_px, uv_px, cov_px2))
+    box = box.reshape(-1, 4)
+    box = np.concatenate([np.minimum(box[:, :2], box[:, 2:]), np.maximum(box[:, :2], box[:, 2:])], axis=1)
+    return PersonPercept.list_from_arrays(
+        box, np.clip(np.asarray(score, dtype=np.float64).reshape(-1), 0.0, 1.0),
+        np.nan_to_num(uv, nan=0.0, posinf=0.0, neginf=0.0),
+        np.clip(np.nan_to_num(np.asarray(conf, dtype=np.float64), nan=0.0), 0.0, 1.0),
+        np.nan_to_num(cov, nan=0.0, posinf=0.0, neginf=0.0),
+    )
+
+
 def make_percept(
     box_px: ArrayLike,
     score: float,
@@ -344,19 +368,6 @@ def make_percept(
     conf: NDArray[np.float64],
     cov_px2: NDArray[np.float64],
 ) -> PersonPercept:
-    """Build an api PersonPercept, clipping confidences and scores into [0, 1].
-
-    uv_px: (17, 2); conf: (17,); cov_px2: (17, 3). Non-finite values become 0 (invalid joint).
-    """
-    conf = np.clip(np.nan_to_num(conf, nan=0.0), 0.0, 1.0)
-    uv = np.nan_to_num(np.asarray(uv_px, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    cov = np.nan_to_num(np.asarray(cov_px2, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    box = np.asarray(box_px, dtype=np.float64)
-    box = np.array([min(box[0], box[2]), min(box[1], box[3]), max(box[0], box[2]), max(box[1], box[3])])
-    return PersonPercept(
-        box_px=box.tolist(),
-        score=float(np.clip(score, 0.0, 1.0)),
-        uv_px=uv.tolist(),
-        confidence=conf.tolist(),
-        cov_px2=cov.tolist(),
-    )
+    """One person of `make_percepts`: uv_px (17, 2), conf (17,), cov_px2 (17, 3)."""
+    return make_percepts(np.asarray(box_px, dtype=np.float64)[None], [score], np.asarray(uv_px)[None],
+                         np.asarray(conf)[None], np.asarray(cov_px2)[None])[0]

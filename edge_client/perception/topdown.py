@@ -39,6 +39,7 @@ from edge_client.perception.feedback_fusion import (
     feedback_person_percept,
     fresh_feedback,
     make_percept,
+    make_percepts,
     match_feedback,
     regularised_cov,
 )
@@ -181,8 +182,9 @@ def _plain_percepts(dets: Sequence[TopDownCandidates], settings: TopDownSettings
         uv = np.array([dets[i].uv_px for i in rows], dtype=np.float64).reshape(-1, N_COCO, k, 2)
         conf = np.array([dets[i].conf for i in rows], dtype=np.float64).reshape(-1, N_COCO, k)
         uv_best, confidence, cov = plain_joints(box, uv, conf, settings)
-        for n, i in enumerate(rows):
-            out[i] = make_percept(dets[i].box_px, dets[i].score, uv_best[n], confidence[n], cov[n])
+        scores = [dets[i].score for i in rows]
+        for i, person in zip(rows, make_percepts(box, scores, uv_best, confidence, cov), strict=True):
+            out[i] = person
     return [p for p in out if p is not None]
 
 
