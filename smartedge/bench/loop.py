@@ -67,6 +67,30 @@ def _latencies_ms(logs: list[Path], from_capture_s: float, to_capture_s: float) 
     return out
 
 
+def _latency_split_ms(recordings: list[Path], logs: list[Path], from_capture_s: float,
+                      to_capture_s: float) -> dict[str, dict[str, float | None]]:
+    """Where the round trips of the percepts captured in the window went (all clocks are this
+    machine's): `sensor` capture → percepts built (the recording's sent_time_s), `backend` → the
+    feedback built (socket up, the frameset waiting for the instant's last view, the pipeline),
+    `down` → feedback arrival at the sensor."""
+    split: dict[str, list[float]] = {"sensor": [], "backend": [], "down": []}
+    for rec_path, log_path in zip(recordings, logs, strict=True):
+        if not (rec_path.exists() and log_path.exists()):
+            continue
+        with rec_path.open(encoding="utf-8") as f:
+            f.readline()  # the header
+            built_s = {(r := json.loads(line))["capture_time_s"]: r["sent_time_s"] for line in f if line.strip()}
+        for line in log_path.read_text().splitlines():
+            fb = json.loads(line)
+            capture_s = fb["source_capture_time_s"]
+            if not from_capture_s <= capture_s < to_capture_s or capture_s not in built_s:
+                continue
+            split["sensor"].append((built_s[capture_s] - capture_s) * 1e3)
+            split["backend"].append((fb["server_time_s"] - built_s[capture_s]) * 1e3)
+            split["down"].append((fb["arrival_time_s"] - fb["server_time_s"]) * 1e3)
+    return {k: percentiles(v) for k, v in split.items()}
+
+
 def _wait_streaming(base_url: str, admin: str, sensor_ids: list[str], group: ProcessGroup,
                     sensors_timeout_s: float) -> None:
     """Until the backend has percepts from every sensor (a sensor process that died raises)."""
@@ -167,8 +191,9 @@ def main(args: argparse.Namespace) -> int:
     captures = [pc.capture_time_s for p in recordings if p.exists() for pc in iter_percepts(p)]
     produced = len(captures)
     sent_window = sum(1 for t in captures if started_s <= t < stopped_s)
-    latency = percentiles(_latencies_ms([work / f"{cid}.fb.jsonl" for cid in camera_ids],
-                                        started_s, stopped_s))
+    fb_logs = [work / f"{cid}.fb.jsonl" for cid in camera_ids]
+    latency = percentiles(_latencies_ms(fb_logs, started_s, stopped_s))
+    split = _latency_split_ms(recordings, fb_logs, started_s, stopped_s)
     bpp = _bytes_per_person(recordings)
     sensor_summaries = _sensor_summaries([work / "logs" / f"sensor-{cid}.log" for cid in camera_ids])
     sensor_cpu = _cpu_ms_per_frame(sensor_summaries)
@@ -180,6 +205,7 @@ def main(args: argparse.Namespace) -> int:
         "accepted_ratio": round(accepted / produced, 4) if produced else None,
         "bytes_per_person_frame": bpp,
         "feedback_latency_ms": latency,
+        "latency_split_ms": split,
         "server_cpu_percent": round(cpu_percent, 1),
         # CPU of one sensor process per perceived frame (all its threads): what 16 × 30 Hz costs.
         "sensor_cpu_ms_per_frame": sensor_cpu,
@@ -193,6 +219,7 @@ def main(args: argparse.Namespace) -> int:
         ("bytes per person-frame json", f"{bpp['json']}"),
         ("bytes per person-frame msgpack", f"{bpp['binary']} (target ≤ 400)"),
         ("feedback latency p50 / p95 ms", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 20)"),
+        *[(f"  of which {part} p50 / p95 ms", f"{v['p50']} / {v['p95']}") for part, v in split.items()],
         ("server CPU %", f"{cpu_percent:.1f} over {cpu_window_s:.1f} s (100 % = one core)"),
         ("sensor CPU ms/frame mean / max", f"{sensor_cpu['mean']} / {sensor_cpu['max']}"),
         ("feedback per percept sent", f"{summary['feedback_per_percept']}"),
