@@ -89,7 +89,7 @@ def test_birth_delay_and_occlusion_hook() -> None:
         counts.append(len(out.scene.persons))
     assert counts == [0, 0, 1, 1]
     assert sorted(set(calls)) == sorted(cams)
-    assert out.feedback["cam00"].persons[0].occluded[0] is True
+    assert out.feedback["cam00"].persons[0].occluded.tolist()[0] is True
 
 
 def test_empty_views_unknown_cameras_and_missing_sensors_do_not_break_the_pipeline() -> None:
