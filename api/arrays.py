@@ -87,6 +87,8 @@ class ArrayField:
     def errors(self, batch: NDArray[Any]) -> list[tuple[int, str]]:
         """(person index, what is wrong) for every bad person of a (P, *shape) batch; [] when all
         are good (the common case costs a few vectorised reductions)."""
+        if self._all_good(batch):
+            return []
         axes = tuple(range(1, batch.ndim))
         if self.kind == "bool":
             bad_value = np.zeros(batch.shape[0], bool)
@@ -108,6 +110,18 @@ class ArrayField:
             else:
                 found.append((p, self.rule_text.format(i=int(np.argmax(bad_row[p])))))
         return found
+
+    def _all_good(self, batch: NDArray[Any]) -> bool:
+        """One or two reductions over the whole batch (min/max are NaN when any entry is)."""
+        if self.rule is not None and self.rule(batch).any():
+            return False
+        if self.kind == "bool" or batch.size == 0:
+            return True
+        if self.lo is None and self.hi is None:
+            return bool(np.isfinite(batch).all())
+        lo, hi = batch.min(), batch.max()
+        return bool((self.lo is None or lo >= self.lo) and (self.hi is None or hi <= self.hi)
+                    and np.isfinite(lo) and np.isfinite(hi))
 
     def _value_text(self) -> str:
         if self.lo is not None and self.hi is not None:
@@ -166,6 +180,12 @@ def array_field_of(info: FieldInfo) -> ArrayField | None:
 
 
 @cache
+def array_fields(cls: type[BaseModel]) -> tuple[tuple[str, ArrayField | None, bool], ...]:
+    """(name, ArrayField or None, required) of every field of `cls`, in order."""
+    return tuple((name, array_field_of(info), info.is_required()) for name, info in cls.model_fields.items())
+
+
+@cache
 def _scalar_adapter(cls: type[BaseModel], name: str) -> TypeAdapter[Any]:
     """Validates a list of one scalar field's values by the field's own type and constraints."""
     info = cls.model_fields[name]
@@ -174,17 +194,15 @@ def _scalar_adapter(cls: type[BaseModel], name: str) -> TypeAdapter[Any]:
 
 def models_from_arrays(
     cls: type[M], n: int, arrays: Mapping[str, Any], scalars: Mapping[str, Sequence[Any]],
-    loc: tuple[str | int, ...] = (), indexed: bool = True, absent: Mapping[str, Sequence[bool]] | None = None,
+    loc: tuple[str | int, ...] = (), absent: Mapping[str, Sequence[bool]] | None = None,
 ) -> list[M]:
     """n models of `cls` from stacked array fields (n, *shape) and lists of n scalar values, every
     field checked at once over the n rows by its own rules (ArrayField, or the scalar's pydantic
-    type). Raises ValidationError naming the row and field: loc + (i, field), or loc + (field,)
-    when not `indexed` (one model). `absent`: per optional field, the rows that have None (their
-    batch rows are ignored)."""
+    type). Raises ValidationError naming the row and field (loc + (i, field)). `absent`: per
+    optional field, the rows that have None (their batch rows are ignored)."""
     fields: dict[str, Any] = {}
     problems: list[InitErrorDetails] = []
-    for name, info in cls.model_fields.items():
-        spec = array_field_of(info)
+    for name, spec, required in array_fields(cls):
         if spec is not None:
             value = arrays.get(name)
             if value is None:
@@ -196,20 +214,19 @@ def models_from_arrays(
             if batch.shape != (n, *spec.shape):
                 problems.append(_problem(loc, None, name, spec.shape_text(), None))
                 continue
-            skip = (absent or {}).get(name)
-            problems += [_problem(loc, i if indexed else None, name, text, None) for i, text in spec.errors(batch)
+            skip = absent.get(name) if absent else None
+            problems += [_problem(loc, i, name, text, None) for i, text in spec.errors(batch)
                          if skip is None or not skip[i]]
             fields[name] = batch if skip is None else [None if skip[i] else batch[i] for i in range(n)]
         elif name in scalars:
             try:
                 fields[name] = _scalar_adapter(cls, name).validate_python(list(scalars[name]))
             except ValidationError as e:
-                problems += [InitErrorDetails(
-                    type=err["type"], loc=(*loc, *(err["loc"] if indexed else ()), name),  # type: ignore[typeddict-item]
-                    input=err["input"], ctx=err.get("ctx", {})) for err in e.errors()]
+                problems += [InitErrorDetails(type=err["type"], loc=(*loc, *err["loc"], name),  # type: ignore[typeddict-item]
+                                              input=err["input"], ctx=err.get("ctx", {})) for err in e.errors()]
             if name in fields and len(fields[name]) != n:
                 problems.append(_problem(loc, None, name, f"must have {n} entries", None))
-        elif info.is_required():
+        elif required:
             problems.append(_problem(loc, None, name, "field required", None))
     if problems:
         raise ValidationError.from_exception_data(cls.__name__, problems)

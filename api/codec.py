@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, TypeAdapter, ValidationError
 from pydantic_core import InitErrorDetails
 
-from api.arrays import array_field_of, models_from_arrays
+from api.arrays import ArrayField, array_field_of, array_fields, models_from_arrays
 from api.messages import MESSAGE_BY_TYPE, Encoding, Message, Packed, _Msg
 
 _MESSAGE_ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
@@ -113,7 +113,7 @@ def _from_plain(cls: type[BaseModel], row: Any) -> dict[str, Any]:
         elif packed is not None:
             arr = _packed_array(cls, name, packed, value)
             # ArrayField fields take the array itself; plain list fields (SemanticCloud) lists.
-            out[name] = arr if array_field_of(cls.model_fields[name]) is not None else arr.tolist()
+            out[name] = arr if _is_array_field(cls, name) else arr.tolist()
         elif nested is not None:
             if is_list:
                 if not isinstance(value, list):
@@ -130,14 +130,31 @@ def _from_plain(cls: type[BaseModel], row: Any) -> dict[str, Any]:
 
 
 @cache
+def _is_array_field(cls: type[BaseModel], name: str) -> bool:
+    return array_field_of(cls.model_fields[name]) is not None
+
+
+@cache
 def _has_arrays(cls: type[BaseModel]) -> bool:
-    return any(array_field_of(info) is not None for info in cls.model_fields.values())
+    return any(spec is not None for _, spec, _ in array_fields(cls))
+
+
+@cache
+def _row_spec(cls: type[BaseModel]) -> tuple[tuple[str, Packed | None, ArrayField | None, int], ...]:
+    """Per field: name, Packed, ArrayField and the byte length of one row's packed array (0: none)."""
+    fields = {name: spec for name, spec, _ in array_fields(cls)}
+    out = []
+    for name, packed, _, _ in _spec(cls):
+        array = fields[name] if packed is not None else None
+        nbytes = np.dtype(packed.dtype).itemsize * int(np.prod(array.shape)) if packed and array else 0
+        out.append((name, packed, array, nbytes))
+    return tuple(out)
 
 
 def _models_from_rows(cls: type[BaseModel], rows: list[Any], name: str) -> list[BaseModel]:
     """The persons of one message at once: each array field's bytes of every row in one array, checked
     by the same rules as one person (api/arrays.py), vectorised over the rows."""
-    spec = _spec(cls)
+    spec = _row_spec(cls)
     n = len(rows)
     if n == 0:
         return []
@@ -149,23 +166,23 @@ def _models_from_rows(cls: type[BaseModel], rows: list[Any], name: str) -> list[
     scalars: dict[str, list[Any]] = {}
     problems: list[tuple[int, str, str]] = []
     absent: dict[str, list[bool]] = {}
-    for k, (field, packed, _, _) in enumerate(spec):
+    for k, (field, packed, array, nbytes) in enumerate(spec):
         column = [r[k] for r in rows]
-        array = array_field_of(cls.model_fields[field])
         if packed is None or array is None:
             scalars[field] = column
             continue
-        if all(v is None for v in column):
-            arrays[field] = None
-            continue
-        if array.optional and any(v is None for v in column):  # some rows without: zeros, then None
-            absent[field] = [v is None for v in column]
-            column = [bytes(np.dtype(packed.dtype).itemsize * int(np.prod(array.shape))) if v is None else v
-                      for v in column]
+        if None in column:
+            if all(v is None for v in column):
+                arrays[field] = None
+                continue
+            if array.optional:  # some rows without: zeros in the batch, None in the model
+                absent[field] = [v is None for v in column]
+                column = [bytes(nbytes) if v is None else v for v in column]
         for i, v in enumerate(column):
-            part = _packed_array(cls, field, packed, v) if v is not None else None
-            if part is None or part.shape != array.shape:
-                problems.append((i, field, array.shape_text() if part is not None else "must be an array"))
+            if not (isinstance(v, bytes) and len(v) == nbytes):
+                # Not a whole array of this field: DecodeError for bytes that are no array at all.
+                part = _packed_array(cls, field, packed, v) if v is not None else None
+                problems.append((i, field, "must be an array" if part is None else array.shape_text()))
         if not problems:
             # One concatenation and one dtype conversion per field for all rows.
             joined = np.frombuffer(b"".join(column), dtype=packed.dtype)

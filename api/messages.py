@@ -89,6 +89,10 @@ FLAGS = ArrayField((N_COCO,), kind="bool")
 FloatArray = NDArray[np.float64]
 
 
+def _f64(a: ArrayLike) -> FloatArray:
+    return np.asarray(a, dtype=np.float64)
+
+
 class _ArrayModel(BaseModel):
     """A message part with numpy array fields (ArrayField): equal when every field is."""
 
@@ -128,19 +132,21 @@ class PersonPercept(_ArrayModel):
         cls, box_px: ArrayLike, score: float, uv_px: ArrayLike, confidence: ArrayLike, cov_px2: ArrayLike,
         depth_m: ArrayLike | None = None, depth_sigma_m: ArrayLike | None = None, local_track_id: int = -1,
     ) -> PersonPercept:
-        """One person from arrays box (4,), uv (17, 2), confidence (17,), cov (17, 3), depth (17,);
-        the model's checks without its per-element list validation. Raises ValidationError."""
-        return cls.list_from_arrays(
-            np.asarray(box_px)[None], [score], np.asarray(uv_px)[None], np.asarray(confidence)[None],
-            np.asarray(cov_px2)[None], None if depth_m is None else np.asarray(depth_m)[None],
-            None if depth_sigma_m is None else np.asarray(depth_sigma_m)[None], [local_track_id],
-            indexed=False)[0]
+        """One person from arrays box (4,), uv (17, 2), confidence (17,), cov (17, 3), depth (17,):
+        the constructor's checks on the arrays themselves, no nested lists. Raises ValidationError.
+
+        (Measured per person, CPU: 23 µs from float64 arrays, 34 µs from `.tolist()` lists; for
+        the persons of a frame `list_from_arrays` checks them together, 13.5 µs each at 4.)"""
+        return cls(box_px=_f64(box_px), score=score, uv_px=_f64(uv_px), confidence=_f64(confidence),
+                   cov_px2=_f64(cov_px2), depth_m=None if depth_m is None else _f64(depth_m),
+                   depth_sigma_m=None if depth_sigma_m is None else _f64(depth_sigma_m),
+                   local_track_id=local_track_id)
 
     @classmethod
     def list_from_arrays(
         cls, box_px: ArrayLike, score: ArrayLike, uv_px: ArrayLike, confidence: ArrayLike, cov_px2: ArrayLike,
         depth_m: ArrayLike | None = None, depth_sigma_m: ArrayLike | None = None,
-        local_track_id: ArrayLike | None = None, *, indexed: bool = True,
+        local_track_id: ArrayLike | None = None,
     ) -> list[PersonPercept]:
         """P persons from stacked arrays: box (P, 4), score (P,), uv (P, 17, 2), confidence (P, 17),
         cov (P, 17, 3), depth and its σ (P, 17) or None, local_track_id (P,) or None (all -1).
@@ -151,7 +157,7 @@ class PersonPercept(_ArrayModel):
                   "depth_m": depth_m, "depth_sigma_m": depth_sigma_m}
         n = len(np.asarray(score).reshape(-1))
         scalars = {"score": score, "local_track_id": [-1] * n if local_track_id is None else local_track_id}
-        return models_from_arrays(cls, n, arrays, scalars, indexed=indexed)
+        return models_from_arrays(cls, n, arrays, scalars)
 
 
 class Hello(_Msg):

@@ -282,3 +282,13 @@ def test_json_wire_form_is_nested_lists() -> None:
     fb = json.loads(encode(Feedback(frameset_id=1, capture_time_s=1.0, source_capture_time_s=1.0,
                                     server_time_s=1.0, persons=[_fb_person()]), Encoding.json))["persons"][0]
     assert fb["occluded"] == [False] * 16 + [True]
+
+
+def test_list_from_arrays_names_the_bad_person() -> None:
+    p = _person()
+    conf = np.stack([p.confidence] * 3)
+    conf[2, 4] = -0.1
+    with pytest.raises(ValidationError) as err:
+        PersonPercept.list_from_arrays(np.stack([p.box_px] * 3), [p.score, 1.2, p.score], np.stack([p.uv_px] * 3),
+                                       conf, np.stack([p.cov_px2] * 3))
+    assert sorted(e["loc"] for e in err.value.errors()) == [(1, "score"), (2, "confidence")]
