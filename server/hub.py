@@ -360,11 +360,13 @@ class Hub:
         return out
 
     def _from_worker(self, output: FusionOutput) -> None:
-        if self._scene_log is not None:
-            self._scene_log.write(output.scene.model_copy(update=_timing(output)))
+        # The feedback goes to the loop first: the scene log's serialisation and flush are not in
+        # the sensors' round trip.
         if self._loop is not None and not self._loop.is_closed():
             with contextlib.suppress(RuntimeError):  # loop closing during shutdown
                 self._loop.call_soon_threadsafe(self._deliver, output)
+        if self._scene_log is not None:
+            self._scene_log.write(output.scene.model_copy(update=_timing(output)))
 
     def _deliver(self, output: FusionOutput) -> None:
         # Feedback first: it is what the sensors' latency waits for; the rest is bookkeeping.
