@@ -75,11 +75,35 @@ def fusion_times_ms(scene_log: Path, key: str = "fusion_ms") -> list[float]:
 
 
 def feedback_latencies_ms(logs: list[Path]) -> list[float]:
-    out = []
+    return feedback_latency_parts_ms(logs)["round_trip"]
+
+
+def feedback_latency_parts_ms(logs: list[Path]) -> dict[str, list[float]]:
+    """Each feedback's round trip (capture → arrival at its sensor) and its two halves at the fusion
+    start (the feedback's server_time_s; one clock on loopback): capture → fusion (sensor
+    perception, upload, frameset wait, pipeline queue) and fusion → arrival (fusion, encoding,
+    download, the sensor's decoding)."""
+    out: dict[str, list[float]] = {"round_trip": [], "capture_to_fusion": [], "fusion_to_arrival": []}
     for path in logs:
         if path.exists():
-            out += [json.loads(line)["round_trip_ms"] for line in path.read_text().splitlines()]
+            for line in path.read_text().splitlines():
+                rec = json.loads(line)
+                out["round_trip"].append(rec["round_trip_ms"])
+                out["capture_to_fusion"].append((rec["server_time_s"] - rec["source_capture_time_s"]) * 1e3)
+                out["fusion_to_arrival"].append((rec["arrival_time_s"] - rec["server_time_s"]) * 1e3)
     return out
+
+
+def sensor_frames_dropped(log_dir: Path) -> int | None:
+    """Frames the sensors captured but did not perceive (their final stats line), None without logs."""
+    total, seen = 0, False
+    for path in sorted(log_dir.glob("sensor-*.log")):
+        for line in reversed(path.read_text(errors="replace").splitlines()):
+            if line.startswith("{") and '"frames_dropped"' in line:
+                total += int(json.loads(line)["frames_dropped"])
+                seen = True
+                break
+    return total if seen else None
 
 
 def sensors_connected(base_url: str) -> int:
@@ -204,6 +228,8 @@ def main(args: argparse.Namespace) -> int:
     # --offline: the in-process loop of run_offline instead of processes.
     offline = bool(args.offline)
     load_start = _load()
+    latency_parts: dict[str, dict[str, float | None]] = {}
+    dropped: int | None = None
     if offline:
         if not args.json:
             print(f"bench shelf: offline loop over frames 300–600 in one process, feedback "
@@ -217,8 +243,11 @@ def main(args: argparse.Namespace) -> int:
                   f"{'on' if feedback else 'off'}, work dir {work}", file=sys.stderr, flush=True)
         scene_log, fb_logs = run_live(data, work, feedback)
         predictions = scene_predictions(scene_log)
-        fusion, latency = percentiles(fusion_times_ms(scene_log)), percentiles(feedback_latencies_ms(fb_logs))
+        parts = feedback_latency_parts_ms(fb_logs)
+        fusion, latency = percentiles(fusion_times_ms(scene_log)), percentiles(parts["round_trip"])
+        latency_parts = {k: percentiles(v) for k, v in parts.items() if k != "round_trip"}
         cpu_ms = fusion_times_ms(scene_log, "fusion_cpu_ms")
+        dropped = sensor_frames_dropped(work / "logs")
     if args.out:
         with open(args.out, "w", encoding="utf-8") as f:
             for frame, persons in predictions.items():
@@ -234,6 +263,9 @@ def main(args: argparse.Namespace) -> int:
     summary["fusion_cpu_ms"] = percentiles(cpu_ms) if cpu_ms else None
     if offline:
         summary["offline"] = True
+    else:  # where the round trip goes, and the frames the loaded sensors could not perceive
+        summary["feedback_latency_parts_ms"] = latency_parts
+        summary["sensor_frames_dropped"] = dropped
     if not args.json:
         def fmt(v: float | None) -> str:
             return "—" if v is None else f"{v:.1f}"
@@ -245,6 +277,10 @@ def main(args: argparse.Namespace) -> int:
             ("fusion CPU ms p50 / p95", "—" if summary["fusion_cpu_ms"] is None else
              f"{summary['fusion_cpu_ms']['p50']} / {summary['fusion_cpu_ms']['p95']}"),
             ("feedback latency ms p50 / p95", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 30)"),
+            *([] if offline else [
+                ("capture→fusion / fusion→arrival p95 ms",
+                 " / ".join(fmt(latency_parts[k]["p95"]) for k in ("capture_to_fusion", "fusion_to_arrival"))),
+                ("sensor frames dropped", str(dropped))]),
             ("framesets scored", str(len(predictions))),
             ("feedback", "on" if feedback else "off"),
         ], "smartedge bench shelf")
