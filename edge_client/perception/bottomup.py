@@ -16,19 +16,28 @@ Pipeline per frame:
    covariances is fused as if unflagged, as in topdown.py. A detection far from a flagged joint
    stays a candidate: without boxes it belongs to no person yet, and assembly decides.
 4. Affinity model. Each candidate has a membership to each feedback person: E_np for detections,
-   1 for a feedback peak of its own person; M(x, y) = max_p m_xp·m_yp is the feedback's evidence
-   that one person holds both ends — a feedback "limb heatmap". Where the image has an affinity
-   (PAF > 0) the two are fused with the keypoints' formula, A = fuse(PAF, M) (≥ PAF, = PAF without
-   feedback), so between two limbs of similar PAF the one the feedback explains wins; and
-   A(x, y) = max(A, ρ·M), ρ = 0.5 — below typical true PAF scores (0.6–0.9), so image evidence
-   wins, but enough to attach a recovered (occluded) joint to its own person. Feedback peaks carry
-   no image affinity (PAF = 0). Why fused: OpenPose's PAF often scores a limb to another person's
-   nearby joint as high as the true one (Shelf frame 374, camera 1: knee → the neighbour's ankle
-   1.01, → its own 0.98, greedily taken); re-scoring the candidates alone does not help there,
-   because both ankles sit on a feedback joint (each on its own person's). Measured on Shelf
-   300–450 (offline loop, 3D error per Shelf joint against the ground truth, actors 1 and 3):
-   mean 52.32 mm with the max rule alone, 52.17 mm fused (50.87 mm without feedback); PCP 98.67
-   in all three.
+   1 for a feedback peak of its own person. Feedback may veto a link, never force one: an image
+   affinity becomes A = PAF·(1 − D), D(x, y) = max_{p≠q} m_xp·m_yq, the evidence that two
+   different tracked persons hold its two ends (OpenPose's PAF often scores a limb to another
+   person's nearby joint as high as the true one: Shelf frame 374, camera 1, knee → the
+   neighbour's ankle 1.01, → its own 0.98, greedily taken; re-scoring the candidates cannot help,
+   both ankles sit on a feedback joint, each on its own person's). Then A(x, y) = max(A, ρ·M),
+   M = max_p m_xp·m_yp, ρ = 0.5 — below typical true PAF scores (0.6–0.9), so image evidence
+   wins, but enough to attach a recovered (occluded) joint to its own person; feedback peaks carry
+   no image affinity (PAF = 0). Why a veto and not the keypoint formula on the affinity
+   (fuse(PAF, M), which boosts links the feedback explains): a boost lets a wrong track state pull
+   its own wrong candidate in the next frame and lock in; a veto only removes links the feedback
+   says join two persons, and an unexplained candidate keeps its image affinity. Measured on
+   Shelf 300–450, offline loop, mean 3D error per Shelf joint against the ground truth (actors 1
+   and 3) and PCP, over all 5 cameras, the 5 four-camera and the 10 three-camera subsets (with
+   step 6's own confidences): without feedback 50.87 mm (5 cameras), 56.91 mm / PCP 96.30 (mean
+   over the 16 sets); max rule alone 50.91 / 56.51 / 96.39; formula 50.67 / 56.76 / 96.31 (18- and
+   35-frame lock-ins of a wrist and an ankle in 2 three-camera sets); formula without α (feedback
+   only scales the PAF) 50.65 / 56.50 / 96.36 (the same 18-frame wrist run); veto 50.42 / 55.95 /
+   96.45 (every four-camera set better than without feedback in mm and ≥ in PCP; PCP 98.67 with
+   5 cameras in all). Over 300–600 (no ground truth past 450) the veto's persons per frameset
+   differ from those without feedback in 7 of 150 later framesets (459–462, 504, 515–516: one
+   fewer, a person only one camera sees, whose track coasts and ends a few frames earlier).
 5. Persons are assembled greedily as OpenPose does: per limb in the file's order, connections
    sorted by affinity, each candidate used once per limb, joined to the person holding one end,
    two persons merged when a connection links them and their parts do not overlap, new persons
@@ -42,22 +51,11 @@ Pipeline per frame:
    weighs the same in the triangulation and a sub-threshold candidate near another person's
    feedback joint (Shelf 374, camera 1: the neighbour's ankle at 0.20, 80 px from the truth) is
    triangulated at 1.0. Measured on Shelf 300–450 (offline loop, mean 3D error per Shelf joint
-   against the ground truth, actors 1 and 3, with the fused affinities of step 4): reporting the
-   fused score 52.17 mm, the own confidence where ≥ 0.30 and the fused score below 50.86 mm, the
-   own confidence always 50.67 mm (without feedback 50.87 mm; 22 joint-frames better by > 2 cm,
-   10 worse, both halves 300–375 / 376–450 better: 49.42 → 49.18, 53.70 → 53.58 mm); PCP 98.67
-   in all. `report_fused_conf` restores the fused score.
-   Optionally (`drop_foreign`, off by default) a part the feedback gives to another person is
-   left out (`foreign_joints`): the assembled person's feedback identity is the feedback person
-   its parts are most explained by; a part that another feedback person explains (overlap ≥
-   explain_threshold) and the identity does not is a neighbour's joint the greedy assembly
-   attached (Shelf 301, camera 1: one right hip between two persons, its knee and ankle taken
-   from the other person, 120 px off). Measured as above: 50.67 → 50.49 mm (29 joint-frames
-   better than without feedback by > 2 cm, 9 worse; halves 49.09 / 53.21 mm; per-view 2D joints
-   > 50 px from the truth 113 → 100, 116 without feedback); PCP 98.67. Off because it can starve
-   a person the sensors see poorly: over 300–600 it lost a track for 8 framesets (458–462,
-   513–516; persons per frameset otherwise the same as without feedback) whose views kept their
-   > 8 joints only with a neighbour's leg — a wrong leg costs less than a missing person.
+   against the ground truth, actors 1 and 3, with step 4's veto): reporting the fused score
+   51.97 mm, the own confidence 50.42 mm (without feedback 50.87 mm; 35 joint-frames better than
+   without feedback by > 2 cm, 8 worse; halves 300–375 / 376–450 48.96 / 53.28 against 49.42 /
+   53.70 mm, actor 1 52.87 against 53.41, actor 3 45.76 against 46.02); PCP 98.67 in all.
+   `report_fused_conf` restores the fused score.
    A detected joint gets an isotropic covariance from its own (unfused) confidence (σ model of
    `candidate_fusion` with σ₁ = 7 px at OpenPose's 368 px net height: 7·776/368 ≈ 14.8 image px
    on Shelf), a joint taken from a feedback peak the feedback's covariance (the backend
@@ -87,7 +85,6 @@ from edge_client.perception.feedback_fusion import (
     feedback_density_at,
     feedback_person_percept,
     fresh_feedback,
-    fuse_heatmaps,
     make_percept,
     regularised_cov,
 )
@@ -115,9 +112,8 @@ class BottomUpSettings:
     """feedback: fusion settings; heatmap_px: image px per heatmap px (floor/cap scale);
     sigma1_hm_px: σ of a c = 1 peak in heatmap px; fb_affinity: ρ of the affinity model;
     explain_threshold: overlap above which a detection explains a feedback peak;
-    fuse_affinity: image affinities fused with the feedback's same-person evidence (step 4);
+    link_veto: feedback vetoes image links between two tracked persons' candidates (step 4);
     report_fused_conf: a detected joint reports its fused score instead of its own (step 6);
-    drop_foreign: parts the feedback explains as another person's are left out (step 6);
     min_affinity, min_parts, min_mean_score: OpenPose assembly thresholds."""
 
     feedback: FeedbackSettings = field(default_factory=FeedbackSettings)
@@ -126,9 +122,8 @@ class BottomUpSettings:
     sigma1_hm_px: float = OPENPOSE_SIGMA1_NET_PX
     fb_affinity: float = 0.5
     explain_threshold: float = 0.5
-    fuse_affinity: bool = True
+    link_veto: bool = True
     report_fused_conf: bool = False
-    drop_foreign: bool = False
     min_affinity: float = MIN_AFFINITY
     min_parts: int = MIN_SUBSET_PARTS
     min_mean_score: float = MIN_SUBSET_MEAN_SCORE
@@ -257,8 +252,9 @@ def fuse_frame(
         A[: keep_idx[a].size, : keep_idx[b].size] = paf[np.ix_(keep_idx[a], keep_idx[b])]
         both = mem_out[a][:, None, :] * mem_out[b][None, :, :]  # (n_a, n_b, P)
         same = both.max(axis=-1, initial=0.0)  # how surely one feedback person explains both ends
-        if settings.fuse_affinity:
-            A = np.where(A > 0, fuse_heatmaps(A, same, fs.alpha, fs.beta), 0.0)
+        if settings.link_veto:
+            cross = mem_out[a][:, None, :, None] * mem_out[b][None, :, None, :]  # (n_a, n_b, P, P)
+            A = A * (1.0 - (cross * (1.0 - np.eye(P))).max(axis=(-1, -2), initial=0.0))
         aff_out.append(np.maximum(A, settings.fb_affinity * same))
     return FusedFrame(uv_out, sc_out, cov_out, fbp_out, mem_out, aff_out, own_out)
 
@@ -322,26 +318,6 @@ def assemble_persons(
     return np.stack([parts[k] for k in keep])
 
 
-def foreign_joints(sub: NDArray[np.int64], ff: FusedFrame, explain_threshold: float) -> NDArray[np.bool_]:
-    """Which parts of an assembled person (sub: (T,) candidate index per type, −1 = none) the
-    feedback gives to another person: the person's feedback identity is the feedback person with the
-    largest summed membership over its parts; a part is foreign when another feedback person
-    explains it (membership ≥ explain_threshold) and the identity does not. → (T,) bool."""
-    has = np.flatnonzero(sub >= 0)
-    P = ff.member[0].shape[1] if ff.member else 0
-    out = np.zeros(sub.shape, dtype=bool)
-    if P == 0 or has.size == 0:
-        return out
-    M = np.stack([ff.member[t][sub[t]] for t in has])  # (n, P)
-    total = M.sum(axis=0)
-    if total.max() <= 0:
-        return out
-    me = int(np.argmax(total))
-    others = np.delete(M, me, axis=1)
-    out[has] = (M[:, me] < explain_threshold) & (others.max(axis=1, initial=0.0) >= explain_threshold)
-    return out
-
-
 class BottomUpPerception:
     """Perception for SourceFrame.payload = BottomUpCandidates in BODY25 (Shelf replay)."""
 
@@ -379,8 +355,6 @@ class BottomUpPerception:
             for i in np.flatnonzero(has):
                 t, c = m[i], idx[i]
                 uv[i], sc[i], cov[i] = ff.uv[t][c], reported[t][c], ff.cov[t][c]
-            if fb is not None and st.drop_foreign:
-                sc = np.where(foreign_joints(sub, ff, st.explain_threshold)[m], 0.0, sc)
             ok = sc >= st.conf_threshold
             conf = np.where(ok, np.minimum(sc, 1.0), 0.0)
             if not np.any(ok):

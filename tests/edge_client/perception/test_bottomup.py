@@ -7,9 +7,7 @@ from edge_client.perception.bottomup import (
     BODY25_LIMBS,
     BottomUpPerception,
     BottomUpSettings,
-    FusedFrame,
     assemble_persons,
-    foreign_joints,
 )
 from edge_client.perception.candidates import BottomUpCandidates
 from edge_client.perception.feedback_fusion import CHI2_2D_99, FeedbackSettings
@@ -131,8 +129,8 @@ def test_feedback_resolves_a_limb_the_image_links_to_the_neighbours_joint():
     assert len(fused) == 2
     for p, shift in zip(fused, [np.zeros(2), SHIFT], strict=True):
         np.testing.assert_allclose(p.uv_px[L_ANKLE_COCO], TEMPLATE[L_ANKLE_B25] + shift, atol=1e-3)
-    # The image affinity alone (the max rule) keeps the wrong limb.
-    unfused = BottomUpPerception(BottomUpSettings(fuse_affinity=False))
+    # Without the veto (the image affinity and the max rule alone) the wrong limb stays.
+    unfused = BottomUpPerception(BottomUpSettings(link_veto=False))
     np.testing.assert_allclose(by_x(unfused.perceive(frame(c), both))[0].uv_px[L_ANKLE_COCO],
                                TEMPLATE[L_ANKLE_B25] + SHIFT, atol=1e-3)
 
@@ -148,20 +146,6 @@ def test_a_weak_candidate_near_a_feedback_joint_is_not_reported_as_confident():
     fused = by_x(BottomUpPerception(BottomUpSettings(report_fused_conf=True)).perceive(frame(c), fb))
     assert fused[0].confidence[L_ANKLE_COCO] == 1.0
     np.testing.assert_allclose(fused[0].uv_px[L_ANKLE_COCO], TEMPLATE[L_ANKLE_B25], atol=1e-3)
-
-
-def test_parts_the_feedback_gives_to_another_person_are_foreign():
-    # Three types; memberships to two feedback persons: type 0 and 1 are person 0's, type 2 has a
-    # candidate of person 1 (0) and an ambiguous one (1).
-    member = [np.array([[0.9, 0.0]]), np.array([[0.8, 0.1]]), np.array([[0.0, 0.95], [0.55, 0.7]])]
-    ff = FusedFrame(uv=[], score=[], cov=[], fb_person=[], member=member, affinity=[], own=[])
-    assert foreign_joints(np.array([0, 0, 0]), ff, 0.5).tolist() == [False, False, True]
-    assert foreign_joints(np.array([0, 0, 1]), ff, 0.5).tolist() == [False, False, False]  # explained by both
-    # The identity is the larger summed membership: without type 1, person 1 (0.95 > 0.9).
-    assert foreign_joints(np.array([0, -1, 0]), ff, 0.5).tolist() == [True, False, False]
-    # Without feedback memberships nothing is foreign.
-    none = FusedFrame(uv=[], score=[], cov=[], fb_person=[], member=[np.zeros((1, 0))] * 3, affinity=[], own=[])
-    assert not foreign_joints(np.array([0, 0, 0]), none, 0.5).any()
 
 
 def test_gated_flagged_joint_whose_detection_agrees_is_fused_as_if_unflagged():
