@@ -36,9 +36,9 @@ from api.messages import Feedback, FeedbackPerson, PersonPercept
 # Reference parameters, "Edge sensor" table.
 ALPHA_PAPER, BETA_PAPER = 0.15, 0.75  # found by hyper-parameter search (paper)
 ALPHA_REFCODE, BETA_REFCODE = 0.056, 0.876  # public reference code
-# Reference: 1.0 s. Measured shorter: a constant-velocity prediction of limbs stops helping after
-# ~0.2 s (FeedbackSettings.max_age_s).
-FEEDBACK_MAX_AGE_S = 0.2
+# Reference: 1.0 s. Measured shorter: on Shelf, feedback older than ~0.5 s is worse than none
+# (FeedbackSettings.max_age_s).
+FEEDBACK_MAX_AGE_S = 0.5
 FEEDBACK_MIN_IOU = 0.40
 FEEDBACK_FLOOR_HM_PX2 = 1.5  # added to the projected covariance's diagonal, heatmap px²
 FEEDBACK_SIGMA_CAP_HM_PX = 10.0  # σ capped at 10 heatmap px
@@ -59,13 +59,14 @@ class FeedbackSettings:
         with the bottom-up percepts reporting the detections' own confidences, Shelf 300–450's
         outputs are identical with both (mean 3D joint error 50.67 mm, `pcp.joint_error_mm`).
     max_age_s: feedback whose capture time differs from the frame's by more is ignored. Reference
-        1.0 s; 0.2 s because stale feedback hurts: Shelf 300–450 offline, feedback predicted one
-        frame ahead but used k frames later (its capture time (k−1)·40 ms from the frame's), mean
-        3D joint error 50.65 / 50.75 / 51.22 / 51.31 / 51.51 mm for 40 / 120 / 280 / 600 / 960 ms
-        against 50.87 mm without feedback (predicted the whole way ahead instead: 50.79 mm at
-        120 ms, 51.04 at 240, 51.76 at 480): a limb's constant-velocity prediction is worth less
-        than none after ~0.2 s. Live feedback arrives within 30 ms (p95) and `bench sim` uses it
-        one frame (33 ms) old, so only a lagging link meets the limit.
+        1.0 s; 0.5 s because stale feedback hurts: Shelf 300–450 offline (bottom-up veto and own
+        confidences), feedback predicted one frame ahead but used k frames later (its capture time
+        (k−1)·40 ms from the frame's): mean 3D joint error 50.58 / 50.71 / 50.70 / 50.79 / 50.95 /
+        51.28 mm at 40 / 120 / 280 / 400 / 600 / 960 ms, against 50.87 mm without feedback and
+        50.42 mm fresh (with the earlier boosted links and fused confidences it broke even near
+        0.2 s). Predicted the whole way ahead instead: 50.51 mm at 120 ms, 50.83 at 240, 51.33 at
+        480. Live feedback arrives within 30 ms (p95) and `bench sim` uses it one frame (33 ms)
+        old, so only a lagging link meets the limit (edge_client/settings.py has 0.5 s too).
     min_iou: box IoU below which a feedback person does not match a detection.
     floor_hm_px2, sigma_cap_hm_px: feedback Gaussian floor (heatmap px²) and σ cap (heatmap px).
     occlusion: joints flagged occluded drop the local detection and take the feedback (unless

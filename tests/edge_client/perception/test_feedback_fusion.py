@@ -103,9 +103,9 @@ def test_stale_feedback_is_ignored():
     assert fresh_feedback(f, 8.5, s) == []
     assert fresh_feedback(f, 10.0, FeedbackSettings(enabled=False)) == []
     assert fresh_feedback(None, 10.0, s) == []
-    # By default a prediction more than 0.2 s from the frame is no longer used (measured on Shelf).
-    assert len(fresh_feedback(f, 10.15, FeedbackSettings())) == 1
-    assert fresh_feedback(f, 10.3, FeedbackSettings()) == []
+    # By default a prediction more than 0.5 s from the frame is no longer used (measured on Shelf).
+    assert len(fresh_feedback(f, 10.45, FeedbackSettings())) == 1
+    assert fresh_feedback(f, 10.6, FeedbackSettings()) == []
 
 
 def test_agrees_with_feedback_is_the_chi2_gate_on_the_summed_covariance():
