@@ -57,7 +57,7 @@ class FeedbackSettings:
         MPJPE 33.5 mm and 2D error 3.74 px with both. Once feedback peaks only recover undetected
         joints (topdown.py), the gains only rank candidates near a prediction, and both rank alike;
         with the bottom-up percepts reporting the detections' own confidences, Shelf 300–450's
-        outputs are identical with both (mean 3D joint error 50.67 mm, `pcp.joint_error_mm`).
+        outputs are identical with both (mean 3D joint error 50.42 mm, `pcp.joint_error_mm`).
     max_age_s: feedback whose capture time differs from the frame's by more is ignored. Reference
         1.0 s; 0.5 s because stale feedback hurts: Shelf 300–450 offline (bottom-up veto and own
         confidences), feedback predicted one frame ahead but used k frames later (its capture time
