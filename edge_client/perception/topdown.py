@@ -2,13 +2,14 @@
 
 Per detected person: match feedback persons by box IoU (Hungarian, min IoU), re-score the
 candidates with the fusion formula, add the feedback peak as a candidate for joints the detector
-has no candidate ≥ 0.30 for, take the best per joint, threshold at 0.30. A detected joint gets an
-isotropic covariance from its own (unfused) confidence (`candidate_fusion` documents both models), a
-recovered one the feedback's covariance. Joints flagged occluded take the feedback (with the optional
-gate `FeedbackSettings.occlusion_gate_chi2`: unless the detector's own top candidate agrees with it); unmatched feedback
-persons are added. Without usable feedback the result is exactly the plain top-1 candidate.
-Recovered joints are the backend's own prediction: the backend recognises and ignores them
-(server/fusion/echo.py), they serve the sensor's own interpretation.
+has no candidate ≥ 0.30 for, take the best per joint. A detected joint reports its own (unfused)
+confidence, thresholded at 0.30, and an isotropic covariance from it (`candidate_fusion` documents
+both models); a recovered one the fused score and the feedback's covariance. Joints flagged
+occluded take the feedback (with the optional gate `FeedbackSettings.occlusion_gate_chi2`: unless
+the detector's own top candidate agrees with it); unmatched feedback persons are added. Without
+usable feedback the result is exactly the plain top-1 candidate. Recovered joints are the
+backend's own prediction: the backend recognises and ignores them (server/fusion/echo.py), they
+serve the sensor's own interpretation.
 
 Pixel scales: candidates are in image pixels, the feedback constants in heatmap pixels. A top-down
 keypoint net sees the box enlarged 1.25× in a 192×256 crop and outputs 48×64 heatmaps, so one
@@ -155,6 +156,12 @@ def fused_joints(
     c_own = np.concatenate([conf, np.zeros((N_COCO, 1))], axis=1)[j, best]
     fb_cov = cov_wire(regularised_cov(fb.cov_px2[p], floor_px2, cap_px))
     cov = np.where(from_fb[:, None], fb_cov, cov_iso(model.sigma(c_own)))
+    # And a detection reports its own confidence: the fused score holds the backend's prediction,
+    # which the backend would then count twice, and lifts weak (occluded, 3× noisier) joints to
+    # full triangulation weight. The fused score only chose the candidate. Measured on `bench sim`
+    # (16 cameras, 6 persons, 300 frames): MPJPE 35.64 mm reporting the fused score, 34.42 mm
+    # reporting own confidences, 34.73 mm without feedback (2D error 3.93 → 3.80 px).
+    score = np.where(from_fb, score, c_own)
     if fs.occlusion:
         # A flagged joint drops the detector's own top candidate and takes the feedback; with
         # a gate (off by default, FeedbackSettings documents why) only when the two disagree,

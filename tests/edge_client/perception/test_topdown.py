@@ -48,14 +48,15 @@ def test_identity_without_feedback_is_plain_top1():
     assert len(plain) == 2
 
 
-def test_feedback_picks_the_candidate_it_supports_and_raises_confidence():
+def test_feedback_picks_the_candidate_it_supports_which_keeps_its_own_confidence():
     rng = np.random.default_rng(2)
     d = person(rng)
     d.conf[:, 0], d.conf[:, 1] = 0.6, 0.5  # top-1 is candidate 0, feedback sits on candidate 1
     out = TopDownPerception().perceive(frame([d]), fb_of(d.uv_px[:, 1]))
     assert len(out) == 1
     np.testing.assert_allclose(out[0].uv_px, d.uv_px[:, 1], atol=1e-3)
-    assert np.all(np.array(out[0].confidence) > 0.5)
+    # Its fused score won the choice; the backend gets the detector's 0.5, not its own prediction back.
+    np.testing.assert_allclose(out[0].confidence, 0.5, atol=1e-6)
 
 
 def test_occluded_joint_confidence_raised_by_feedback():
