@@ -23,7 +23,7 @@ import numpy as np
 
 from api.joints import N_COCO
 from api.rest import SceneState
-from smartedge.bench.pcp import load_ground_truth, pcp, pose_line
+from smartedge.bench.pcp import joint_error_mm, load_ground_truth, pcp, pose_line
 from smartedge.bench.report import percentiles, print_summary, print_table
 from smartedge.orchestrate import API, ProcessGroup, free_port, register_sensor, smartedge_command, start_server
 
@@ -253,12 +253,18 @@ def main(args: argparse.Namespace) -> int:
             for frame, persons in predictions.items():
                 f.write(pose_line(frame, persons) + "\n")
     gt_path = data / GT_FILE
-    scores = pcp(predictions, load_ground_truth(gt_path)) if gt_path.exists() else \
+    gt = load_ground_truth(gt_path) if gt_path.exists() else None
+    scores = pcp(predictions, gt) if gt is not None else \
         {"actor1": None, "actor2": None, "actor3": None, "avg": None}
+    # PCP only tells a limb on one side of half its length from the other; runs that tie on it
+    # (feedback on and off on Shelf 300-450) still differ in how far the joints are.
+    joint_error = None if gt is None else {
+        k: round(v, 2) if isinstance(v, float) else v for k, v in joint_error_mm(predictions, gt).items()}
     # The machine's 1-minute load average before and after: live figures from a machine loaded far
     # beyond its 2 cores (lost framesets, late views) are told apart from regressions by it.
     summary = {"pcp": scores, "fusion_ms": fusion, "feedback_latency_ms": latency, "feedback": feedback,
-               "framesets": len(predictions), "load_avg": [round(load_start, 1), round(_load(), 1)]}
+               "framesets": len(predictions), "load_avg": [round(load_start, 1), round(_load(), 1)],
+               "joint_error_mm": joint_error}
     # The fusion thread's CPU time beside the wall time, which a loaded machine inflates.
     summary["fusion_cpu_ms"] = percentiles(cpu_ms) if cpu_ms else None
     if offline:
@@ -273,6 +279,7 @@ def main(args: argparse.Namespace) -> int:
         print_table([
             ("PCP actor1 / actor2 / actor3", " / ".join(fmt(scores[a]) for a in ACTORS)),
             ("PCP average", f"{fmt(scores['avg'])} (published: 96.9 without / 97.4 with feedback)"),
+            ("mean 3D joint error mm (scored actors)", "—" if joint_error is None else fmt(joint_error["all"])),
             ("fusion ms p50 / p95", f"{fusion['p50']} / {fusion['p95']} (target ≤ 5 / ≤ 10)"),
             ("fusion CPU ms p50 / p95", "—" if summary["fusion_cpu_ms"] is None else
              f"{summary['fusion_cpu_ms']['p50']} / {summary['fusion_cpu_ms']['p95']}"),
