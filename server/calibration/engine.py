@@ -8,8 +8,9 @@
 
 Two estimators share the state. The online one (a GTSAM graph over 50 queued hypotheses every 0.5 s,
 fused by the per-camera SE(3) filter) follows the people live; the bundle adjustment (bundle.py) solves
-one graph over the archive — a well-spread sample of every cycle's new hypotheses — every
-`bundle_every_s` and at the end, and restarts the filters from its result. The end solve is the
+one graph over the archive — a few of every cycle's filtered framesets, associated afresh under the
+estimate of the solve — every `bundle_every_s` and at the end, and restarts the filters from its
+result (its marginals scaled by the solve's variance of unit weight). The end solve is the
 run's result (CalibrationRun calls finish() when the run finishes, converges or is stopped).
 """
 
