@@ -5,27 +5,34 @@ joints without a measurement take the track's prediction as their prior and are 
 measured. Bone-length factors (GTSAM's C++ RangeFactor between two Point3s) use the table in
 api.joints.BONES or a person's own running estimate. All persons go into one graph (they do not
 interact), so Levenberg–Marquardt runs once per frameset; marginal covariances come from the
-Gauss–Newton information matrix at the solution, assembled and inverted in numpy (57×57 per
-person — much cheaper than gtsam.Marginals from Python).
+Gauss–Newton information matrix at the solution (much cheaper than gtsam.Marginals from Python).
 
 Two solvers for the same graph: `gtsam` (LevenbergMarquardtOptimizer over PriorFactorPoint3 and
-RangeFactor3) and `numpy`, the same factors and LM batched over persons, whose step also keeps the
-curvature of stretched bones (Newton instead of Gauss–Newton there). Same optimum (a test keeps
-them equal); measured on Shelf 300–450 (2–3 persons), refine() CPU median 1.4 vs 1.6 ms, p95 2.5 vs
-5.9 ms — on limbs measured several σ too long Gauss–Newton crawls (20+ iterations). `numpy` is the
-default for that tail.
+RangeFactor3) and `numpy` (the name kept for settings; compiled with numba), the same factors and
+LM per person, whose step also keeps the curvature of stretched bones (Newton instead of
+Gauss–Newton there). Same optimum (a test keeps them equal); measured on Shelf 300–450 (2–3
+persons), refine() CPU median 1.4 vs 1.6 ms, p95 2.5 vs 5.9 ms — on limbs measured several σ too
+long Gauss–Newton crawls (20+ iterations). `numpy` is the default for that tail.
+
+The bones form a tree, so the information matrix is block-tridiagonal along it: every LM step and
+the marginals are one elimination leaves first over 3×3 blocks (blocktree.py) instead of a dense
+57×57 solve and inverse per person. Same iterates as the dense numpy LM it replaces (Shelf 300–600
+offline, 301 framesets: joints and marginals equal to 2e-16 m / 2e-14 relative); refine() CPU per
+frameset 1.09 → 0.15 ms (same process, best of 5).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Final, Literal
+from typing import Final, Literal
 
 import gtsam
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from api.joints import BONE_MEAN_M, BONE_PAIRS, BONE_SIGMA_M, N_BODY, coco_to_body
+from api.joints import BONE_MEAN_M, BONE_PAIRS, BONE_SIGMA_M, N_BODY, PELVIS, coco_to_body
+from server.fusion.blocktree import block_tree, tree_factor, tree_marginals, tree_solve
 
 # The UT covariance only reflects keypoint noise; calibration error and the mismatch between a
 # 2D keypoint and a 3D joint centre are not in it. (1.5 cm)² per axis keeps the priors honest.
@@ -38,6 +45,8 @@ LM_RELATIVE_TOL: Final = 1e-4
 # GTSAM's LevenbergMarquardtParams defaults, reproduced by the numpy solver.
 LM_LAMBDA_INITIAL: Final = 1e-5
 LM_LAMBDA_FACTOR: Final = 10.0
+# λ at which a person's LM gives up looking for a cost-lowering step.
+LM_LAMBDA_MAX: Final = 1e5
 # GTSAM's default absolute error tolerance (whitened cost units): a smaller decrease is converged.
 LM_ABSOLUTE_TOL: Final = 1e-5
 
@@ -125,15 +134,15 @@ def refine(
     bone_ok = in_graph[:, BONE_PAIRS[:, 0]] & in_graph[:, BONE_PAIRS[:, 1]]  # (K, 18)
 
     # The priors' information is used by the numpy solver and by the marginals: computed once.
-    Hp = _prior_information(prior_cov, in_graph)
+    info = _prior_information(prior_cov, in_graph)
     if solver == "gtsam":
         xyz = _solve_gtsam(prior_xyz, prior_cov, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
                            relative_tol, absolute_tol)
     else:
-        xyz = _solve_numpy(prior_xyz, Hp, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
+        xyz = _solve_compiled(prior_xyz, info, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
                            relative_tol, absolute_tol)
     xyz = np.where(in_graph[..., None], xyz, np.nan)
-    cov = marginal_covariances(xyz, prior_cov, in_graph, inp.bone_sigma_m, bone_ok, Hp)
+    cov = marginal_covariances(xyz, prior_cov, in_graph, inp.bone_sigma_m, bone_ok, info)
     return SkeletonEstimate(xyz_m=xyz, cov_m2=cov, measured=measured)
 
 
@@ -167,132 +176,227 @@ def _solve_gtsam(
     return xyz
 
 
-# Bone incidence: row b has +1 at joint a and −1 at joint b, so INC @ x (19, 3) are the bone vectors
-# a − b and INC.T @ f scatters per-bone forces back onto joints (one matmul instead of fancy indexing).
-_INC: Final = np.zeros((len(BONE_PAIRS), N_BODY))
-_INC[np.arange(len(BONE_PAIRS)), BONE_PAIRS[:, 0]] = 1.0
-_INC[np.arange(len(BONE_PAIRS)), BONE_PAIRS[:, 1]] = -1.0
-# INC[b, i]·INC[b, j] flattened (18, 19·19): a per-bone 3×3 block G_b lands at (a, a), (b, b) with
-# + and at (a, b), (b, a) with −; all bones' blocks are summed by one matrix product.
-_PAIR: Final = (_INC[:, :, None] * _INC[:, None, :]).reshape(len(BONE_PAIRS), N_BODY * N_BODY)
-
-
-def _bone_terms(
-    xyz: NDArray[np.float64], bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64],
-    bone_ok: NDArray[np.bool_],
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Whitened range residuals r (K, 18), unit bone directions u (K, 18, 3), lengths (K, 18) and the
-    gradient of ½Σr² with respect to the joints (K, 57) (zero for absent bones).
-
-    r = (‖x_a − x_b‖ − mean)/σ; ∂r/∂x_a = uᵀ/σ, ∂r/∂x_b = −uᵀ/σ with u the unit vector b→a.
-    """
-    d = np.matmul(_INC, xyz)  # (K, 18, 3)
-    length = np.maximum(np.sqrt(np.einsum("kbi,kbi->kb", d, d)), 1e-9)
-    u = d / length[..., None]
-    okf = bone_ok / bone_sigma  # (K, 18): 1/σ where the bone is in the graph, else 0
-    r = (length - bone_mean) * okf
-    grad = np.matmul(_INC.T, u * (r * okf)[..., None]).reshape(-1, 3 * N_BODY)
-    return r, u, length, grad
-
-
-def _bone_hessian(
-    u: NDArray[np.float64], length: NDArray[np.float64], r: NDArray[np.float64],
-    bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_], curvature: bool,
-) -> NDArray[np.float64]:
-    """Hessian (K, 57, 57) of the range factors' ½Σr²: Gauss–Newton u uᵀ/σ² per bone, plus (with
-    `curvature`) the second-order term r ∇²r = r/(d σ) (I − u uᵀ) of stretched bones (r > 0).
-
-    Gauss–Newton drops the second-order term, which makes it crawl (linear convergence) when a limb
-    is measured several σ too long — common on Shelf. Adding it where r > 0 (there it is PSD)
-    restores Newton's quadratic convergence; the optimum is unchanged.
-    """
-    K, nb = u.shape[:2]
-    okf = bone_ok / bone_sigma
-    uu = u[..., :, None] * u[..., None, :]  # (K, 18, 3, 3)
-    G = uu * (okf * okf)[..., None, None]
-    if curvature:
-        c = np.where(r > 0, r * okf / length, 0.0)
-        G = G + c[..., None, None] * (np.eye(3) - uu)
-    H = np.matmul(np.swapaxes(G.reshape(K, nb, 9), 1, 2), _PAIR)  # (K, 9, 19·19)
-    return H.reshape(K, 3, 3, N_BODY, N_BODY).transpose(0, 3, 1, 4, 2).reshape(K, 3 * N_BODY, 3 * N_BODY)
+# The bones form a tree (pelvis at the root): the graph's information matrix is block-tridiagonal
+# along it, solved and inverted by elimination leaves first (blocktree.py).
+_TREE: Final = block_tree(BONE_PAIRS, N_BODY, root=PELVIS)
 
 
 def _prior_information(prior_cov: NDArray[np.float64], in_graph: NDArray[np.bool_]) -> NDArray[np.float64]:
-    """Block-diagonal prior information (K, 57, 57); identity for joints outside the graph."""
-    K = prior_cov.shape[0]
-    H = np.zeros((K, N_BODY, 3, N_BODY, 3))
-    idx = np.arange(N_BODY)
-    info = np.where(in_graph[..., None, None], np.linalg.inv(prior_cov), np.eye(3))
-    H[:, idx, :, idx, :] = np.swapaxes(info, 0, 1)
-    return H.reshape(K, 3 * N_BODY, 3 * N_BODY)
+    """The priors' information blocks (K, 19, 3, 3); identity for joints outside the graph."""
+    return np.where(in_graph[..., None, None], np.linalg.inv(prior_cov), np.eye(3))
 
 
-def _solve_numpy(
-    prior_xyz: NDArray[np.float64], Hp: NDArray[np.float64], in_graph: NDArray[np.bool_],
+@numba.njit(cache=True)
+def _bone_state(
+    x: NDArray[np.float64], pairs: NDArray[np.int64], bone_mean: NDArray[np.float64], okf: NDArray[np.float64],
+    r: NDArray[np.float64], u: NDArray[np.float64], length: NDArray[np.float64],
+) -> None:
+    """One person's whitened range residuals r (18,) = (‖x_a − x_b‖ − mean)/σ (0 for absent bones:
+    okf = 1/σ there, else 0), unit directions u (18, 3) b→a and lengths (18,), written in place."""
+    for b in range(pairs.shape[0]):
+        ja, jb = pairs[b, 0], pairs[b, 1]
+        d0, d1, d2 = x[ja, 0] - x[jb, 0], x[ja, 1] - x[jb, 1], x[ja, 2] - x[jb, 2]
+        n = max(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-9)
+        length[b] = n
+        u[b, 0], u[b, 1], u[b, 2] = d0 / n, d1 / n, d2 / n
+        r[b] = (n - bone_mean[b]) * okf[b]
+
+
+@numba.njit(cache=True)
+def _cost_terms(
+    x: NDArray[np.float64], mu: NDArray[np.float64], info: NDArray[np.float64], in_graph: NDArray[np.bool_],
+    pairs: NDArray[np.int64], bone_mean: NDArray[np.float64], okf: NDArray[np.float64],
+    r: NDArray[np.float64], u: NDArray[np.float64], length: NDArray[np.float64], grad: NDArray[np.float64],
+) -> float:
+    """One person's cost ½(eᵀ Σ⁻¹ e + Σ r²) at x (19, 3), e = x − prior on the graph's joints; the
+    gradient (19, 3) and bone terms are written in place (∂r/∂x_a = uᵀ/σ, ∂r/∂x_b = −uᵀ/σ)."""
+    cost = 0.0
+    for j in range(x.shape[0]):
+        for i in range(3):
+            grad[j, i] = 0.0
+        if in_graph[j]:
+            e0, e1, e2 = x[j, 0] - mu[j, 0], x[j, 1] - mu[j, 1], x[j, 2] - mu[j, 2]
+            for i in range(3):
+                he = info[j, i, 0] * e0 + info[j, i, 1] * e1 + info[j, i, 2] * e2
+                grad[j, i] = he
+                cost += (e0 if i == 0 else e1 if i == 1 else e2) * he
+    _bone_state(x, pairs, bone_mean, okf, r, u, length)
+    for b in range(pairs.shape[0]):
+        cost += r[b] * r[b]
+        f = r[b] * okf[b]
+        for i in range(3):
+            grad[pairs[b, 0], i] += u[b, i] * f
+            grad[pairs[b, 1], i] -= u[b, i] * f
+    return 0.5 * cost
+
+
+@numba.njit(cache=True)
+def _bone_blocks(
+    u: NDArray[np.float64], length: NDArray[np.float64], r: NDArray[np.float64], okf: NDArray[np.float64],
+    curvature: bool, G: NDArray[np.float64],
+) -> None:
+    """Hessian blocks G (18, 3, 3) of the range factors' ½Σr², in place: Gauss–Newton u uᵀ/σ² per bone,
+    plus (with `curvature`) the second-order term r ∇²r = r/(d σ) (I − u uᵀ) of stretched bones (r > 0).
+
+    Gauss–Newton drops the second-order term, which makes it crawl (linear convergence) when a limb
+    is measured several σ too long — common on Shelf. Adding it where r > 0 (there it is PSD)
+    restores Newton's quadratic convergence; the optimum is unchanged. A bone's block enters the
+    Hessian with + at (a, a) and (b, b) and − at (a, b), (b, a).
+    """
+    for b in range(u.shape[0]):
+        w = okf[b] * okf[b]
+        c = r[b] * okf[b] / length[b] if curvature and r[b] > 0 else 0.0
+        for i in range(3):
+            for j in range(3):
+                uu = u[b, i] * u[b, j]
+                G[b, i, j] = uu * w + c * ((1.0 if i == j else 0.0) - uu)
+
+
+@numba.njit(cache=True)
+def _tree_system(
+    info: NDArray[np.float64], G: NDArray[np.float64], pairs: NDArray[np.int64], edge: NDArray[np.int64],
+    diag: NDArray[np.float64], off: NDArray[np.float64],
+) -> None:
+    """The Hessian info + Σ bones as tree blocks, in place: diag (19, 3, 3), off[c] = H[parent(c), c]
+    (19, 3, 3) = −G of the bone to the parent."""
+    diag[:] = info
+    for b in range(pairs.shape[0]):
+        diag[pairs[b, 0]] += G[b]
+        diag[pairs[b, 1]] += G[b]
+    for c in range(edge.shape[0]):
+        if edge[c] >= 0:
+            off[c] = -G[edge[c]]
+
+
+@numba.njit(cache=True)
+def _tree_matvec(
+    diag: NDArray[np.float64], off: NDArray[np.float64], parent: NDArray[np.int64], v: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """out = H v (19, 3) for the tree blocks of `_tree_system`, in place."""
+    for j in range(v.shape[0]):
+        for i in range(3):
+            out[j, i] = diag[j, i, 0] * v[j, 0] + diag[j, i, 1] * v[j, 1] + diag[j, i, 2] * v[j, 2]
+    for c in range(v.shape[0]):
+        p = parent[c]
+        if p >= 0:
+            for i in range(3):
+                out[p, i] += off[c, i, 0] * v[c, 0] + off[c, i, 1] * v[c, 1] + off[c, i, 2] * v[c, 2]
+                out[c, i] += off[c, 0, i] * v[p, 0] + off[c, 1, i] * v[p, 1] + off[c, 2, i] * v[p, 2]
+
+
+@numba.njit("float64[:, :, ::1](float64[:, :, ::1], float64[:, :, :, ::1], boolean[:, ::1], int64[:, ::1], "
+            "float64[:, ::1], float64[:, ::1], float64[:, :, ::1], int64[::1], int64[::1], int64[::1], "
+            "float64, float64, int64, float64, float64, float64)", cache=True)
+def _lm_kernel(
+    mu: NDArray[np.float64], info: NDArray[np.float64], in_graph: NDArray[np.bool_], pairs: NDArray[np.int64],
+    bone_mean: NDArray[np.float64], okf: NDArray[np.float64], init: NDArray[np.float64],
+    parent: NDArray[np.int64], edge: NDArray[np.int64], order: NDArray[np.int64],
+    relative_tol: float, absolute_tol: float, max_iterations: int, lambda_initial: float,
+    lambda_factor: float, lambda_max: float,
+) -> NDArray[np.float64]:
+    """Levenberg–Marquardt per person (K of them) with GTSAM's schedule: x (K, 19, 3) from init."""
+    K, n = mu.shape[0], mu.shape[1]
+    nb = pairs.shape[0]
+    out = init.copy()
+    r, u, length, grad = np.empty(nb), np.empty((nb, 3)), np.empty(nb), np.empty((n, 3))
+    r2, u2, length2, grad2 = np.empty(nb), np.empty((nb, 3)), np.empty(nb), np.empty((n, 3))
+    G = np.empty((nb, 3, 3))
+    H_diag, damped, off = np.empty((n, 3, 3)), np.empty((n, 3, 3)), np.zeros((n, 3, 3))
+    x_new, Hs = np.empty((n, 3)), np.empty((n, 3))
+    for k in range(K):
+        x = out[k]
+        lam = lambda_initial
+        cost = _cost_terms(x, mu[k], info[k], in_graph[k], pairs, bone_mean[k], okf[k], r, u, length, grad)
+        for _ in range(max_iterations):
+            _bone_blocks(u, length, r, okf[k], True, G)
+            _tree_system(info[k], G, pairs, edge, H_diag, off)
+            active = True
+            while True:
+                damped[:] = H_diag
+                for j in range(n):
+                    for i in range(3):
+                        damped[j, i, i] += lam
+                a_inv, W = tree_factor(parent, order, damped, off)
+                step = tree_solve(parent, order, off, a_inv, W, -grad)
+                for j in range(n):
+                    if not in_graph[k, j]:
+                        step[j] = 0.0
+                # Decrease the linearised (undamped) model promises; below the absolute tolerance we
+                # are converged.
+                _tree_matvec(H_diag, off, parent, step, Hs)
+                g_step, s_h_s = 0.0, 0.0
+                for j in range(n):
+                    for i in range(3):
+                        g_step += grad[j, i] * step[j, i]
+                        s_h_s += step[j, i] * Hs[j, i]
+                promised = -g_step - 0.5 * s_h_s
+                for j in range(n):
+                    for i in range(3):
+                        x_new[j, i] = x[j, i] + step[j, i]
+                c_new = _cost_terms(x_new, mu[k], info[k], in_graph[k], pairs, bone_mean[k], okf[k], r2, u2,
+                                    length2, grad2)
+                if c_new <= cost:
+                    decrease = cost - c_new
+                    rel = decrease / max(cost, 1e-300)
+                    x[:] = x_new
+                    r, r2 = r2, r
+                    u, u2 = u2, u
+                    length, length2 = length2, length
+                    grad, grad2 = grad2, grad
+                    cost = c_new
+                    lam /= lambda_factor
+                    active = rel > relative_tol and decrease > absolute_tol
+                    break
+                lam *= lambda_factor
+                if lam >= lambda_max or promised <= absolute_tol:
+                    active = False
+                    break
+            if not active:
+                break
+    return out
+
+
+@numba.njit("float64[:, :, :, ::1](float64[:, :, ::1], float64[:, :, :, ::1], int64[:, ::1], float64[:, ::1], "
+            "int64[::1], int64[::1], int64[::1])", cache=True)
+def _marginal_kernel(
+    xyz: NDArray[np.float64], info: NDArray[np.float64], pairs: NDArray[np.int64], okf: NDArray[np.float64],
+    parent: NDArray[np.int64], edge: NDArray[np.int64], order: NDArray[np.int64],
+) -> NDArray[np.float64]:
+    """Diagonal blocks (K, 19, 3, 3) of the inverse Gauss–Newton information at xyz (K, 19, 3)."""
+    K, n = xyz.shape[0], xyz.shape[1]
+    nb = pairs.shape[0]
+    out = np.empty((K, n, 3, 3))
+    r, u, length = np.empty(nb), np.empty((nb, 3)), np.empty(nb)
+    zeros = np.zeros(nb)
+    G = np.empty((nb, 3, 3))
+    diag, off = np.empty((n, 3, 3)), np.zeros((n, 3, 3))
+    for k in range(K):
+        _bone_state(xyz[k], pairs, zeros, okf[k], r, u, length)
+        _bone_blocks(u, length, r, okf[k], False, G)
+        _tree_system(info[k], G, pairs, edge, diag, off)
+        a_inv, W = tree_factor(parent, order, diag, off)
+        out[k] = tree_marginals(parent, order, a_inv, W)
+    return out
+
+
+def _solve_compiled(
+    prior_xyz: NDArray[np.float64], info: NDArray[np.float64], in_graph: NDArray[np.bool_],
     bone_mean: NDArray[np.float64], bone_sigma: NDArray[np.float64], bone_ok: NDArray[np.bool_],
     init: NDArray[np.float64], relative_tol: float, absolute_tol: float,
 ) -> NDArray[np.float64]:
-    """Levenberg–Marquardt on the same graph, batched over persons (λ per person, as GTSAM's).
+    """Levenberg–Marquardt on the same graph, per person (λ per person, as GTSAM's), compiled.
 
     Differs from GTSAM's only in the step: the curvature of stretched bones is kept (see
-    _bone_hessian), so it takes fewer iterations to the same optimum. Hp: (K, 57, 57) the priors'
-    information (`_prior_information`).
+    _bone_blocks), so it takes fewer iterations to the same optimum. info: (K, 19, 3, 3) the priors'
+    information (`_prior_information`). Each step solves the damped system along the bone tree
+    (blocktree.py) instead of a dense 57×57 solve.
     """
-    K = prior_xyz.shape[0]
-    n = 3 * N_BODY
-    mu = prior_xyz.reshape(K, n)
-    gmask = np.repeat(in_graph, 3, axis=1).astype(np.float64)  # (K, 57)
-
-    def rows(a: NDArray[Any], ix: NDArray[np.int64]) -> NDArray[Any]:
-        """a[ix], without the copy when ix is everyone (a sorted subset of all K persons)."""
-        return a if ix.size == K else a[ix]
-
-    def cost_terms(x: NDArray[np.float64], ix: NDArray[np.int64]) -> tuple[NDArray[np.float64], ...]:
-        """Cost (k,), gradient (k, 57), bone residuals, directions and lengths of persons ix at x."""
-        e = (x - rows(mu, ix)) * rows(gmask, ix)
-        He = np.matmul(rows(Hp, ix), e[..., None])[..., 0]
-        r, u, length, g_bone = _bone_terms(x.reshape(-1, N_BODY, 3), rows(bone_mean, ix),
-                                           rows(bone_sigma, ix), rows(bone_ok, ix))
-        cost = 0.5 * (np.einsum("ki,ki->k", e, He) + np.einsum("kb,kb->k", r, r))
-        return cost, He + g_bone, r, u, length
-
-    everyone = np.arange(K)
-    x = init.reshape(K, n).copy()
-    lam = np.full(K, LM_LAMBDA_INITIAL)
-    cost, grad, r, u, length = cost_terms(x, everyone)
-    active = np.ones(K, dtype=bool)
-    eye = np.eye(n)
-    for _ in range(LM_MAX_ITERATIONS):
-        ia = np.flatnonzero(active)  # persons still iterating: solve only those
-        if ia.size == 0:
-            break
-        H = rows(Hp, ia) + _bone_hessian(rows(u, ia), rows(length, ia), rows(r, ia), rows(bone_sigma, ia),
-                                         rows(bone_ok, ia), curvature=True)
-        g = rows(grad, ia)
-        pending = np.arange(ia.size)  # positions in ia still looking for a cost-lowering step
-        while pending.size:
-            ip = ia[pending]
-            Hk, gk = (H, g) if pending.size == ia.size else (H[pending], g[pending])
-            step = np.linalg.solve(Hk + lam[ip, None, None] * eye, -gk[..., None])[..., 0] * rows(gmask, ip)
-            # Decrease the linearised model promises; below the absolute tolerance we are converged.
-            promised = -np.einsum("ki,ki->k", gk, step) - 0.5 * np.einsum(
-                "ki,ki->k", step, np.matmul(Hk, step[..., None])[..., 0])
-            x_new = x[ip] + step
-            c_new, g_new, r_new, u_new, l_new = cost_terms(x_new, ip)
-            better = c_new <= cost[ip]
-            ok = ip[better]
-            decrease = cost[ok] - c_new[better]
-            rel = decrease / np.maximum(cost[ok], 1e-300)
-            x[ok], grad[ok], r[ok], u[ok], length[ok], cost[ok] = (
-                x_new[better], g_new[better], r_new[better], u_new[better], l_new[better], c_new[better])
-            lam[ok] /= LM_LAMBDA_FACTOR
-            active[ok] = (rel > relative_tol) & (decrease > absolute_tol)
-            bad = ip[~better]
-            lam[bad] *= LM_LAMBDA_FACTOR
-            gave_up = (lam[bad] >= 1e5) | (promised[~better] <= absolute_tol)
-            active[bad[gave_up]] = False
-            pending = pending[~better][~gave_up]
-    return x.reshape(K, N_BODY, 3)
+    c = np.ascontiguousarray
+    return _lm_kernel(c(prior_xyz, np.float64), c(info, np.float64), c(in_graph, np.bool_), BONE_PAIRS,
+                      c(bone_mean, np.float64), c(bone_ok / bone_sigma, np.float64), c(init, np.float64),
+                      _TREE.parent, _TREE.edge, _TREE.order, float(relative_tol), float(absolute_tol),
+                      LM_MAX_ITERATIONS, LM_LAMBDA_INITIAL, LM_LAMBDA_FACTOR, LM_LAMBDA_MAX)
 
 
 def marginal_covariances(
@@ -301,17 +405,13 @@ def marginal_covariances(
 ) -> NDArray[np.float64]:
     """Marginal joint covariances (K, 19, 3, 3) = blocks of the inverse Gauss–Newton information.
 
-    prior_info: the priors' information (K, 57, 57) when already computed (`_prior_information`).
+    prior_info: the priors' information blocks (K, 19, 3, 3) when already computed (`_prior_information`).
 
     Information: Σ_prior⁻¹ on the diagonal blocks plus AᵀA of the whitened range factors (a factor
     between a and b with unit direction u adds u uᵀ/σ² to (a,a), (b,b) and −u uᵀ/σ² to (a,b), (b,a)).
     """
-    K = xyz.shape[0]
-    zeros = np.zeros_like(bone_sigma)
-    r, u, length, _ = _bone_terms(np.nan_to_num(xyz), zeros, bone_sigma, bone_ok)
-    Hp = _prior_information(prior_cov, in_graph) if prior_info is None else prior_info
-    H = Hp + _bone_hessian(u, length, r, bone_sigma, bone_ok, curvature=False)
-    Sigma = np.linalg.inv(H).reshape(K, N_BODY, 3, N_BODY, 3)
-    idx = np.arange(N_BODY)
-    cov = Sigma[:, idx, :, idx, :].swapaxes(0, 1)
+    info = _prior_information(prior_cov, in_graph) if prior_info is None else prior_info
+    c = np.ascontiguousarray
+    cov = _marginal_kernel(c(np.nan_to_num(xyz), np.float64), c(info, np.float64), BONE_PAIRS,
+                           c(bone_ok / bone_sigma, np.float64), _TREE.parent, _TREE.edge, _TREE.order)
     return np.where(in_graph[..., None, None], cov, np.nan)
