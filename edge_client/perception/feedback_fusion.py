@@ -171,6 +171,40 @@ def agrees_with_feedback(
     return np.isfinite(m2) & (det > 0) & (m2 < gate_chi2)
 
 
+def _clipped_eigen(
+    cov_px2: ArrayLike, floor_px2: float, sigma_cap_px: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Closed-form spectrum of the floored 2×2 covariances (..., 3): eigenvalues clipped to
+    [1e-6, σ_cap²], μ_lo and μ_hi (...), and the projector onto the larger one's axis as
+    (xx, xy, yy) (..., 3), zero where both eigenvalues are equal. Σ = μ_lo·I + (μ_hi − μ_lo)·P.
+    (np.linalg.eigh over thousands of 2×2 matrices a frame cost more than the fusion around it.)"""
+    c = np.asarray(cov_px2, dtype=np.float64)
+    xx, xy, yy = c[..., 0] + floor_px2, c[..., 1], c[..., 2] + floor_px2
+    mean = 0.5 * (xx + yy)
+    half_gap = np.hypot(0.5 * (xx - yy), xy)  # (λ_hi − λ_lo) / 2
+    lam_lo = mean - half_gap
+    distinct = half_gap > 1e-12 * np.maximum(np.abs(mean), 1.0)
+    inv_gap = np.where(distinct, 0.5 / np.where(distinct, half_gap, 1.0), 0.0)
+    proj = np.stack([(xx - lam_lo) * inv_gap, xy * inv_gap, (yy - lam_lo) * inv_gap], axis=-1)
+    mu_lo = np.clip(lam_lo, 1e-6, sigma_cap_px**2)
+    mu_hi = np.clip(mean + half_gap, 1e-6, sigma_cap_px**2)
+    return mu_lo, mu_hi, proj
+
+
+def regularised_cov_wire(cov_px2: ArrayLike, floor_px2: float, sigma_cap_px: float) -> NDArray[np.float64]:
+    """`regularised_cov` as (xx, xy, yy) (..., 3)."""
+    mu_lo, mu_hi, proj = _clipped_eigen(cov_px2, floor_px2, sigma_cap_px)
+    eye = np.array([1.0, 0.0, 1.0])
+    return mu_lo[..., None] * eye + (mu_hi - mu_lo)[..., None] * proj
+
+
+def regularised_precision_wire(cov_px2: ArrayLike, floor_px2: float, sigma_cap_px: float) -> NDArray[np.float64]:
+    """The inverse of `regularised_cov` as (xx, xy, yy) (..., 3): 1/μ_lo·I + (1/μ_hi − 1/μ_lo)·P."""
+    mu_lo, mu_hi, proj = _clipped_eigen(cov_px2, floor_px2, sigma_cap_px)
+    eye = np.array([1.0, 0.0, 1.0])
+    return (1.0 / mu_lo)[..., None] * eye + (1.0 / mu_hi - 1.0 / mu_lo)[..., None] * proj
+
+
 def regularised_cov(
     cov_px2: ArrayLike, floor_px2: float, sigma_cap_px: float
 ) -> NDArray[np.float64]:
@@ -179,17 +213,15 @@ def regularised_cov(
     The floor is added to the diagonal; the eigenvalues are then clipped to [1e-6, σ_cap²] so the
     Gaussian is never wider than the cap along any axis (and never singular).
     """
-    w, V = np.linalg.eigh(cov_matrix(cov_px2, floor_px2))
-    w = np.clip(w, 1e-6, sigma_cap_px**2)
-    return (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
+    return cov_matrix(regularised_cov_wire(cov_px2, floor_px2, sigma_cap_px))
 
 
-def _gauss(d: NDArray[np.float64], Sinv: NDArray[np.float64]) -> NDArray[np.float64]:
-    """exp(−½ dᵀΣ⁻¹d), zero beyond 3σ. d: (..., 2); Sinv: (..., 2, 2) broadcastable."""
+def _gauss(d: NDArray[np.float64], precision: NDArray[np.float64]) -> NDArray[np.float64]:
+    """exp(−½ dᵀΣ⁻¹d), zero beyond 3σ. d: (..., 2); precision: Σ⁻¹ as (xx, xy, yy) (..., 3)."""
     m2 = (
-        Sinv[..., 0, 0] * d[..., 0] ** 2
-        + 2 * Sinv[..., 0, 1] * d[..., 0] * d[..., 1]
-        + Sinv[..., 1, 1] * d[..., 1] ** 2
+        precision[..., 0] * d[..., 0] ** 2
+        + 2 * precision[..., 1] * d[..., 0] * d[..., 1]
+        + precision[..., 2] * d[..., 1] ** 2
     )
     return np.where(m2 <= FEEDBACK_TRUNCATE_SIGMA**2, np.exp(-0.5 * m2), 0.0)
 
@@ -208,11 +240,11 @@ def render_feedback_heatmaps(
     shape: (h, w); valid: (J,) bool, invalid joints give an all-zero map. Returns (J, h, w).
     """
     uv_a = np.asarray(uv, dtype=np.float64)
-    Sinv = np.linalg.inv(regularised_cov(cov, floor_px2, sigma_cap_px))  # (J, 2, 2)
+    precision = regularised_precision_wire(cov, floor_px2, sigma_cap_px)  # (J, 3)
     h, w = shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     d = np.stack([xs[None] - uv_a[:, 0, None, None], ys[None] - uv_a[:, 1, None, None]], axis=-1)
-    H = _gauss(d, Sinv[:, None, None])
+    H = _gauss(d, precision[:, None, None])
     if valid is not None:
         H = H * np.asarray(valid, dtype=bool)[:, None, None]
     return np.where(np.isfinite(H), H, 0.0)
@@ -230,10 +262,10 @@ def feedback_density_at(
     uv_query: (..., 2); uv_fb: (..., 2); cov_fb: (..., 3) as (xx, xy, yy) — all broadcastable, same
     pixel units as floor/cap. Returns the broadcast shape (...) in [0, 1]; NaN points give 0.
     """
-    Sinv = np.linalg.inv(regularised_cov(cov_fb, floor_px2, sigma_cap_px))
+    precision = regularised_precision_wire(cov_fb, floor_px2, sigma_cap_px)
     d = np.asarray(uv_query, dtype=np.float64) - np.asarray(uv_fb, dtype=np.float64)
     with np.errstate(invalid="ignore"):
-        g = _gauss(d, Sinv)
+        g = _gauss(d, precision)
     return np.where(np.isfinite(g), g, 0.0)
 
 

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from api.covariance import from_wire
 from api.joints import N_COCO
 from api.messages import Feedback, FeedbackPerson
 from edge_client.perception.feedback_fusion import (
@@ -12,6 +13,7 @@ from edge_client.perception.feedback_fusion import (
     fuse_person_heatmaps,
     match_feedback,
     regularised_cov,
+    regularised_precision_wire,
     render_feedback_heatmaps,
 )
 
@@ -60,6 +62,25 @@ def test_rendered_heatmap_peak_floor_cap_and_3sigma_support():
     assert H[1, 30, 0] == pytest.approx(np.exp(-0.5 * 9.0)) and H[1, 0, 0] == 0.0
     S = regularised_cov([1e6, 0.0, 1e6], 1.5, 10.0)
     np.testing.assert_allclose(S, 100.0 * np.eye(2))
+
+
+def test_closed_form_regularisation_matches_the_eigendecomposition():
+    # Random, anisotropic, isotropic (equal eigenvalues), diagonal and zero covariances, px².
+    rng = np.random.default_rng(7)
+    L = rng.normal(size=(500, 2, 2)) * np.exp(rng.uniform(-3, 4, (500, 1, 1)))
+    S = L @ np.swapaxes(L, -1, -2)
+    cov = np.stack([S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]], axis=-1)
+    cov[:50] = [5.0, 0.0, 5.0]
+    cov[50:100, 1] = 0.0
+    cov[100:110] = 0.0
+    for floor_px2, cap_px in ((0.0, 1e4), (1.5, 10.0), (4.0, 2.0)):
+        w, V = np.linalg.eigh(from_wire(cov, floor_px2))
+        ref = (V * np.clip(w, 1e-6, cap_px**2)[..., None, :]) @ np.swapaxes(V, -1, -2)
+        np.testing.assert_allclose(regularised_cov(cov, floor_px2, cap_px), ref, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(from_wire(regularised_precision_wire(cov, floor_px2, cap_px)),
+                                   np.linalg.inv(ref), rtol=1e-7, atol=1e-9)
+    # A covariance wider than the cap along one axis only is capped along that axis.
+    np.testing.assert_allclose(regularised_cov([400.0, 0.0, 1.0], 0.0, 10.0), np.diag([100.0, 1.0]))
 
 
 def test_density_matches_render_and_is_vectorised():
