@@ -8,13 +8,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Final
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from api.camera import CameraModel
 from api.joints import N_COCO
 from api.messages import Feedback, FeedbackPerson
-from server.fusion.unscented import UT_KAPPA, sigma_points, weighted_moments
+from server.fusion.unscented import CHOL_JITTER, UT_KAPPA, sigma_points, weighted_moments
 
 # Joints projecting farther than this fraction of the image size outside it are skipped.
 OUTSIDE_MARGIN_FRAC: Final = 0.5
@@ -86,7 +87,125 @@ def project_unscented_multi(
 
     A joint is visible when it and all its sigma points are in front of the camera and its mean
     lies within OUTSIDE_MARGIN_FRAC of the image size around the image.
+
+    Compiled (`_unscented_kernel`): the same sigma points, projection and moments as
+    `project_unscented_numpy`, per joint in one pass (Shelf, 5 cameras, 2–5 tracks: 322 → 25 µs a
+    frameset, CPU, same process). A covariance whose Cholesky factor fails (round-off made it
+    indefinite) sends the whole batch to the numpy path, whose square root handles it.
     """
+    S = len(cameras)
+    R = np.stack([c.R_cw for c in cameras]).astype(np.float64)
+    t = np.stack([c.t_cw for c in cameras]).astype(np.float64)
+    K = np.stack([c.K for c in cameras]).astype(np.float64)
+    dist = np.ascontiguousarray(np.stack([c.dist for c in cameras])[:, :5], dtype=np.float64)
+    size = np.array([(c.width_px, c.height_px) for c in cameras], dtype=np.float64).reshape(S, 2)
+    x = np.ascontiguousarray(xyz_m, dtype=np.float64)
+    c = np.ascontiguousarray(cov_m2, dtype=np.float64)
+    lead = x.shape[:-1]
+    uv, cov_px, visible, ok = _unscented_kernel(R, t, K, dist, size, x.reshape(S, -1, 3), c.reshape(S, -1, 3, 3),
+                                                float(kappa), OUTSIDE_MARGIN_FRAC)
+    if not ok:
+        return project_unscented_numpy(cameras, xyz_m, cov_m2, kappa)
+    return ProjectedTracks(uv_px=uv.reshape(*lead, 2), cov_px2=cov_px.reshape(*lead, 2, 2),
+                           visible=visible.reshape(lead))
+
+
+@numba.njit("Tuple((float64[:, :, ::1], float64[:, :, :, ::1], boolean[:, ::1], boolean))(float64[:, :, ::1], "
+            "float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
+            "float64[:, :, :, ::1], float64, float64)", cache=True)
+def _unscented_kernel(
+    R: NDArray[np.float64], t: NDArray[np.float64], K: NDArray[np.float64], dist: NDArray[np.float64],
+    size: NDArray[np.float64], xyz: NDArray[np.float64], cov: NDArray[np.float64], kappa: float,
+    margin_frac: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], bool]:
+    """Per camera s (R_cw (S, 3, 3), t_cw (S, 3), K (S, 3, 3), dist (S, 5), size (S, 2) px) and its
+    points xyz (S, M, 3) / cov (S, M, 3, 3): uv (S, M, 2), cov (S, M, 2, 2), visible (S, M), and
+    False when a Cholesky factor failed (outputs then incomplete)."""
+    S, M = xyz.shape[0], xyz.shape[1]
+    uv = np.zeros((S, M, 2))
+    cov_px = np.zeros((S, M, 2, 2))
+    visible = np.zeros((S, M), dtype=np.bool_)
+    n = 3
+    scale = n + kappa
+    w0, wi = kappa / scale, 0.5 / scale
+    A = np.empty((3, 3))
+    L = np.zeros((3, 3))
+    pts = np.empty((7, 3))
+    uvs = np.empty((7, 2))
+    for s in range(S):
+        k1, k2, p1, p2, k3 = dist[s, 0], dist[s, 1], dist[s, 2], dist[s, 3], dist[s, 4]
+        mx, my = margin_frac * size[s, 0], margin_frac * size[s, 1]
+        for m in range(M):
+            finite = True
+            for i in range(3):
+                if not np.isfinite(xyz[s, m, i]):
+                    finite = False
+                for j in range(3):
+                    if not np.isfinite(cov[s, m, i, j]):
+                        finite = False
+            for i in range(3):
+                for j in range(3):
+                    cij = cov[s, m, i, j] if finite else (1e-6 if i == j else 0.0)
+                    cji = cov[s, m, j, i] if finite else (1e-6 if i == j else 0.0)
+                    A[i, j] = 0.5 * (scale * cij + scale * cji) + (CHOL_JITTER if i == j else 0.0)
+            # Cholesky A = L Lᵀ (lower), as LAPACK's unblocked potrf.
+            for j in range(3):
+                d = A[j, j]
+                for k in range(j):
+                    d -= L[j, k] * L[j, k]
+                if not d > 0.0:
+                    return uv, cov_px, visible, False
+                L[j, j] = np.sqrt(d)
+                for i in range(j + 1, 3):
+                    e = A[i, j]
+                    for k in range(j):
+                        e -= L[i, k] * L[j, k]
+                    L[i, j] = e / L[j, j]
+            for i in range(3):
+                mean_i = xyz[s, m, i] if finite else 0.0
+                pts[0, i] = mean_i
+                for c in range(3):
+                    pts[1 + c, i] = mean_i + L[i, c]
+                    pts[4 + c, i] = mean_i - L[i, c]
+            in_front = True
+            for q in range(7):
+                pc0 = R[s, 0, 0] * pts[q, 0] + R[s, 0, 1] * pts[q, 1] + R[s, 0, 2] * pts[q, 2] + t[s, 0]
+                pc1 = R[s, 1, 0] * pts[q, 0] + R[s, 1, 1] * pts[q, 1] + R[s, 1, 2] * pts[q, 2] + t[s, 1]
+                z = R[s, 2, 0] * pts[q, 0] + R[s, 2, 1] * pts[q, 1] + R[s, 2, 2] * pts[q, 2] + t[s, 2]
+                if not z > 0.01:
+                    in_front = False
+                    uvs[q, 0] = uvs[q, 1] = 0.0  # behind the camera: left out (as nan_to_num does)
+                    continue
+                x, y = pc0 / z, pc1 / z
+                r2 = x * x + y * y
+                radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+                yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+                uvs[q, 0] = K[s, 0, 0] * xd + K[s, 0, 1] * yd + K[s, 0, 2]
+                uvs[q, 1] = K[s, 1, 1] * yd + K[s, 1, 2]
+            for i in range(2):
+                acc = w0 * uvs[0, i]
+                for q in range(1, 7):
+                    acc += wi * uvs[q, i]
+                uv[s, m, i] = acc
+            for i in range(2):
+                for j in range(2):
+                    acc = 0.0
+                    for q in range(7):
+                        acc += (uvs[q, i] - uv[s, m, i]) * (w0 if q == 0 else wi) * (uvs[q, j] - uv[s, m, j])
+                    cov_px[s, m, i, j] = acc
+            u, v = uv[s, m, 0], uv[s, m, 1]
+            inside = (u > -mx) and (u < size[s, 0] - 1 + mx) and (v > -my) and (v < size[s, 1] - 1 + my)
+            visible[s, m] = finite and in_front and inside
+    return uv, cov_px, visible, True
+
+
+def project_unscented_numpy(
+    cameras: Sequence[CameraModel], xyz_m: NDArray[np.float64], cov_m2: NDArray[np.float64],
+    kappa: float = UT_KAPPA,
+) -> ProjectedTracks:
+    """`project_unscented_multi` as batched numpy: sigma points (unscented.py), `project_batch`,
+    weighted moments. The reference of the compiled kernel and its fallback."""
     finite = np.isfinite(xyz_m[..., 0]) & np.all(np.isfinite(cov_m2), axis=(-1, -2))
     mean = np.where(finite[..., None], xyz_m, 0.0)
     cov = np.where(finite[..., None, None], cov_m2, np.eye(3) * 1e-6)

@@ -12,7 +12,7 @@ UT_KAPPA: Final = 0.5
 
 # Added to a covariance before its Cholesky factor so that singular (e.g. rank-deficient) inputs
 # still give sigma points; far below any physical variance we handle (m², normalised², px²).
-_CHOL_JITTER: Final = 1e-12
+CHOL_JITTER: Final = 1e-12
 
 
 def psd_sqrt(cov: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -24,7 +24,7 @@ def psd_sqrt(cov: NDArray[np.float64]) -> NDArray[np.float64]:
     n = cov.shape[-1]
     sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
     try:
-        return np.linalg.cholesky(sym + _CHOL_JITTER * np.eye(n))
+        return np.linalg.cholesky(sym + CHOL_JITTER * np.eye(n))
     except np.linalg.LinAlgError:
         w, V = np.linalg.eigh(sym)
         return V * np.sqrt(np.maximum(w, 0.0))[..., None, :]

@@ -91,3 +91,34 @@ def test_huge_covariances_are_scaled_down_and_stay_positive_definite() -> None:
     xx, xy, yy = c[vis].T
     assert np.all(np.maximum(xx, yy) <= MAX_COV_PX2 * (1 + 1e-9))
     assert np.all(xx * yy - xy * xy > 0)
+
+
+def test_compiled_projection_equals_numpy_sigma_points() -> None:
+    from server.fusion.feedback import project_unscented_multi, project_unscented_numpy
+
+    cams = list(ring_cameras(4, distortion=True).values())
+    rng = np.random.default_rng(3)
+    X = np.stack([scene_bodies(walkers(3), 0.1 * s)[:, :17] for s in range(4)])  # (4, 3, 17, 3)
+    A = rng.normal(0.0, 0.05, (*X.shape, 3))
+    cov = A @ np.swapaxes(A, -1, -2)
+    X[0, 0, 3] = np.nan  # a joint the track lacks
+    cov[1, 1, 4] = np.nan
+    X[2, 2, :5] = cams[2].center_world_m + np.array([0.0, 0.0, 0.05])  # at the camera: sigma points behind it
+    X[3, 0, 0] += 40.0  # far outside the image
+    fast, ref = project_unscented_multi(cams, X, cov), project_unscented_numpy(cams, X, cov)
+    np.testing.assert_array_equal(fast.visible, ref.visible)
+    assert not fast.visible.all() and fast.visible.any()
+    np.testing.assert_allclose(fast.uv_px, ref.uv_px, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(fast.cov_px2, ref.cov_px2, rtol=1e-9, atol=1e-9)
+
+
+def test_indefinite_covariance_takes_the_numpy_square_root() -> None:
+    from server.fusion.feedback import project_unscented_multi, project_unscented_numpy
+
+    cams = list(ring_cameras(2).values())
+    X = np.stack([scene_bodies(walkers(1), 0.0)[:, :17]] * 2)
+    cov = np.tile(np.diag([4e-4, 4e-4, -1e-6]), (*X.shape[:-1], 1, 1))  # round-off made it indefinite
+    fast, ref = project_unscented_multi(cams, X, cov), project_unscented_numpy(cams, X, cov)
+    np.testing.assert_array_equal(fast.uv_px, ref.uv_px)
+    np.testing.assert_array_equal(fast.cov_px2, ref.cov_px2)
+    assert np.isfinite(fast.cov_px2).all()
