@@ -67,6 +67,7 @@ Pipeline per frame:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -85,7 +86,7 @@ from edge_client.perception.feedback_fusion import (
     feedback_density_at,
     feedback_person_percept,
     fresh_feedback,
-    make_percept,
+    make_percepts,
     regularised_cov,
 )
 from edge_client.sources.base import SourceFrame
@@ -233,29 +234,42 @@ def fuse_frame(
     add = f_valid[:T] & (~explained | occ)  # (T, P)
     sc_fb_all = np.where(occ, f_conf[:T], fused.fb_score)  # (T, P)
     cov_det_all = cov_iso(S)  # (T, N, 3)
-    uv_out, sc_out, cov_out, fbp_out, mem_out, own_out, keep_idx = [], [], [], [], [], [], []
-    for t in range(T):
-        n = len(c_d[t])
-        keep = np.flatnonzero(~drop[t, :n])
-        ps = np.flatnonzero(add[t])
-        keep_idx.append(keep)
-        uv_out.append(np.concatenate([uv_d[t][keep], f_uv[t, ps]], axis=0))
-        sc_out.append(np.concatenate([fused.score[t, keep], sc_fb_all[t, ps]]))
-        cov_out.append(np.concatenate([cov_det_all[t, keep], cov_fb_all[t, ps]], axis=0))
-        fbp_out.append(np.concatenate([np.full(keep.size, -1), ps]).astype(np.int64))
-        mem_out.append(np.concatenate([E[t, keep], np.eye(P)[ps]], axis=0))
-        own_out.append(np.concatenate([c_d[t][keep], sc_fb_all[t, ps]]))
-    aff_out = []
-    for l, (a, b) in enumerate(cands.limbs):
-        paf = np.asarray(cands.paf[l], dtype=np.float64).reshape(len(c_d[a]), len(c_d[b]))
-        A = np.zeros((len(sc_out[a]), len(sc_out[b])))
-        A[: keep_idx[a].size, : keep_idx[b].size] = paf[np.ix_(keep_idx[a], keep_idx[b])]
-        both = mem_out[a][:, None, :] * mem_out[b][None, :, :]  # (n_a, n_b, P)
-        same = both.max(axis=-1, initial=0.0)  # how surely one feedback person explains both ends
-        if settings.link_veto:
-            cross = mem_out[a][:, None, :, None] * mem_out[b][None, :, None, :]  # (n_a, n_b, P, P)
-            A = A * (1.0 - (cross * (1.0 - np.eye(P))).max(axis=(-1, -2), initial=0.0))
-        aff_out.append(np.maximum(A, settings.fb_affinity * same))
+    # Each type's candidates out: its kept detections, then its added feedback peaks, in order.
+    # Built over (T, N + P) slots at once and split per type (a loop over types and limbs cost
+    # more than all the maths above on Shelf).
+    n_det = np.array([len(c) for c in c_d])
+    slot = np.concatenate([(np.arange(N)[None, :] < n_det[:, None]) & ~drop, add], axis=1)  # (T, N+P)
+    bounds = np.concatenate([[0], np.cumsum(slot.sum(axis=1))]).tolist()
+
+    def per_type(detections: NDArray[Any], peaks: NDArray[Any]) -> list[NDArray[Any]]:
+        rows = np.concatenate([detections, peaks], axis=1)[slot]
+        return [rows[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+
+    fb_eye = np.broadcast_to(np.eye(P), (T, P, P))
+    member_slots = np.concatenate([E, fb_eye], axis=1)  # (T, N+P, P)
+    uv_out = per_type(U, f_uv[:T])
+    sc_out = per_type(fused.score, sc_fb_all)
+    cov_out = per_type(cov_det_all, cov_fb_all)
+    fbp_out = per_type(np.full((T, N), -1, dtype=np.int64), np.broadcast_to(np.arange(P), (T, P)))
+    mem_out = per_type(E, fb_eye)
+    own_out = per_type(C, sc_fb_all)
+    # Limb affinities in slot space for all limbs at once: the image's PAF between detections
+    # (none to an added peak), vetoed across two tracked persons, raised to the same-person evidence.
+    L = len(cands.limbs)
+    limb_a = np.array([ab[0] for ab in cands.limbs], dtype=np.int64).reshape(L)
+    limb_b = np.array([ab[1] for ab in cands.limbs], dtype=np.int64).reshape(L)
+    A = np.zeros((L, N + P, N + P))
+    for l, (ta, tb) in enumerate(cands.limbs):
+        A[l, : n_det[ta], : n_det[tb]] = np.asarray(cands.paf[l], dtype=np.float64).reshape(n_det[ta], n_det[tb])
+    m_a, m_b = member_slots[limb_a], member_slots[limb_b]  # (L, N+P, P)
+    # How surely one feedback person explains both ends.
+    same = (m_a[:, :, None, :] * m_b[:, None, :, :]).max(axis=-1, initial=0.0)  # (L, N+P, N+P)
+    if settings.link_veto:
+        cross = m_a[:, :, None, :, None] * m_b[:, None, :, None, :]  # (L, N+P, N+P, P, P)
+        A = A * (1.0 - (cross * (1.0 - np.eye(P))).max(axis=(-1, -2), initial=0.0))
+    aff_slots = np.maximum(A, settings.fb_affinity * same)
+    kept = [np.flatnonzero(row) for row in slot]
+    aff_out = [aff_slots[l][kept[ta][:, None], kept[tb][None, :]] for l, (ta, tb) in enumerate(cands.limbs)]
     return FusedFrame(uv_out, sc_out, cov_out, fbp_out, mem_out, aff_out, own_out)
 
 
@@ -338,7 +352,11 @@ class BottomUpPerception:
                                    st.min_parts, st.min_mean_score)
         m = np.asarray(BODY25_TO_COCO17)
         reported = ff.score if st.report_fused_conf else ff.own
-        out: list[PersonPercept] = []
+        # Assembled persons are built together at the end (one check over all of them); a person
+        # made only of feedback peaks is the feedback person itself, at its place in the order.
+        out: list[PersonPercept | None] = []
+        rows: list[tuple[NDArray[np.float64], float, NDArray[np.float64], NDArray[np.float64],
+                         NDArray[np.float64]]] = []
         for sub in subsets:
             idx = sub[m]  # (17,) candidate index per COCO joint
             has = idx >= 0
@@ -361,5 +379,10 @@ class BottomUpPerception:
                 continue
             box = np.concatenate([uv[ok].min(axis=0), uv[ok].max(axis=0)])
             mean_score = float(np.mean([ff.score[t][i] for t, i in enumerate(sub) if i >= 0]))
-            out.append(make_percept(box, mean_score, uv, conf, cov))
-        return out
+            rows.append((box, mean_score, uv, conf, cov))
+            out.append(None)
+        if not rows:
+            return [pp for pp in out if pp is not None]
+        boxes, scores, uvs, confs, covs = zip(*rows, strict=True)
+        built = iter(make_percepts(np.stack(boxes), scores, np.stack(uvs), np.stack(confs), np.stack(covs)))
+        return [next(built) if pp is None else pp for pp in out]
