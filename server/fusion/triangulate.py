@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final, Literal
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -114,7 +115,31 @@ def triangulate(
     kappa: float = UT_KAPPA,
     covariance: CovarianceMethod = "linear",
 ) -> Triangulation:
-    """Triangulate every joint of every cluster (members (C, V) detection rows, -1 = none)."""
+    """Triangulate every joint of every cluster (members (C, V) detection rows, -1 = none).
+
+    The linear covariance runs compiled (`_linear_kernel`, per cluster and joint: the same DLT,
+    leave-one-out rounds and first-order covariance as `triangulate_numpy`, which a test keeps
+    equal); the unscented one runs in numpy.
+    """
+    if covariance != "linear" or members.shape[0] == 0:
+        return triangulate_numpy(det, members, min_conf, reproj_gate, loo_improvement, kappa, covariance)
+    xn, conf, cov2 = gather(det, members, min_conf)
+    X, cov3, used, err, mean_conf = _linear_kernel(
+        np.ascontiguousarray(xn), np.ascontiguousarray(conf), np.ascontiguousarray(cov2),
+        np.ascontiguousarray(det.P, dtype=np.float64), float(reproj_gate), float(loo_improvement), MIN_VIEWS)
+    return Triangulation(xyz_m=X, cov_m2=cov3, used=used, reproj_err=err, conf=mean_conf)
+
+
+def triangulate_numpy(
+    det: Detections,
+    members: NDArray[np.int64],
+    min_conf: float = MIN_JOINT_CONF,
+    reproj_gate: float = REPROJ_GATE,
+    loo_improvement: float = LOO_IMPROVEMENT,
+    kappa: float = UT_KAPPA,
+    covariance: CovarianceMethod = "linear",
+) -> Triangulation:
+    """`triangulate` vectorised in numpy over clusters, views and joints (both covariances)."""
     C, V = members.shape
     J = det.xn.shape[1]
     if C == 0:
@@ -236,3 +261,174 @@ def _linearised_covariance(
     ok = np.isfinite(X[..., 0])
     Minv = np.linalg.inv(np.where(ok[..., None, None], M, np.eye(3)))
     return Minv @ S @ Minv
+
+
+@numba.njit(cache=True, inline="always")
+def _lu_solve3(M: NDArray[np.float64], r: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """out = M⁻¹ r for one 3×3 system, LU with partial pivoting (as LAPACK's gesv)."""
+    A = M.copy()
+    b = r.copy()
+    for col in range(3):
+        piv = col
+        for i in range(col + 1, 3):
+            if abs(A[i, col]) > abs(A[piv, col]):
+                piv = i
+        if piv != col:
+            for k in range(3):
+                A[col, k], A[piv, k] = A[piv, k], A[col, k]
+            b[col], b[piv] = b[piv], b[col]
+        for i in range(col + 1, 3):
+            f = A[i, col] / A[col, col]
+            for k in range(col, 3):
+                A[i, k] -= f * A[col, k]
+            b[i] -= f * b[col]
+    for i in range(2, -1, -1):
+        acc = b[i]
+        for k in range(i + 1, 3):
+            acc -= A[i, k] * out[k]
+        out[i] = acc / A[i, i]
+
+
+@numba.njit(cache=True, inline="always")
+def _reproj_error(X: NDArray[np.float64], P: NDArray[np.float64], x: NDArray[np.float64]) -> float:
+    """‖project(X) − x‖ in normalised units for one view (NaN when X is behind it)."""
+    z = P[2, 0] * X[0] + P[2, 1] * X[1] + P[2, 2] * X[2] + P[2, 3]
+    if not z > 0.01:
+        return np.nan
+    du = (P[0, 0] * X[0] + P[0, 1] * X[1] + P[0, 2] * X[2] + P[0, 3]) / z - x[0]
+    dv = (P[1, 0] * X[0] + P[1, 1] * X[1] + P[1, 2] * X[2] + P[1, 3]) / z - x[1]
+    return np.sqrt(du * du + dv * dv)
+
+
+@numba.njit("Tuple((float64[:, :, ::1], float64[:, :, :, ::1], boolean[:, :, ::1], float64[:, ::1], "
+            "float64[:, ::1]))(float64[:, :, :, ::1], float64[:, :, ::1], float64[:, :, :, :, ::1], "
+            "float64[:, :, ::1], float64, float64, int64)", cache=True)
+def _linear_kernel(
+    xn: NDArray[np.float64], conf: NDArray[np.float64], cov2: NDArray[np.float64], P: NDArray[np.float64],
+    reproj_gate: float, loo_improvement: float, min_views: int,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
+    """Per cluster and joint of xn (C, V, J, 2), weights conf (C, V, J) (0 = unused), covariances
+    cov2 (C, V, J, 2, 2) and P (V, 3, 4): X (C, J, 3), cov (C, J, 3, 3), used (C, V, J), mean
+    reprojection error (C, J) and mean confidence (C, J), as `triangulate_numpy` with "linear".
+
+    Leave-one-out per joint: while the used views' mean error exceeds the gate (and more than
+    min_views remain), drop the view whose removal gives the lowest mean error over the others, if
+    that is below loo_improvement × the error — at most V − min_views times. (The numpy version
+    does these rounds for all joints at once; a joint that drops nothing keeps its state, so the
+    rounds are independent per joint.)
+    """
+    C, V, J = conf.shape
+    X = np.full((C, J, 3), np.nan)
+    cov = np.full((C, J, 3, 3), np.nan)
+    used = conf > 0
+    err = np.full((C, J), np.nan)
+    mean_conf = np.zeros((C, J))
+    Mv = np.zeros((V, 3, 3))
+    rv = np.zeros((V, 3))
+    rows = np.zeros((V, 2, 4))
+    M = np.zeros((3, 3))
+    r = np.zeros(3)
+    x = np.zeros(3)
+    x_loo = np.zeros(3)
+    e_view = np.zeros(V)
+    for c in range(C):
+        for j in range(J):
+            # per-view normal terms, rows weighted by c / ‖row‖ (normal_terms)
+            for v in range(V):
+                for q in range(2):
+                    xq = xn[c, v, j, q]
+                    for k in range(4):
+                        rows[v, q, k] = xq * P[v, 2, k] - P[v, q, k]
+                for a in range(3):
+                    rv[v, a] = 0.0
+                    for b in range(3):
+                        Mv[v, a, b] = 0.0
+                for q in range(2):
+                    nrm = np.sqrt(rows[v, q, 0] ** 2 + rows[v, q, 1] ** 2 + rows[v, q, 2] ** 2 + rows[v, q, 3] ** 2)
+                    w = conf[c, v, j] / nrm
+                    for a in range(3):
+                        wa = rows[v, q, a] * w
+                        for b in range(3):
+                            Mv[v, a, b] += wa * (rows[v, q, b] * w)
+                        rv[v, a] -= wa * (rows[v, q, 3] * w)
+            n_views = 0
+            for v in range(V):
+                n_views += used[c, v, j]
+            rounds = max(V - min_views, 0)
+            for it in range(rounds + 1):
+                M[:] = 0.0
+                r[:] = 0.0
+                for v in range(V):
+                    if used[c, v, j]:
+                        M += Mv[v]
+                        r += rv[v]
+                if n_views < min_views:
+                    break
+                _lu_solve3(M, r, x)
+                e_sum, e_n = 0.0, 0
+                for v in range(V):
+                    e_view[v] = _reproj_error(x, P[v], xn[c, v, j])
+                    if used[c, v, j]:
+                        e_sum += e_view[v]
+                        e_n += 1
+                e = e_sum / max(e_n, 1)
+                if it == rounds or not (e > reproj_gate and n_views > min_views):
+                    break
+                best_w, best_e = -1, np.inf
+                for w in range(V):  # solve without view w
+                    if not used[c, w, j] or n_views - 1 < min_views:
+                        continue
+                    _lu_solve3(M - Mv[w], r - rv[w], x_loo)
+                    s, n = 0.0, 0
+                    for v in range(V):
+                        if used[c, v, j] and v != w:
+                            s += _reproj_error(x_loo, P[v], xn[c, v, j])
+                            n += 1
+                    e_w = s / max(n, 1)
+                    if np.isfinite(e_w) and e_w < best_e:
+                        best_w, best_e = w, e_w
+                if not (best_e < loo_improvement * e):
+                    break
+                used[c, best_w, j] = False
+                n_views -= 1
+            if n_views < min_views:
+                continue
+            X[c, j] = x
+            e_sum, csum = 0.0, 0.0
+            for v in range(V):
+                if used[c, v, j]:
+                    e_sum += e_view[v]
+                    csum += conf[c, v, j]
+            err[c, j] = e_sum / n_views
+            mean_conf[c, j] = csum / n_views
+            # first-order covariance (_linearised_covariance): Σ = M⁻¹ (Σ_v G_v Σ_v G_vᵀ) M⁻¹
+            S = np.zeros((3, 3))
+            for v in range(V):
+                if not used[c, v, j]:
+                    continue
+                z = P[v, 2, 0] * x[0] + P[v, 2, 1] * x[1] + P[v, 2, 2] * x[2] + P[v, 2, 3]
+                G = np.zeros((2, 3))
+                for q in range(2):
+                    sq = rows[v, q, 0] * x[0] + rows[v, q, 1] * x[1] + rows[v, q, 2] * x[2] + rows[v, q, 3]
+                    n2 = rows[v, q, 0] ** 2 + rows[v, q, 1] ** 2 + rows[v, q, 2] ** 2 + rows[v, q, 3] ** 2
+                    ap2 = (rows[v, q, 0] * P[v, 2, 0] + rows[v, q, 1] * P[v, 2, 1] + rows[v, q, 2] * P[v, 2, 2]
+                           + rows[v, q, 3] * P[v, 2, 3])
+                    w2 = conf[c, v, j] ** 2 / n2
+                    f = z - 2.0 * ap2 / n2 * sq
+                    for a in range(3):
+                        G[q, a] = w2 * (rows[v, q, a] * f + P[v, 2, a] * sq)
+                for a in range(3):
+                    for b in range(3):
+                        acc = 0.0
+                        for q in range(2):
+                            for t in range(2):
+                                acc += G[q, a] * cov2[c, v, j, q, t] * G[t, b]
+                        S[a, b] += acc
+            Minv = np.zeros((3, 3))
+            for b in range(3):
+                e_b = np.zeros(3)
+                e_b[b] = 1.0
+                _lu_solve3(M, e_b, x_loo)
+                Minv[:, b] = x_loo
+            cov[c, j] = Minv @ S @ Minv
+    return X, cov, used, err, mean_conf

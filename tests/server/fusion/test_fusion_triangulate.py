@@ -111,3 +111,36 @@ def test_undistort_jacobian_matches_finite_differences() -> None:
     fd = np.stack([(und(uv + [h, 0]) - und(uv - [h, 0])) / (2 * h),
                    (und(uv + [0, h]) - und(uv - [0, h])) / (2 * h)], axis=-1)
     np.testing.assert_allclose(undistort_jacobian(cam, uv), fd, rtol=1e-5, atol=1e-9)
+
+
+def test_compiled_linear_triangulation_equals_numpy() -> None:
+    from server.fusion.triangulate import triangulate_numpy
+
+    cams = ring_cameras(5, distortion=True)
+    bodies = scene_bodies(walkers(3), 0.3)[:, :17]
+    fs = frameset_for(cams, bodies, 0.0, 0, np.random.default_rng(2), noise_px=1.0)
+    det = stack_detections(fs, cams)
+    rng = np.random.default_rng(5)
+    xn = det.xn.copy()
+    xn[rng.integers(0, det.n, 12), rng.integers(0, 17, 12)] += rng.normal(0.0, 0.1, (12, 2))  # outliers: LOO
+    conf = det.conf.copy()
+    conf[rng.integers(0, det.n, 20), rng.integers(0, 17, 20)] = 0.1  # below min_conf: views missing
+    det = type(det)(**{**det.__dict__, "xn": xn, "conf": conf})
+    # any grouping will do (mismatched clusters too): 3 clusters over the views, one with a single view
+    members = np.full((4, 5), -1, dtype=np.int64)
+    for v in range(5):
+        rows = np.flatnonzero(det.view == v)
+        members[:3, v] = rows[:3]
+    members[3, 0] = np.flatnonzero(det.view == 0)[0]
+    fast, ref = triangulate(det, members), triangulate_numpy(det, members)
+    from server.fusion.triangulate import gather
+
+    usable = gather(det, members)[1] > 0
+    assert (usable & ~ref.used).sum() >= 3  # leave-one-out dropped views
+    np.testing.assert_array_equal(fast.used, ref.used)
+    np.testing.assert_array_equal(fast.valid, ref.valid)
+    assert not fast.valid[3].any() and fast.valid[:3].any()
+    np.testing.assert_allclose(fast.xyz_m, ref.xyz_m, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fast.cov_m2, ref.cov_m2, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(fast.reproj_err, ref.reproj_err, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(fast.conf, ref.conf, rtol=1e-14)
