@@ -9,6 +9,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Final
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -119,14 +120,51 @@ def stack_detections(frameset: Frameset, cameras: Mapping[str, CameraModel]) -> 
         rows = view == v
         if np.any(rows):
             xn[rows] = cam.undistort_to_normalised(uv[rows])
-    cov_px = cov_matrix(c, MIN_KEYPOINT_VAR_PX2)
     if N:
-        K = np.stack([c.K for c in cams])[view][:, None]
-        dist = np.stack([c.dist[:5] for c in cams])[view][:, None]
-        Jac = _undistort_jacobian(np.broadcast_to(K, (N, N_COCO, 3, 3)),
-                                  np.broadcast_to(dist, (N, N_COCO, 5)), xn)
-        cov_n = Jac @ cov_px @ np.swapaxes(Jac, -1, -2)
+        K = np.ascontiguousarray(np.stack([cam.K for cam in cams]), dtype=np.float64)
+        dist = np.ascontiguousarray(np.stack([cam.dist[:5] for cam in cams]), dtype=np.float64)
+        cov_n = _normalised_covariance(K, dist, view, np.ascontiguousarray(xn), np.ascontiguousarray(c, np.float64),
+                                       MIN_KEYPOINT_VAR_PX2)
     else:
-        cov_n = cov_px
+        cov_n = cov_matrix(c, MIN_KEYPOINT_VAR_PX2)
     return Detections(sensor_ids=sensor_ids, cameras=cams, capture_time_s=times, view=view, uv_px=uv, xn=xn,
                       conf=conf, cov_n=cov_n, depth_m=depth, depth_sigma_m=depth_sigma, P=P)
+
+
+@numba.njit("float64[:, :, :, ::1](float64[:, :, ::1], float64[:, ::1], int64[::1], float64[:, :, ::1], "
+            "float64[:, :, ::1], float64)", cache=True)
+def _normalised_covariance(
+    K: NDArray[np.float64], dist: NDArray[np.float64], view: NDArray[np.int64], xn: NDArray[np.float64],
+    cov3_px2: NDArray[np.float64], floor_px2: float,
+) -> NDArray[np.float64]:
+    """Keypoint covariances in normalised coordinates (N, J, 2, 2): J Σ Jᵀ with J the undistortion
+    Jacobian (`_undistort_jacobian`) of each detection's camera (K (V, 3, 3), dist (V, 5), view (N,))
+    at xn (N, J, 2), Σ from the wire's (xx, xy, yy) cov3_px2 (N, J, 3) plus floor_px2 on the diagonal
+    (api.covariance.from_wire). Compiled: the same expressions per joint as the numpy functions (a
+    test keeps them equal), without (N, J)-sized temporaries for every term."""
+    N, J = xn.shape[0], xn.shape[1]
+    out = np.empty((N, J, 2, 2))
+    for n in range(N):
+        v = view[n]
+        k1, k2, p1, p2, k3 = dist[v, 0], dist[v, 1], dist[v, 2], dist[v, 3], dist[v, 4]
+        K00, K01, K10, K11 = K[v, 0, 0], K[v, 0, 1], K[v, 1, 0], K[v, 1, 1]
+        for j in range(J):
+            x, y = xn[n, j, 0], xn[n, j, 1]
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+            d00 = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+            d01 = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+            d11 = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+            a00, a01 = K00 * d00 + K01 * d01, K00 * d01 + K01 * d11
+            a10, a11 = K10 * d00 + K11 * d01, K10 * d01 + K11 * d11
+            det = a00 * a11 - a01 * a10
+            i00, i01, i10, i11 = a11 / det, -a01 / det, -a10 / det, a00 / det
+            sxx, sxy, syy = cov3_px2[n, j, 0] + floor_px2, cov3_px2[n, j, 1], cov3_px2[n, j, 2] + floor_px2
+            b00, b01 = i00 * sxx + i01 * sxy, i00 * sxy + i01 * syy  # J Σ
+            b10, b11 = i10 * sxx + i11 * sxy, i10 * sxy + i11 * syy
+            out[n, j, 0, 0] = b00 * i00 + b01 * i01  # (J Σ) Jᵀ
+            out[n, j, 0, 1] = b00 * i10 + b01 * i11
+            out[n, j, 1, 0] = b10 * i00 + b11 * i01
+            out[n, j, 1, 1] = b10 * i10 + b11 * i11
+    return out

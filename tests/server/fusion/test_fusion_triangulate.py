@@ -144,3 +144,19 @@ def test_compiled_linear_triangulation_equals_numpy() -> None:
     np.testing.assert_allclose(fast.cov_m2, ref.cov_m2, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(fast.reproj_err, ref.reproj_err, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(fast.conf, ref.conf, rtol=1e-14)
+
+
+def test_normalised_covariances_are_jacobian_sandwiches_of_the_floored_pixel_covariances() -> None:
+    from api.covariance import from_wire
+    from server.fusion.detections import MIN_KEYPOINT_VAR_PX2, undistort_jacobian
+
+    cams = ring_cameras(3, distortion=True)
+    fs = frameset_for(cams, scene_bodies(walkers(2), 0.1)[:, :17], 0.0, 0, np.random.default_rng(4), noise_px=2.0)
+    det = stack_detections(fs, cams)
+    for v, sid in enumerate(det.sensor_ids):
+        rows = det.view == v
+        percepts = fs.views[sid].percepts.persons
+        uv = np.stack([p.uv_px for p in percepts])
+        cov_px = from_wire(np.stack([p.cov_px2 for p in percepts]), MIN_KEYPOINT_VAR_PX2)
+        Jac = undistort_jacobian(cams[sid], uv)
+        np.testing.assert_allclose(det.cov_n[rows], Jac @ cov_px @ np.swapaxes(Jac, -1, -2), rtol=1e-12)
