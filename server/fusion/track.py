@@ -159,6 +159,15 @@ class Tracker:
             cov = np.broadcast_to(P[..., :3, :3] + MA_PRED_VAR_M2 * np.eye(3), (*lead, *P.shape[:2], 3, 3))
         return x, cov
 
+    @staticmethod
+    def predict_positions(tracks: list[Track], t: float) -> NDArray[np.float64]:
+        """Joints (T, 19, 3) of tracks at time t (both velocity models move joints at their
+        velocity): the position half of `predict_tracks`, without stacking the covariances."""
+        if not tracks:
+            return np.zeros((0, N_BODY, 3))
+        dt = (t - np.array([tr.time_s for tr in tracks]))[:, None, None]
+        return np.stack([tr.x for tr in tracks]) + dt * np.stack([tr.v for tr in tracks])
+
     def predict_track(self, tr: Track, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """One track at time t: joints (19, 3) and covariance (19, 3, 3)."""
         x, cov = self.predict_tracks([tr], t)
@@ -299,7 +308,7 @@ class Tracker:
         """Duplicates (mean joint distance below the merge gate) keep the track seen most often."""
         if len(self.tracks) < 2:
             return
-        pred, _ = self.predict(t)
+        pred = self.predict_positions(self.tracks, t)
         D = mean_joint_distance(pred, pred)
         order = sorted(range(len(self.tracks)), key=lambda i: (-self.tracks[i].hits, self.tracks[i].track_id))
         dead: set[int] = set()

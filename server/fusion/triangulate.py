@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from server.fusion.associate import MIN_JOINT_CONF
 from server.fusion.detections import Detections
+from server.fusion.smallmat import lu_inv3, lu_solve3
 from server.fusion.unscented import UT_KAPPA
 
 # Reference parameters, "Backend: human pose": reprojection outlier gate 0.05 (normalised), drop
@@ -264,32 +265,6 @@ def _linearised_covariance(
 
 
 @numba.njit(cache=True, inline="always")
-def _lu_solve3(M: NDArray[np.float64], r: NDArray[np.float64], out: NDArray[np.float64]) -> None:
-    """out = M⁻¹ r for one 3×3 system, LU with partial pivoting (as LAPACK's gesv)."""
-    A = M.copy()
-    b = r.copy()
-    for col in range(3):
-        piv = col
-        for i in range(col + 1, 3):
-            if abs(A[i, col]) > abs(A[piv, col]):
-                piv = i
-        if piv != col:
-            for k in range(3):
-                A[col, k], A[piv, k] = A[piv, k], A[col, k]
-            b[col], b[piv] = b[piv], b[col]
-        for i in range(col + 1, 3):
-            f = A[i, col] / A[col, col]
-            for k in range(col, 3):
-                A[i, k] -= f * A[col, k]
-            b[i] -= f * b[col]
-    for i in range(2, -1, -1):
-        acc = b[i]
-        for k in range(i + 1, 3):
-            acc -= A[i, k] * out[k]
-        out[i] = acc / A[i, i]
-
-
-@numba.njit(cache=True, inline="always")
 def _reproj_error(X: NDArray[np.float64], P: NDArray[np.float64], x: NDArray[np.float64]) -> float:
     """‖project(X) − x‖ in normalised units for one view (NaN when X is behind it)."""
     z = P[2, 0] * X[0] + P[2, 1] * X[1] + P[2, 2] * X[2] + P[2, 3]
@@ -364,7 +339,7 @@ def _linear_kernel(
                         r += rv[v]
                 if n_views < min_views:
                     break
-                _lu_solve3(M, r, x)
+                lu_solve3(M, r, x)
                 e_sum, e_n = 0.0, 0
                 for v in range(V):
                     e_view[v] = _reproj_error(x, P[v], xn[c, v, j])
@@ -378,7 +353,7 @@ def _linear_kernel(
                 for w in range(V):  # solve without view w
                     if not used[c, w, j] or n_views - 1 < min_views:
                         continue
-                    _lu_solve3(M - Mv[w], r - rv[w], x_loo)
+                    lu_solve3(M - Mv[w], r - rv[w], x_loo)
                     s, n = 0.0, 0
                     for v in range(V):
                         if used[c, v, j] and v != w:
@@ -425,10 +400,6 @@ def _linear_kernel(
                                 acc += G[q, a] * cov2[c, v, j, q, t] * G[t, b]
                         S[a, b] += acc
             Minv = np.zeros((3, 3))
-            for b in range(3):
-                e_b = np.zeros(3)
-                e_b[b] = 1.0
-                _lu_solve3(M, e_b, x_loo)
-                Minv[:, b] = x_loo
+            lu_inv3(M, Minv)
             cov[c, j] = Minv @ S @ Minv
     return X, cov, used, err, mean_conf

@@ -105,3 +105,16 @@ def test_batched_transitions_equal_the_single_ones() -> None:
         f, q = cv_transition(float(d), 4.0)
         np.testing.assert_allclose(F[i], f, atol=1e-15)
         np.testing.assert_allclose(Q[i], q, atol=1e-15)
+
+
+def test_position_prediction_equals_the_full_prediction() -> None:
+    rng = np.random.default_rng(7)
+    for model in ("kf", "ma3"):
+        tr = Tracker(velocity_model=model)
+        for k in range(4):
+            _step(tr, _crossing(0.1 * k), 0.1 * k, rng)
+        tr.tracks[0].time_s -= 0.05  # tracks last updated at different times
+        x, _ = tr.predict(0.47)
+        assert len(tr.tracks) == 2 and np.isfinite(x).all()
+        np.testing.assert_array_equal(tr.predict_positions(tr.tracks, 0.47), x)
+        assert tr.predict_positions([], 0.47).shape == (0, N_BODY, 3)
