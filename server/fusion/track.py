@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Final, Literal
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
@@ -21,6 +22,7 @@ from scipy.optimize import linear_sum_assignment
 from api.joints import BONE_MEAN_M, BONE_PAIRS, BONE_SIGMA_M, N_BODY
 from server.fusion.sanity import MERGE_MEAN_DIST_M, mean_joint_distance
 from server.fusion.skeleton import SkeletonEstimate
+from server.fusion.smallmat import lu_inv3
 
 # White-noise acceleration spectral density of a joint, m²/s³. Chosen by the error of 100 ms
 # predictions (the feedback horizon) on synthetic walkers with swinging limbs (5 cameras, 4 persons,
@@ -42,6 +44,8 @@ UNMEASURED_CONF_DECAY: Final = 0.7
 # Personal bone lengths: used once a bone was measured this often; σ = clip(sample std, floor, table σ).
 PERSONAL_BONE_MIN_SAMPLES: Final = 10
 PERSONAL_BONE_SIGMA_FLOOR_M: Final = 0.02
+
+_FLOAT_MAX: Final = float(np.finfo(np.float64).max)
 
 VelocityModel = Literal["kf", "ma3"]
 
@@ -246,42 +250,13 @@ class Tracker:
     def _kf_update(
         self, tracks: list[Track], t: float, skel: SkeletonEstimate, ks: NDArray[np.int64]
     ) -> None:
-        """Kalman predict + update of n tracks at once with skeleton rows ks (n,), per joint."""
-        z, R = skel.xyz_m[ks], skel.cov_m2[ks]  # (n, 19, 3), (n, 19, 3, 3)
-        meas = skel.measured[ks] & skel.valid[ks]
-        est = skel.valid[ks]
-        x_old = np.stack([tr.x for tr in tracks])
-        fresh = est & ~np.isfinite(x_old[..., 0])  # first estimate of a joint: initialise it
-        F, Q = cv_transitions(t - np.array([tr.time_s for tr in tracks]), self.accel_psd)
-        F, Q = F[:, None], Q[:, None]  # (n, 1, 6, 6)
-        state = np.concatenate([x_old, np.stack([tr.v for tr in tracks])], axis=-1)  # (n, 19, 6)
-        x = np.matmul(F, state[..., None])[..., 0]
-        P = F @ np.stack([tr.P for tr in tracks]) @ np.swapaxes(F, -1, -2) + Q  # (n, 19, 6, 6)
-        upd = meas & ~fresh
-        if np.any(upd):
-            # All joints at once, masked afterwards (n·19 small matrices: cheaper than gathering).
-            S = np.where(upd[..., None, None], P[..., :3, :3] + R, np.eye(3))
-            Kg = P[..., :, :3] @ np.linalg.inv(S)  # (n, 19, 6, 3)
-            innov = np.where(upd[..., None], z - x[..., :3], 0.0)
-            x = x + np.matmul(Kg, innov[..., None])[..., 0]
-            Pu = P - Kg @ P[..., :3, :]
-            P = np.where(upd[..., None, None], 0.5 * (Pu + np.swapaxes(Pu, -1, -2)), P)
-        # Unmeasured joints follow the skeleton (prediction pulled by the bones); the
-        # prediction–skeleton correlation is unknown, so the cross terms go (keeps P PSD).
-        pos_only = est & ~meas & ~fresh
-        x[..., :3] = np.where(pos_only[..., None], z, x[..., :3])
-        P[pos_only, :3, :3] = R[pos_only]
-        P[pos_only, :3, 3:] = 0.0
-        P[pos_only, 3:, :3] = 0.0
-        if np.any(fresh):
-            known = np.isfinite(x_old[..., 0])  # (n, 19)
-            v_mean = np.where(known[..., None], np.nan_to_num(x[..., 3:]), 0.0).sum(axis=1) / np.maximum(
-                known.sum(axis=1), 1)[:, None]  # (n, 3) mean velocity of the known joints
-            x[..., :3] = np.where(fresh[..., None], z, x[..., :3])
-            x[..., 3:] = np.where(fresh[..., None], v_mean[:, None, :], x[..., 3:])
-            P[fresh] = 0.0
-            P[fresh, :3, :3] = R[fresh]
-            P[fresh, 3:, 3:] = KF_INIT_VEL_SIGMA_MPS**2 * np.eye(3)
+        """Kalman predict + update of n tracks at once with skeleton rows ks (n,), per joint
+        (compiled: `kf_step`)."""
+        c = np.ascontiguousarray
+        x, P = kf_step(c(np.stack([tr.x for tr in tracks])), c(np.stack([tr.v for tr in tracks])),
+                       c(np.stack([tr.P for tr in tracks])), t - np.array([tr.time_s for tr in tracks]),
+                       c(skel.xyz_m[ks]), c(skel.cov_m2[ks]), c(skel.measured[ks] & skel.valid[ks]),
+                       c(skel.valid[ks]), float(self.accel_psd), KF_INIT_VEL_SIGMA_MPS**2)
         for i, tr in enumerate(tracks):
             tr.x, tr.v, tr.P = x[i, :, :3].copy(), x[i, :, 3:].copy(), P[i]
 
@@ -324,3 +299,121 @@ class Tracker:
         """Tracks to report at time t: confirmed, and seen within `max_unseen_s`."""
         return [tr for tr in self.tracks
                 if tr.hits >= self.min_hits_to_publish and t - tr.last_seen_s <= max_unseen_s]
+
+
+@numba.njit("Tuple((float64[:, :, ::1], float64[:, :, :, ::1]))(float64[:, :, ::1], float64[:, :, ::1], "
+            "float64[:, :, :, ::1], float64[::1], float64[:, :, ::1], float64[:, :, :, ::1], boolean[:, ::1], "
+            "boolean[:, ::1], float64, float64)", cache=True)
+def kf_step(
+    x_old: NDArray[np.float64], v_old: NDArray[np.float64], P_old: NDArray[np.float64], dt: NDArray[np.float64],
+    z: NDArray[np.float64], R: NDArray[np.float64], meas: NDArray[np.bool_], est: NDArray[np.bool_],
+    accel_psd: float, init_vel_var: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Constant-velocity Kalman predict + update of n tracks' 19 joints: state x_old, v_old (n, 19, 3),
+    covariance P_old (n, 19, 6, 6) over dt (n,) s, skeleton z (n, 19, 3) / R (n, 19, 3, 3), measured
+    and estimated joints (n, 19) -> state [x, v] (n, 19, 6) and P (n, 19, 6, 6).
+
+    - measured: predict (F P Fᵀ + Q, `cv_transition`) and update with z, R (P symmetrised);
+    - estimated but not measured: the skeleton's position (the prediction pulled by the bones) with
+      its covariance; the prediction–skeleton correlation is unknown, so the cross terms go;
+    - first estimate of a joint never seen: z, R, the mean velocity of the track's known joints.
+    """
+    n, J = x_old.shape[0], x_old.shape[1]
+    x = np.empty((n, J, 6))
+    P = np.empty((n, J, 6, 6))
+    F = np.zeros((6, 6))
+    Q = np.zeros((6, 6))
+    FP = np.empty((6, 6))
+    S = np.empty((3, 3))
+    S_inv = np.empty((3, 3))
+    Kg = np.empty((6, 3))
+    Pu = np.empty((6, 6))
+    state = np.empty(6)
+    for i in range(n):
+        d = dt[i]
+        F[:] = 0.0
+        Q[:] = 0.0
+        for a in range(6):
+            F[a, a] = 1.0
+        for a in range(3):
+            F[a, a + 3] = d
+            Q[a, a] = accel_psd * d**3 / 3
+            Q[a, a + 3] = Q[a + 3, a] = accel_psd * d**2 / 2
+            Q[a + 3, a + 3] = accel_psd * d
+        v_sum = np.zeros(3)
+        n_known = 0
+        for j in range(J):
+            for a in range(3):
+                state[a], state[a + 3] = x_old[i, j, a], v_old[i, j, a]
+            for a in range(6):
+                acc = 0.0
+                for k in range(6):
+                    acc += F[a, k] * state[k]
+                x[i, j, a] = acc
+            for a in range(6):
+                for b in range(6):
+                    acc = 0.0
+                    for k in range(6):
+                        acc += F[a, k] * P_old[i, j, k, b]
+                    FP[a, b] = acc
+            for a in range(6):
+                for b in range(6):
+                    acc = 0.0
+                    for k in range(6):
+                        acc += FP[a, k] * F[b, k]
+                    P[i, j, a, b] = acc + Q[a, b]
+            known = np.isfinite(x_old[i, j, 0])
+            if est[i, j] and known:
+                if meas[i, j]:
+                    for a in range(3):
+                        for b in range(3):
+                            S[a, b] = P[i, j, a, b] + R[i, j, a, b]
+                    lu_inv3(S, S_inv)
+                    for a in range(6):
+                        for b in range(3):
+                            acc = 0.0
+                            for k in range(3):
+                                acc += P[i, j, a, k] * S_inv[k, b]
+                            Kg[a, b] = acc
+                    innov = np.empty(3)
+                    for a in range(3):
+                        innov[a] = z[i, j, a] - x[i, j, a]
+                    for a in range(6):
+                        acc = 0.0
+                        for k in range(3):
+                            acc += Kg[a, k] * innov[k]
+                        x[i, j, a] += acc
+                    for a in range(6):
+                        for b in range(6):
+                            acc = 0.0
+                            for k in range(3):
+                                acc += Kg[a, k] * P[i, j, k, b]
+                            Pu[a, b] = P[i, j, a, b] - acc
+                    for a in range(6):
+                        for b in range(6):
+                            P[i, j, a, b] = 0.5 * (Pu[a, b] + Pu[b, a])
+                else:
+                    for a in range(3):
+                        x[i, j, a] = z[i, j, a]
+                        for b in range(3):
+                            P[i, j, a, b] = R[i, j, a, b]
+                            P[i, j, a, b + 3] = 0.0
+                            P[i, j, a + 3, b] = 0.0
+            if known:
+                n_known += 1
+                for a in range(3):
+                    vv = x[i, j, a + 3]  # as np.nan_to_num
+                    v_sum[a] += 0.0 if np.isnan(vv) else min(max(vv, -_FLOAT_MAX), _FLOAT_MAX)
+        for j in range(J):
+            if est[i, j] and not np.isfinite(x_old[i, j, 0]):  # fresh
+                for a in range(3):
+                    x[i, j, a] = z[i, j, a]
+                    x[i, j, a + 3] = v_sum[a] / max(n_known, 1)
+                for a in range(6):
+                    for b in range(6):
+                        P[i, j, a, b] = 0.0
+                for a in range(3):
+                    for b in range(3):
+                        P[i, j, a, b] = R[i, j, a, b]
+                    P[i, j, a + 3, a + 3] = init_vel_var
+    return x, P

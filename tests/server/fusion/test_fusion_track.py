@@ -118,3 +118,50 @@ def test_position_prediction_equals_the_full_prediction() -> None:
         assert len(tr.tracks) == 2 and np.isfinite(x).all()
         np.testing.assert_array_equal(tr.predict_positions(tr.tracks, 0.47), x)
         assert tr.predict_positions([], 0.47).shape == (0, N_BODY, 3)
+
+
+def test_kf_step_follows_the_kalman_equations_per_joint() -> None:
+    from server.fusion.track import kf_step
+
+    rng = np.random.default_rng(11)
+    n, J = 2, N_BODY
+    x_old = rng.normal(size=(n, J, 3))
+    x_old[0, 3] = np.nan  # never seen: initialised from the skeleton
+    x_old[1, 5] = np.nan  # never seen and not estimated: stays unknown
+    v_old = rng.normal(0.0, 0.5, (n, J, 3))
+    A = rng.normal(0.0, 0.05, (n, J, 6, 6))
+    P_old = A @ np.swapaxes(A, -1, -2) + 1e-4 * np.eye(6)
+    dt = np.array([0.04, 0.12])
+    z = x_old + rng.normal(0.0, 0.02, (n, J, 3))
+    z[0, 3] = [0.1, 0.2, 0.3]
+    B = rng.normal(0.0, 0.02, (n, J, 3, 3))
+    R = B @ np.swapaxes(B, -1, -2) + 1e-5 * np.eye(3)
+    est = np.ones((n, J), bool)
+    est[1, 5] = est[1, 6] = False
+    meas = est.copy()
+    meas[0, 7] = False  # estimated by the bones only
+    x, P = kf_step(x_old, v_old, P_old, dt, z, R, meas, est, 4.0, 1.0)
+    for i in range(n):
+        F, Q = cv_transition(float(dt[i]), 4.0)
+        known = np.isfinite(x_old[i, :, 0])
+        for j in range(J):
+            xp = F @ np.concatenate([x_old[i, j], v_old[i, j]])
+            Pp = F @ P_old[i, j] @ F.T + Q
+            if (i, j) == (0, 7):  # skeleton position and covariance, prediction's velocity block
+                np.testing.assert_allclose(x[i, j], np.r_[z[i, j], xp[3:]], rtol=1e-12)
+                np.testing.assert_allclose(P[i, j, :3, :3], R[i, j], rtol=1e-12)
+                np.testing.assert_array_equal(P[i, j, :3, 3:], 0.0)
+                np.testing.assert_allclose(P[i, j, 3:, 3:], Pp[3:, 3:], rtol=1e-12)
+            elif (i, j) == (0, 3):  # fresh: mean velocity of the known joints
+                v_mean = np.mean([x[i, k, 3:] for k in range(J) if known[k]], axis=0)
+                np.testing.assert_allclose(x[i, j], np.r_[z[i, j], v_mean], rtol=1e-12)
+                np.testing.assert_allclose(P[i, j], np.block([[R[i, j], np.zeros((3, 3))],
+                                                              [np.zeros((3, 3)), np.eye(3)]]), rtol=1e-12)
+            elif not est[i, j]:  # prediction only
+                np.testing.assert_allclose(x[i, j], xp, rtol=1e-12)
+                np.testing.assert_allclose(P[i, j], Pp, rtol=1e-12)
+            else:
+                H = np.eye(3, 6)
+                K = Pp @ H.T @ np.linalg.inv(H @ Pp @ H.T + R[i, j])
+                np.testing.assert_allclose(x[i, j], xp + K @ (z[i, j] - xp[:3]), rtol=1e-10, atol=1e-12)
+                np.testing.assert_allclose(P[i, j], (np.eye(6) - K @ H) @ Pp, rtol=1e-9, atol=1e-12)
