@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
@@ -74,7 +75,19 @@ def epipolar_distances(det: Detections, valid: NDArray[np.bool_]) -> NDArray[np.
     valid: (N, 17) joints usable for matching. Entries are inf for detections of the same view or
     with fewer than MIN_COMMON_JOINTS joints valid in both. Where detection m carries depth for a
     joint, its epipolar line in the other view is cut to the segment of depth ± 3σ.
+
+    Without depth (the common case) compiled (`_epipolar_kernel`: the same lines and distances per
+    pair as `epipolar_distances_numpy`, which handles depth; a test keeps them equal).
     """
+    if det.n == 0 or np.any(det.depth_m > 0):
+        return epipolar_distances_numpy(det, valid)
+    D = _epipolar_kernel(np.ascontiguousarray(det.xn, dtype=np.float64), det.view.astype(np.int64),
+                         np.ascontiguousarray(essential_matrices(det.P)), np.ascontiguousarray(valid))
+    return D
+
+
+def epipolar_distances_numpy(det: Detections, valid: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """`epipolar_distances` as batched numpy, depth segments included."""
     N = det.n
     if N == 0:
         return np.zeros((0, 0))
@@ -128,8 +141,21 @@ def seed_costs(
 ) -> NDArray[np.float64]:
     """Mean normalised distance (N, T) between each detection and each track's projected prediction.
 
-    pred_xyz_world: (T, 17, 3) predicted COCO joints (NaN = unknown).
+    pred_xyz_world: (T, 17, 3) predicted COCO joints (NaN = unknown). Compiled (`_seed_kernel`, the
+    same projection and means as `seed_costs_numpy`).
     """
+    N, T = det.n, pred_xyz_world.shape[0]
+    if N == 0 or T == 0:
+        return np.full((N, T), np.inf)
+    return _seed_kernel(np.ascontiguousarray(det.xn, dtype=np.float64), det.view.astype(np.int64),
+                        np.ascontiguousarray(det.P, dtype=np.float64), np.ascontiguousarray(valid),
+                        np.ascontiguousarray(pred_xyz_world, dtype=np.float64), MIN_COMMON_JOINTS)
+
+
+def seed_costs_numpy(
+    det: Detections, valid: NDArray[np.bool_], pred_xyz_world: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """`seed_costs` as batched numpy (the compiled kernel's reference)."""
     N, T = det.n, pred_xyz_world.shape[0]
     if N == 0 or T == 0:
         return np.full((N, T), np.inf)
@@ -236,3 +262,80 @@ def _prune_inconsistent(mem: dict[int, int], D: NDArray[np.float64], gate: float
             break
         del mem[views[worst]]
     return mem
+
+
+@numba.njit("float64[:, ::1](float64[:, :, ::1], int64[::1], float64[:, :, :, ::1], boolean[:, ::1])", cache=True)
+def _epipolar_kernel(
+    xn: NDArray[np.float64], view: NDArray[np.int64], E: NDArray[np.float64], valid: NDArray[np.bool_]
+) -> NDArray[np.float64]:
+    """`epipolar_distances` without depth: xn (N, J, 2), view (N,), E (V, V, 3, 3), valid (N, J)."""
+    N, J = xn.shape[0], xn.shape[1]
+    V = E.shape[0]
+    # lines[w, m, j]: the line in view w of m's joint j, scaled to unit normal (0 within m's view)
+    lines = np.empty((V, N, J, 3))
+    for m in range(N):
+        for w in range(V):
+            Em = E[view[m], w]
+            for j in range(J):
+                x0, x1 = xn[m, j, 0], xn[m, j, 1]
+                l0 = Em[0, 0] * x0 + Em[0, 1] * x1 + Em[0, 2]
+                l1 = Em[1, 0] * x0 + Em[1, 1] * x1 + Em[1, 2]
+                l2 = Em[2, 0] * x0 + Em[2, 1] * x1 + Em[2, 2]
+                nrm = np.sqrt(l0 * l0 + l1 * l1)
+                if not nrm > 0:
+                    nrm = np.inf
+                lines[w, m, j, 0], lines[w, m, j, 1], lines[w, m, j, 2] = l0 / nrm, l1 / nrm, l2 / nrm
+    d = np.empty((N, N, J))  # d[n, m, j]: n's joint j to m's line in n's view
+    for n in range(N):
+        for m in range(N):
+            for j in range(J):
+                L = lines[view[n], m, j]
+                d[n, m, j] = abs(xn[n, j, 0] * L[0] + xn[n, j, 1] * L[1] + L[2])
+    D = np.empty((N, N))
+    for n in range(N):
+        for m in range(N):
+            s_nm, s_mn, count = 0.0, 0.0, 0
+            for j in range(J):
+                b = 1.0 if valid[n, j] and valid[m, j] else 0.0
+                s_nm += d[n, m, j] * b
+                s_mn += d[m, n, j] * b
+                count += valid[n, j] and valid[m, j]
+            v = 0.5 * (s_nm + s_mn) / max(count, 1)
+            D[n, m] = np.inf if count < MIN_COMMON_JOINTS or view[n] == view[m] or not np.isfinite(v) else v
+    return D
+
+
+@numba.njit("float64[:, ::1](float64[:, :, ::1], int64[::1], float64[:, :, ::1], boolean[:, ::1], "
+            "float64[:, :, ::1], int64)", cache=True)
+def _seed_kernel(
+    xn: NDArray[np.float64], view: NDArray[np.int64], P: NDArray[np.float64], valid: NDArray[np.bool_],
+    pred: NDArray[np.float64], min_common: int,
+) -> NDArray[np.float64]:
+    """`seed_costs`: xn (N, J, 2), view (N,), P (V, 3, 4), valid (N, J), pred (T, J, 3)."""
+    N, J = xn.shape[0], xn.shape[1]
+    V, T = P.shape[0], pred.shape[0]
+    proj = np.empty((V, T, J, 2))
+    for v in range(V):
+        for t in range(T):
+            for j in range(J):
+                X0, X1, X2 = pred[t, j, 0], pred[t, j, 1], pred[t, j, 2]
+                pc0 = P[v, 0, 0] * X0 + P[v, 0, 1] * X1 + P[v, 0, 2] * X2 + P[v, 0, 3]
+                pc1 = P[v, 1, 0] * X0 + P[v, 1, 1] * X1 + P[v, 1, 2] * X2 + P[v, 1, 3]
+                pc2 = P[v, 2, 0] * X0 + P[v, 2, 1] * X1 + P[v, 2, 2] * X2 + P[v, 2, 3]
+                if pc2 > 0.01:
+                    proj[v, t, j, 0], proj[v, t, j, 1] = pc0 / pc2, pc1 / pc2
+                else:
+                    proj[v, t, j, 0] = proj[v, t, j, 1] = np.nan
+    cost = np.empty((N, T))
+    for n in range(N):
+        for t in range(T):
+            s, count = 0.0, 0
+            for j in range(J):
+                du = xn[n, j, 0] - proj[view[n], t, j, 0]
+                dv = xn[n, j, 1] - proj[view[n], t, j, 1]
+                dist = np.sqrt(du * du + dv * dv)
+                if valid[n, j] and np.isfinite(dist):
+                    s += dist
+                    count += 1
+            cost[n, t] = np.inf if count < min_common else s / max(count, 1)
+    return cost

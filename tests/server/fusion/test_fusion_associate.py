@@ -90,3 +90,28 @@ def test_seeding_from_tracks_uses_predictions() -> None:
     assert sorted(assoc.track_seed.tolist()) == [0, 1]
     for row, seed in zip(assoc.members, assoc.track_seed, strict=True):
         assert np.all(truth[row[row >= 0]] == seed)
+
+
+def test_compiled_epipolar_distances_and_seed_costs_equal_numpy() -> None:
+    from server.fusion.associate import epipolar_distances_numpy, seed_costs, seed_costs_numpy
+
+    cams = ring_cameras(5)
+    bodies = np.stack([_crossing(0.3)[0], _crossing(0.3)[1], _crossing(0.9)[0]])[:, :17]
+    fs = frameset_for(cams, bodies, 0.0, 0, np.random.default_rng(1), noise_px=2.0)
+    det = stack_detections(fs, cams)
+    rng = np.random.default_rng(2)
+    valid = (det.conf >= 0.3) & (rng.random(det.conf.shape) > 0.3)
+    valid[:, :3] = det.conf[:, :3] >= 0.3
+    valid[0, 3:] = False  # 3 joints: just enough
+    valid[1, 2:] = False  # 2 joints: no evidence
+    D, ref = epipolar_distances(det, valid), epipolar_distances_numpy(det, valid)
+    np.testing.assert_array_equal(np.isinf(D), np.isinf(ref))
+    assert np.isinf(D[1]).all() and np.isfinite(D[0]).any()
+    np.testing.assert_allclose(D[np.isfinite(D)], ref[np.isfinite(ref)], rtol=1e-12, atol=1e-15)
+    pred = bodies + rng.normal(0.0, 0.05, bodies.shape)
+    pred[0, :5] = np.nan  # joints a track lacks
+    pred[2] = cams["cam00"].center_world_m  # at a camera: behind or degenerate for it
+    S, S_ref = seed_costs(det, valid, pred), seed_costs_numpy(det, valid, pred)
+    np.testing.assert_array_equal(np.isinf(S), np.isinf(S_ref))
+    assert np.isfinite(S).any() and np.isinf(S).any()
+    np.testing.assert_allclose(S[np.isfinite(S)], S_ref[np.isfinite(S_ref)], rtol=1e-12, atol=1e-15)
