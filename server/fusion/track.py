@@ -152,9 +152,14 @@ class Tracker:
         if not tracks:
             return np.zeros((*lead, 0, N_BODY, 3)), np.zeros((*lead, 0, N_BODY, 3, 3))
         t_arr = np.asarray(t, dtype=np.float64)[..., None]
-        dt = (t_arr - np.array([tr.time_s for tr in tracks]))[..., None, None]  # (..., T, 1, 1)
-        x = np.stack([tr.x for tr in tracks]) + dt * np.stack([tr.v for tr in tracks])
+        times = np.array([tr.time_s for tr in tracks])
         P = np.stack([tr.P for tr in tracks])
+        if self.velocity_model == "kf":  # compiled, the expressions below per joint
+            x, cov = kf_predict(np.stack([tr.x for tr in tracks]), np.stack([tr.v for tr in tracks]), P, times,
+                                t_arr.reshape(-1), float(self.accel_psd))
+            return x.reshape(*lead, *x.shape[1:]), cov.reshape(*lead, *cov.shape[1:])
+        dt = (t_arr - times)[..., None, None]  # (..., T, 1, 1)
+        x = np.stack([tr.x for tr in tracks]) + dt * np.stack([tr.v for tr in tracks])
         dt4 = dt[..., None]
         if self.velocity_model == "kf":
             cov = (P[..., :3, :3] + dt4 * (P[..., :3, 3:] + P[..., 3:, :3]) + dt4**2 * P[..., 3:, 3:]
@@ -417,3 +422,29 @@ def kf_step(
                         P[i, j, a, b] = R[i, j, a, b]
                     P[i, j, a + 3, a + 3] = init_vel_var
     return x, P
+
+
+@numba.njit("Tuple((float64[:, :, :, ::1], float64[:, :, :, :, ::1]))(float64[:, :, ::1], float64[:, :, ::1], "
+            "float64[:, :, :, ::1], float64[::1], float64[::1], float64)", cache=True)
+def kf_predict(
+    x: NDArray[np.float64], v: NDArray[np.float64], P: NDArray[np.float64], time_s: NDArray[np.float64],
+    t_s: NDArray[np.float64], accel_psd: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """T tracks' joints x, v (T, 19, 3) and covariance P (T, 19, 6, 6) at time_s (T,), predicted to each
+    of M times t_s (M,) -> joints (M, T, 19, 3) and position covariance (M, T, 19, 3, 3):
+    x + Δt v and Pxx + Δt (Pxv + Pvx) + Δt² Pvv + q |Δt|³/3 I (`Tracker.predict_tracks`)."""
+    T, J = x.shape[0], x.shape[1]
+    M = t_s.shape[0]
+    xo = np.empty((M, T, J, 3))
+    co = np.empty((M, T, J, 3, 3))
+    for m in range(M):
+        for i in range(T):
+            dt = t_s[m] - time_s[i]
+            q = accel_psd * abs(dt) ** 3.0 / 3
+            for j in range(J):
+                for a in range(3):
+                    xo[m, i, j, a] = x[i, j, a] + dt * v[i, j, a]
+                    for b in range(3):
+                        co[m, i, j, a, b] = (P[i, j, a, b] + dt * (P[i, j, a, b + 3] + P[i, j, a + 3, b])
+                                             + dt**2 * P[i, j, a + 3, b + 3] + q * (1.0 if a == b else 0.0))
+    return xo, co

@@ -165,3 +165,23 @@ def test_kf_step_follows_the_kalman_equations_per_joint() -> None:
                 K = Pp @ H.T @ np.linalg.inv(H @ Pp @ H.T + R[i, j])
                 np.testing.assert_allclose(x[i, j], xp + K @ (z[i, j] - xp[:3]), rtol=1e-10, atol=1e-12)
                 np.testing.assert_allclose(P[i, j], (np.eye(6) - K @ H) @ Pp, rtol=1e-9, atol=1e-12)
+
+
+def test_kf_prediction_is_the_position_block_of_the_transition() -> None:
+    rng = np.random.default_rng(9)
+    tr = Tracker()
+    for k in range(3):
+        _step(tr, _crossing(0.1 * k), 0.1 * k, rng)
+    tr.tracks[1].time_s -= 0.03
+    times = np.array([0.2, 0.25, 0.4, 0.1])  # the last one before the tracks' time: backwards
+    x, cov = tr.predict_tracks(tr.tracks, times)
+    assert x.shape == (4, 2, N_BODY, 3) and cov.shape == (4, 2, N_BODY, 3, 3)
+    for m, t in enumerate(times):
+        for i, track in enumerate(tr.tracks):
+            dt = t - track.time_s
+            F, Q = cv_transition(abs(dt), tr.accel_psd)
+            F[:3, 3:] = dt * np.eye(3)
+            for j in range(N_BODY):
+                Pp = F @ track.P[j] @ F.T + Q
+                np.testing.assert_allclose(cov[m, i, j], Pp[:3, :3], rtol=1e-12, atol=1e-15)
+                np.testing.assert_allclose(x[m, i, j], track.x[j] + dt * track.v[j], rtol=1e-15)
