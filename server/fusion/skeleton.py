@@ -33,12 +33,15 @@ from numpy.typing import NDArray
 
 from api.joints import BONE_MEAN_M, BONE_PAIRS, BONE_SIGMA_M, N_BODY, PELVIS, coco_to_body
 from server.fusion.blocktree import block_tree, tree_factor, tree_marginals, tree_solve
+from server.fusion.smallmat import lu_inv3
 
 # The UT covariance only reflects keypoint noise; calibration error and the mismatch between a
 # 2D keypoint and a 3D joint centre are not in it. (1.5 cm)² per axis keeps the priors honest.
 MEASUREMENT_COV_FLOOR_M2: Final = 0.015**2
 # A prediction used as the prior of an unmeasured joint is never trusted more than (3 cm)².
 PREDICTION_COV_FLOOR_M2: Final = 0.03**2
+# A prediction farther than this from a fresh measurement (a wrong or stale track) is a poor LM start.
+FAR_PREDICTION_M: Final = 0.3
 # LM stopping: the problem is nearly linear near the triangulation; a handful of iterations do.
 LM_MAX_ITERATIONS: Final = 10
 LM_RELATIVE_TOL: Final = 1e-4
@@ -120,29 +123,22 @@ def refine(
     if K == 0:
         return SkeletonEstimate(inp.xyz_m.copy(), inp.cov_m2.copy(), measured)
 
-    prior_xyz = np.where(measured[..., None], inp.xyz_m, inp.pred_xyz_m)
-    prior_cov = np.where(measured[..., None, None],
-                         inp.cov_m2 + MEASUREMENT_COV_FLOOR_M2 * np.eye(3),
-                         inp.pred_cov_m2 + PREDICTION_COV_FLOOR_M2 * np.eye(3))
-    prior_cov = np.where(in_graph[..., None, None], prior_cov, np.eye(3))
-    prior_xyz = np.where(in_graph[..., None], prior_xyz, 0.0)
-    init = np.where(predicted[..., None], inp.pred_xyz_m, inp.xyz_m)
-    # A prediction far from a fresh measurement (a wrong or stale track) is a poor start.
-    far = measured & predicted & (np.linalg.norm(inp.pred_xyz_m - inp.xyz_m, axis=-1) > 0.3)
-    init = np.where(far[..., None], inp.xyz_m, init)
-    init = np.where(in_graph[..., None], init, 0.0)
-    bone_ok = in_graph[:, BONE_PAIRS[:, 0]] & in_graph[:, BONE_PAIRS[:, 1]]  # (K, 18)
-
-    # The priors' information is used by the numpy solver and by the marginals: computed once.
-    info = _prior_information(prior_cov, in_graph)
+    c = np.ascontiguousarray
+    prior_xyz, prior_cov, init, info, bone_ok = _graph_priors(
+        c(inp.xyz_m, np.float64), c(inp.cov_m2, np.float64), c(inp.pred_xyz_m, np.float64),
+        c(inp.pred_cov_m2, np.float64), BONE_PAIRS, MEASUREMENT_COV_FLOOR_M2, PREDICTION_COV_FLOOR_M2,
+        FAR_PREDICTION_M)
     if solver == "gtsam":
         xyz = _solve_gtsam(prior_xyz, prior_cov, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
                            relative_tol, absolute_tol)
     else:
         xyz = _solve_compiled(prior_xyz, info, in_graph, inp.bone_mean_m, inp.bone_sigma_m, bone_ok, init,
                            relative_tol, absolute_tol)
+    # joints outside the graph are 0 in the solution (as nan_to_num makes them for marginal_covariances)
+    cov = _marginal_kernel(c(np.where(in_graph[..., None], xyz, 0.0)), info, BONE_PAIRS,
+                           c(bone_ok / inp.bone_sigma_m, np.float64), _TREE.parent, _TREE.edge, _TREE.order)
+    cov = np.where(in_graph[..., None, None], cov, np.nan)
     xyz = np.where(in_graph[..., None], xyz, np.nan)
-    cov = marginal_covariances(xyz, prior_cov, in_graph, inp.bone_sigma_m, bone_ok, info)
     return SkeletonEstimate(xyz_m=xyz, cov_m2=cov, measured=measured)
 
 
@@ -415,3 +411,51 @@ def marginal_covariances(
     cov = _marginal_kernel(c(np.nan_to_num(xyz), np.float64), c(info, np.float64), BONE_PAIRS,
                            c(bone_ok / bone_sigma, np.float64), _TREE.parent, _TREE.edge, _TREE.order)
     return np.where(in_graph[..., None, None], cov, np.nan)
+
+
+@numba.njit("Tuple((float64[:, :, ::1], float64[:, :, :, ::1], float64[:, :, ::1], float64[:, :, :, ::1], "
+            "boolean[:, ::1]))(float64[:, :, ::1], float64[:, :, :, ::1], float64[:, :, ::1], float64[:, :, :, ::1], "
+            "int64[:, ::1], float64, float64, float64)", cache=True)
+def _graph_priors(
+    xyz: NDArray[np.float64], cov: NDArray[np.float64], pred_xyz: NDArray[np.float64], pred_cov: NDArray[np.float64],
+    pairs: NDArray[np.int64], meas_floor_m2: float, pred_floor_m2: float, far_m: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """The graph of K persons (SkeletonInput arrays): prior means (K, 19, 3) and covariances
+    (K, 19, 3, 3) — the measurement with its floor, else the prediction with its floor (0 and I
+    outside the graph) — the LM start (K, 19, 3) (the prediction unless it is far from a measurement;
+    0 outside), the priors' information (K, 19, 3, 3) (I outside) and the bones in the graph (K, 18)."""
+    K, J = xyz.shape[0], xyz.shape[1]
+    prior_xyz = np.zeros((K, J, 3))
+    prior_cov = np.zeros((K, J, 3, 3))
+    init = np.zeros((K, J, 3))
+    info = np.zeros((K, J, 3, 3))
+    in_graph = np.zeros((K, J), dtype=np.bool_)
+    for k in range(K):
+        for j in range(J):
+            measured = np.isfinite(xyz[k, j, 0])
+            predicted = np.isfinite(pred_xyz[k, j, 0])
+            in_graph[k, j] = measured or predicted
+            if not (measured or predicted):
+                for a in range(3):
+                    prior_cov[k, j, a, a] = 1.0
+                    info[k, j, a, a] = 1.0
+                continue
+            src, src_cov, floor = (xyz, cov, meas_floor_m2) if measured else (pred_xyz, pred_cov, pred_floor_m2)
+            for a in range(3):
+                prior_xyz[k, j, a] = src[k, j, a]
+                for b in range(3):
+                    prior_cov[k, j, a, b] = src_cov[k, j, a, b] + (floor if a == b else 0.0)
+            far = False
+            if measured and predicted:
+                d0, d1, d2 = (pred_xyz[k, j, 0] - xyz[k, j, 0], pred_xyz[k, j, 1] - xyz[k, j, 1],
+                              pred_xyz[k, j, 2] - xyz[k, j, 2])
+                far = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > far_m
+            start = pred_xyz if predicted and not far else xyz
+            for a in range(3):
+                init[k, j, a] = start[k, j, a]
+            lu_inv3(prior_cov[k, j], info[k, j])
+    bone_ok = np.empty((K, pairs.shape[0]), dtype=np.bool_)
+    for k in range(K):
+        for b in range(pairs.shape[0]):
+            bone_ok[k, b] = in_graph[k, pairs[b, 0]] and in_graph[k, pairs[b, 1]]
+    return prior_xyz, prior_cov, init, info, bone_ok

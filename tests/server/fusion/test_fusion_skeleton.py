@@ -97,3 +97,37 @@ def test_numpy_solver_equals_gtsam() -> None:
     c = refine(inp, solver="numpy")
     d = refine(inp, solver="gtsam")
     np.testing.assert_allclose(c.xyz_m, d.xyz_m, atol=1e-3, equal_nan=True)
+
+
+def test_graph_priors_floor_measurements_and_predictions_and_start_away_from_far_predictions() -> None:
+    from server.fusion.skeleton import (
+        FAR_PREDICTION_M,
+        MEASUREMENT_COV_FLOOR_M2,
+        PREDICTION_COV_FLOOR_M2,
+        _graph_priors,
+    )
+
+    body = standing_body()[None]
+    meas = body.copy()
+    meas[0, B["r_wrist"]] = np.nan  # predicted only
+    meas[0, B["l_ear"]] = np.nan  # in no way known
+    pred = body + 0.02
+    pred[0, B["l_ear"]] = np.nan
+    pred[0, B["nose"]] = body[0, B["nose"]] + [FAR_PREDICTION_M + 0.1, 0.0, 0.0]  # a stale track's nose
+    inp = _input(meas, 0.01, pred=pred)
+    prior, prior_cov, init, info, bone_ok = _graph_priors(
+        inp.xyz_m, inp.cov_m2, inp.pred_xyz_m, inp.pred_cov_m2, BONE_PAIRS, MEASUREMENT_COV_FLOOR_M2,
+        PREDICTION_COV_FLOOR_M2, FAR_PREDICTION_M)
+    w, ear, nose, elbow = B["r_wrist"], B["l_ear"], B["nose"], B["r_elbow"]
+    np.testing.assert_array_equal(prior[0, w], pred[0, w])
+    np.testing.assert_allclose(prior_cov[0, w], inp.pred_cov_m2[0, w] + PREDICTION_COV_FLOOR_M2 * np.eye(3))
+    np.testing.assert_allclose(prior_cov[0, elbow], inp.cov_m2[0, elbow] + MEASUREMENT_COV_FLOOR_M2 * np.eye(3))
+    np.testing.assert_array_equal(prior[0, elbow], meas[0, elbow])
+    np.testing.assert_allclose(info[0, elbow], np.linalg.inv(prior_cov[0, elbow]), rtol=1e-12)
+    np.testing.assert_array_equal(init[0, elbow], pred[0, elbow])  # the track's prediction starts LM
+    np.testing.assert_array_equal(init[0, nose], meas[0, nose])  # … unless it is far from the measurement
+    np.testing.assert_array_equal(prior[0, ear], 0.0)
+    np.testing.assert_array_equal(prior_cov[0, ear], np.eye(3))
+    np.testing.assert_array_equal(info[0, ear], np.eye(3))
+    ear_bones = (BONE_PAIRS == ear).any(axis=1)
+    assert not bone_ok[0, ear_bones].any() and bone_ok[0, ~ear_bones].all()
