@@ -23,6 +23,14 @@ from tests/server/fusion/fusion_synth.py):
   16-camera loop no longer drifts (MPJPE 31.5 mm with / 31.0 mm without feedback, was 107 mm).
 - per-joint covariance in the DLT weights (w = c/(‖row‖·σ)): sim MPJPE 35.2 → 37.0 mm without
   feedback, Shelf 98.67 → 98.54 — not used; the covariance only feeds the unscented transform.
+- CPU: the per-joint maths of every stage runs in numba kernels (skeleton LM along the bone tree,
+  triangulation with leave-one-out, KF step and prediction, feedback's unscented projection,
+  epipolar distances and seed costs, normalised keypoint covariances), each kept equal by a test to
+  the numpy or closed-form reference; batched numpy over 3×3 blocks was bound by call overhead.
+  Shelf 300–600 offline, fusion CPU per frameset p50 / p95: 4.2–4.7 / 6.3–7 ms → 2.0 / 2.5 ms, outputs
+  equal to 1e-14 m; live (5 sensor processes, this 2-core machine) fusion wall 2.7 / 7.4 ms.
+  The kernels compile when this package is first imported in a checkout (~25 s CPU, cached in
+  __pycache__; later imports ~1 s).
 """
 
 from __future__ import annotations
