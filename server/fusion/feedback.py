@@ -94,6 +94,8 @@ def project_unscented_multi(
     indefinite) sends the whole batch to the numpy path, whose square root handles it.
     """
     S = len(cameras)
+    if xyz_m.size == 0:
+        return project_unscented_numpy(cameras, xyz_m, cov_m2, kappa)
     R = np.stack([c.R_cw for c in cameras]).astype(np.float64)
     t = np.stack([c.t_cw for c in cameras]).astype(np.float64)
     K = np.stack([c.K for c in cameras]).astype(np.float64)

@@ -122,3 +122,11 @@ def test_indefinite_covariance_takes_the_numpy_square_root() -> None:
     np.testing.assert_array_equal(fast.uv_px, ref.uv_px)
     np.testing.assert_array_equal(fast.cov_px2, ref.cov_px2)
     assert np.isfinite(fast.cov_px2).all()
+
+
+def test_projection_of_no_tracks_is_empty() -> None:
+    from server.fusion.feedback import project_unscented_multi
+
+    cams = list(ring_cameras(2).values())
+    p = project_unscented_multi(cams, np.zeros((2, 0, 17, 3)), np.zeros((2, 0, 17, 3, 3)))
+    assert p.uv_px.shape == (2, 0, 17, 2) and p.cov_px2.shape == (2, 0, 17, 2, 2) and p.visible.shape == (2, 0, 17)
