@@ -11,6 +11,8 @@ COPY web web
 COPY models models
 # Editable: the sensor's ONNX models (models/) and the console (web/) are read from the source tree.
 RUN pip install --no-cache-dir -e .
+# The backend's numba kernels, compiled once into the image (the server would do it at start).
+RUN python -c "import server.fusion.pipeline, server.mapping.raytrace"
 ENV SMARTEDGE_DATA_DIR=/data \
     SMARTEDGE_DASHBOARD_HOST=0.0.0.0
 VOLUME /data

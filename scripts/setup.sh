@@ -17,3 +17,8 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install --quiet -e "$spec"
   touch "$stamp"
 fi
+# The backend's numba kernels compile on first import and are cached beside their sources: build
+# them here (about 30 s once, 1 s when cached), not in the first server start, which would spend
+# that time before it answers its health check.
+echo "setup: compiling the backend's kernels (once, about 30 s) …" >&2
+.venv/bin/python -c "import server.fusion.pipeline, server.mapping.raytrace"
