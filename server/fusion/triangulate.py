@@ -264,7 +264,7 @@ def _linearised_covariance(
     return Minv @ S @ Minv
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _reproj_error(X: NDArray[np.float64], P: NDArray[np.float64], x: NDArray[np.float64]) -> float:
     """‖project(X) − x‖ in normalised units for one view (NaN when X is behind it)."""
     z = P[2, 0] * X[0] + P[2, 1] * X[1] + P[2, 2] * X[2] + P[2, 3]
@@ -305,6 +305,8 @@ def _linear_kernel(
     r = np.zeros(3)
     x = np.zeros(3)
     x_loo = np.zeros(3)
+    M_w = np.zeros((3, 3))
+    r_w = np.zeros(3)
     e_view = np.zeros(V)
     for c in range(C):
         for j in range(J):
@@ -353,7 +355,11 @@ def _linear_kernel(
                 for w in range(V):  # solve without view w
                     if not used[c, w, j] or n_views - 1 < min_views:
                         continue
-                    lu_solve3(M - Mv[w], r - rv[w], x_loo)
+                    for a in range(3):
+                        r_w[a] = r[a] - rv[w, a]
+                        for b in range(3):
+                            M_w[a, b] = M[a, b] - Mv[w, a, b]
+                    lu_solve3(M_w, r_w, x_loo)
                     s, n = 0.0, 0
                     for v in range(V):
                         if used[c, v, j] and v != w:
@@ -401,5 +407,13 @@ def _linear_kernel(
                         S[a, b] += acc
             Minv = np.zeros((3, 3))
             lu_inv3(M, Minv)
-            cov[c, j] = Minv @ S @ Minv
+            for a in range(3):  # Minv S Minv
+                for b in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        MS = 0.0
+                        for q in range(3):
+                            MS += Minv[a, q] * S[q, k]
+                        acc += MS * Minv[k, b]
+                    cov[c, j, a, b] = acc
     return X, cov, used, err, mean_conf
