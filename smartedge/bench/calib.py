@@ -62,8 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also the paper's init-error sweep 0.10/5, 0.35/15, 0.75/20 (2 persons)")
     parser.add_argument("--seed-start", type=int, default=0, help="first seed (split seeds across processes)")
     parser.add_argument("--reference", choices=("first", "auto"), default="first",
-                        help="first: cam_0 fixed and left unperturbed; auto: every camera perturbed, the "
-                             "engine's choice (the camera in most hypotheses) fixed")
+                        help="first: the first camera (cam_0, Shelf's 0) fixed and left unperturbed; auto: "
+                             "every camera perturbed, the engine's choice (the camera in most hypotheses) fixed")
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="frameset rate, Hz")
     parser.add_argument("--trace", default=None,
                         help="write per-cycle [t_s, max σ m, max σ deg, mean pos err m, mean rot err deg, "
@@ -243,9 +243,10 @@ def keypoint_reprojection_px(
 
 
 def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float, passes: int = SHELF_PASSES,
-              ) -> dict[str, float]:
+              reference: str = "first") -> dict[str, float]:
     """Calibrate on Shelf frames 300–450 from the official calibration perturbed by pos_m / rot_deg
-    (every camera but the reference, the first); the reprojection error on frames 451–600 with the
+    (reference "first": every camera but the first, which is fixed; "auto": every camera, the
+    engine fixing the one in most hypotheses); the reprojection error on frames 451–600 with the
     official calibration and with ours, and our pose error against the official one."""
     from server.calibration.config import CalibrationSettings
     from server.calibration.refine import rigid_alignment_errors
@@ -256,10 +257,10 @@ def run_shelf(data_dir: Path, seed: int, pos_m: float, rot_deg: float, passes: i
     _, eval_fs = shelf_framesets(data_dir, SHELF_EVAL_FRAMES)
     ids = sorted(cams)
     T_off = {sid: cams[sid].T_world_camera for sid in ids}
-    T0 = perturb(T_off, ids[0], pos_m, rot_deg, np.random.default_rng([seed, 0x5E1F]))
+    fixed = ids[0] if reference == "first" else None
+    T0 = perturb(T_off, fixed, pos_m, rot_deg, np.random.default_rng([seed, 0x5E1F]))
     settings = CalibrationSettings(seed=seed, crowd_gap_px=SHELF_CROWD_GAP_PX, min_confidence=SHELF_MIN_CONFIDENCE)
-    run = CalibrationRun(0, cams, T0, settings,
-                         reference_camera=ids[0])
+    run = CalibrationRun(0, cams, T0, settings, reference_camera=fixed)
     span_s = calib_fs[-1].capture_time_s + 1.0 / 25.0
     for k in range(passes):  # replay: time keeps increasing across passes
         for fs in calib_fs:
@@ -315,7 +316,7 @@ def main(args: argparse.Namespace) -> int:
         from edge_client.sim.scenes import default_data_dir
         shelf_dir = (data or default_data_dir()) / "shelf"
         for seed in seeds:
-            r = run_shelf(shelf_dir, seed, args.init_m, args.init_deg, args.shelf_passes)
+            r = run_shelf(shelf_dir, seed, args.init_m, args.init_deg, args.shelf_passes, args.reference)
             shelf.append(r)
             rows.append((f"  shelf seed {seed}",
                          f"reproj {r['reproj_px_ours']:.2f} px ours vs {r['reproj_px_official']:.2f} official "
