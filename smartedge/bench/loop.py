@@ -26,6 +26,7 @@ from api.codec import encode
 from api.messages import Encoding
 from edge_client.recording import iter_percepts
 from smartedge.bench.report import percentiles, print_summary, print_table
+from smartedge.bench.stalls import measure_stalls
 from smartedge.orchestrate import (
     API,
     ProcessGroup,
@@ -141,6 +142,8 @@ def main(args: argparse.Namespace) -> int:
     epoch_s = math.floor(time.time())
     print(f"bench loop: {args.sensors} sensors × {args.rate:g} Hz, {args.persons} persons, "
           f"{args.duration:g} s, pipeline {args.pipeline}, work dir {work}", file=sys.stderr, flush=True)
+    # Before anything starts: how often the machine itself stops a process (context for the tail).
+    stalls = measure_stalls()
     with ProcessGroup(work / "logs") as group:
         base_url = start_server(group, port=free_port(), data_dir=work / "server", admin_token=admin,
                                 pipeline=args.pipeline)
@@ -212,6 +215,7 @@ def main(args: argparse.Namespace) -> int:
         # Feedback messages that reached the sensors per percept they sent (1.0: every view fused).
         "feedback_per_percept": round(feedback_received / produced, 4) if produced else None,
         "sensors_failed": len(failed),
+        "machine_stalls": stalls,
     }
     print_table([
         ("percepts sent / accepted", f"{produced} / {accepted} ({summary['accepted_ratio']})"),
@@ -224,6 +228,7 @@ def main(args: argparse.Namespace) -> int:
         ("sensor CPU ms/frame mean / max", f"{sensor_cpu['mean']} / {sensor_cpu['max']}"),
         ("feedback per percept sent", f"{summary['feedback_per_percept']}"),
         ("sensor processes failed", str(len(failed))),
+        ("machine stalls ≥ 10 ms (idle, before)", f"{stalls['per_s']}/s, max {stalls['max_ms']} ms"),
     ], "smartedge bench loop")
     print_summary(summary)
     return 1 if failed or not produced else 0

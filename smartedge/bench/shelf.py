@@ -25,6 +25,7 @@ from api.joints import N_COCO
 from api.rest import SceneState
 from smartedge.bench.pcp import joint_error_mm, load_ground_truth, pcp, pose_line
 from smartedge.bench.report import percentiles, print_summary, print_table
+from smartedge.bench.stalls import measure_stalls
 from smartedge.orchestrate import API, ProcessGroup, free_port, register_sensor, smartedge_command, start_server
 
 N_CAMERAS = 5
@@ -230,6 +231,7 @@ def main(args: argparse.Namespace) -> int:
     load_start = _load()
     latency_parts: dict[str, dict[str, float | None]] = {}
     dropped: int | None = None
+    stalls: dict[str, float] | None = None
     if offline:
         if not args.json:
             print(f"bench shelf: offline loop over frames 300–600 in one process, feedback "
@@ -241,6 +243,7 @@ def main(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"bench shelf: 5 sensor processes replaying frames 300–600, feedback "
                   f"{'on' if feedback else 'off'}, work dir {work}", file=sys.stderr, flush=True)
+        stalls = measure_stalls()  # how often the idle machine itself stops a process
         scene_log, fb_logs = run_live(data, work, feedback)
         predictions = scene_predictions(scene_log)
         parts = feedback_latency_parts_ms(fb_logs)
@@ -272,6 +275,7 @@ def main(args: argparse.Namespace) -> int:
     else:  # where the round trip goes, and the frames the loaded sensors could not perceive
         summary["feedback_latency_parts_ms"] = latency_parts
         summary["sensor_frames_dropped"] = dropped
+        summary["machine_stalls"] = stalls
     if not args.json:
         def fmt(v: float | None) -> str:
             return "—" if v is None else f"{v:.1f}"
@@ -287,7 +291,9 @@ def main(args: argparse.Namespace) -> int:
             *([] if offline else [
                 ("capture→fusion / fusion→arrival p95 ms",
                  " / ".join(fmt(latency_parts[k]["p95"]) for k in ("capture_to_fusion", "fusion_to_arrival"))),
-                ("sensor frames dropped", str(dropped))]),
+                ("sensor frames dropped", str(dropped)),
+                ("machine stalls ≥ 10 ms (idle, before)",
+                 "—" if stalls is None else f"{stalls['per_s']}/s, max {stalls['max_ms']} ms")]),
             ("framesets scored", str(len(predictions))),
             ("feedback", "on" if feedback else "off"),
         ], "smartedge bench shelf")
