@@ -263,14 +263,44 @@ def fuse_frame(
         A[l, : n_det[ta], : n_det[tb]] = np.asarray(cands.paf[l], dtype=np.float64).reshape(n_det[ta], n_det[tb])
     m_a, m_b = member_slots[limb_a], member_slots[limb_b]  # (L, N+P, P)
     # How surely one feedback person explains both ends.
-    same = (m_a[:, :, None, :] * m_b[:, None, :, :]).max(axis=-1, initial=0.0)  # (L, N+P, N+P)
+    # (L, N+P, N+P), a limb at a time: all limbs at once hold L·(N+P)²·P products (218 MB at 64 persons).
+    same = np.stack([(m_a[l][:, None, :] * m_b[l][None, :, :]).max(axis=-1, initial=0.0) for l in range(L)]) \
+        if L else np.zeros((0, N + P, N + P))
     if settings.link_veto:
-        cross = m_a[:, :, None, :, None] * m_b[:, None, :, None, :]  # (L, N+P, N+P, P, P)
-        A = A * (1.0 - (cross * (1.0 - np.eye(P))).max(axis=(-1, -2), initial=0.0))
+        A = A * (1.0 - cross_person_evidence(m_a, m_b))
     aff_slots = np.maximum(A, settings.fb_affinity * same)
     kept = [np.flatnonzero(row) for row in slot]
     aff_out = [aff_slots[l][kept[ta][:, None], kept[tb][None, :]] for l, (ta, tb) in enumerate(cands.limbs)]
     return FusedFrame(uv_out, sc_out, cov_out, fbp_out, mem_out, aff_out, own_out)
+
+
+def _top_two(m: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+    """Largest value, its index and the second largest (0 with one entry) over the last axis."""
+    best = np.argmax(m, axis=-1)
+    first = np.take_along_axis(m, best[..., None], axis=-1)[..., 0]
+    if m.shape[-1] < 2:
+        return first, best, np.zeros_like(first)
+    rest = m.copy()
+    np.put_along_axis(rest, best[..., None], -np.inf, axis=-1)
+    return first, best, rest.max(axis=-1)
+
+
+def cross_person_evidence(m_a: NDArray[np.float64], m_b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """max over persons p ≠ q of m_a[..., i, p] · m_b[..., j, q]: how surely two *different*
+    feedback persons explain the two ends of a link. m_a (..., I, P), m_b (..., J, P), entries ≥ 0
+    → (..., I, J); 0 with fewer than two persons.
+
+    From each side's top two: the two best persons differ → a₁·b₁; they coincide → max(a₁·b₂,
+    a₂·b₁) (any other pair is no larger). The same products as the (I, J, P, P) outer product,
+    whose memory grows as P⁴·I² (555 MB for a 24-person frame).
+    """
+    if m_a.shape[-1] < 2 or m_a.shape[-2] == 0 or m_b.shape[-2] == 0:
+        return np.zeros((*m_a.shape[:-1], m_b.shape[-2]))
+    a1, ia, a2 = _top_two(m_a)
+    b1, ib, b2 = _top_two(m_b)
+    a1, ia, a2 = a1[..., :, None], ia[..., :, None], a2[..., :, None]
+    b1, ib, b2 = b1[..., None, :], ib[..., None, :], b2[..., None, :]
+    return np.where(ia != ib, a1 * b1, np.maximum(a1 * b2, a2 * b1))
 
 
 def assemble_persons(

@@ -124,9 +124,9 @@ def fused_joints(
     fs = settings.feedback
     hm = float(heatmap_px(det.box_px, settings.crop_scale))
     model = CandidateSigmaModel(sigma1_px=settings.sigma1_hm_px * hm, sigma_max_px=fs.sigma_cap_hm_px * hm)
-    uv = np.asarray(det.uv_px, dtype=np.float64).reshape(N_COCO, -1, 2)
-    conf = np.asarray(det.conf, dtype=np.float64).reshape(N_COCO, -1)
-    K = conf.shape[1]
+    K = int(np.size(det.conf)) // N_COCO  # explicit: numpy cannot infer a -1 axis of a size-0 array
+    uv = np.asarray(det.uv_px, dtype=np.float64).reshape(N_COCO, K, 2)
+    conf = np.asarray(det.conf, dtype=np.float64).reshape(N_COCO, K)
     j = np.arange(N_COCO)
     floor_px2, cap_px = fs.floor_hm_px2 * hm**2, fs.sigma_cap_hm_px * hm
     fused = fuse_candidates(
@@ -185,9 +185,10 @@ def _plain_percepts(dets: Sequence[TopDownCandidates], settings: TopDownSettings
     for i, det in enumerate(dets):
         by_k.setdefault(int(np.size(det.conf)) // N_COCO, []).append(i)
     for k, rows in by_k.items():
-        box = np.array([dets[i].box_px for i in rows], dtype=np.float64).reshape(-1, 4)
-        uv = np.array([dets[i].uv_px for i in rows], dtype=np.float64).reshape(-1, N_COCO, k, 2)
-        conf = np.array([dets[i].conf for i in rows], dtype=np.float64).reshape(-1, N_COCO, k)
+        n = len(rows)  # explicit sizes: numpy cannot infer a -1 axis of a size-0 array (k = 0)
+        box = np.array([dets[i].box_px for i in rows], dtype=np.float64).reshape(n, 4)
+        uv = np.array([dets[i].uv_px for i in rows], dtype=np.float64).reshape(n, N_COCO, k, 2)
+        conf = np.array([dets[i].conf for i in rows], dtype=np.float64).reshape(n, N_COCO, k)
         uv_best, confidence, cov = plain_joints(box, uv, conf, settings)
         scores = [dets[i].score for i in rows]
         for i, person in zip(rows, make_percepts(box, scores, uv_best, confidence, cov), strict=True):

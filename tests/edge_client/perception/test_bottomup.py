@@ -8,6 +8,7 @@ from edge_client.perception.bottomup import (
     BottomUpPerception,
     BottomUpSettings,
     assemble_persons,
+    cross_person_evidence,
 )
 from edge_client.perception.candidates import BottomUpCandidates
 from edge_client.perception.feedback_fusion import CHI2_2D_99, FeedbackSettings
@@ -182,3 +183,13 @@ def test_flagged_joint_with_a_far_weakly_linked_detection_takes_the_feedback():
         out = by_x(perc.perceive(frame(c), feedback_for(uv_fb, occluded=occ)))[0]
         np.testing.assert_allclose(out.uv_px[L_WRIST_COCO], uv_fb[L_WRIST_COCO], atol=1e-3)
         assert abs(out.confidence[L_WRIST_COCO] - 0.9) < 1e-3
+
+
+def test_cross_person_evidence_is_the_outer_product_over_different_persons():
+    rng = np.random.default_rng(11)
+    for P in (1, 2, 4):
+        a, b = rng.random((3, 5, P)), rng.random((3, 4, P))
+        a[0, 0] = b[0, 0] = 0.7  # ties between persons
+        brute = (a[:, :, None, :, None] * b[:, None, :, None, :] * (1.0 - np.eye(P))).max(axis=(-1, -2))
+        np.testing.assert_array_equal(cross_person_evidence(a, b), brute)
+    assert cross_person_evidence(np.zeros((2, 0, 3)), np.ones((2, 4, 3))).shape == (2, 0, 4)

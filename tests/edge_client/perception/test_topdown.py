@@ -160,3 +160,11 @@ def test_gated_flagged_joint_whose_detection_agrees_is_fused_as_if_unflagged():
     strict = TopDownPerception(FeedbackSettings(occlusion_gate_chi2=0.0))
     np.testing.assert_allclose(strict.perceive(frame([d]), fb_of(uv_fb, conf=0.8, occluded=_flag(9)))[0].uv_px[9],
                                uv_fb[9], atol=1e-3)
+
+
+def test_a_person_without_candidates_gives_an_empty_percept_with_and_without_feedback():
+    empty = TopDownCandidates(box_px=BOX.copy(), score=0.9, uv_px=np.zeros((N_COCO, 0, 2)), conf=np.zeros((N_COCO, 0)))
+    for fb in (None, fb_of(np.full((N_COCO, 2), 150.0))):
+        out = TopDownPerception().perceive(frame([empty]), fb)
+        assert len(out) >= 1 and np.all(np.asarray(out[0].confidence) >= 0.0)
+    assert np.all(np.asarray(TopDownPerception().perceive(frame([empty]), None)[0].confidence) == 0.0)
