@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Final, Literal
+from typing import Any, Final, Literal
 
 import numba
 import numpy as np
@@ -152,11 +152,13 @@ class Tracker:
         if not tracks:
             return np.zeros((*lead, 0, N_BODY, 3)), np.zeros((*lead, 0, N_BODY, 3, 3))
         t_arr = np.asarray(t, dtype=np.float64)[..., None]
-        times = np.array([tr.time_s for tr in tracks])
+        times = np.array([tr.time_s for tr in tracks], dtype=np.float64)
         P = np.stack([tr.P for tr in tracks])
         if self.velocity_model == "kf":  # compiled, the expressions below per joint
-            x, cov = kf_predict(np.stack([tr.x for tr in tracks]), np.stack([tr.v for tr in tracks]), P, times,
-                                t_arr.reshape(-1), float(self.accel_psd))
+            f64 = np.ascontiguousarray  # the kernel's signature: C-contiguous float64
+            x, cov = kf_predict(f64(np.stack([tr.x for tr in tracks]), np.float64),
+                                f64(np.stack([tr.v for tr in tracks]), np.float64), f64(P, np.float64), times,
+                                f64(t_arr.reshape(-1)), float(self.accel_psd))
             return x.reshape(*lead, *x.shape[1:]), cov.reshape(*lead, *cov.shape[1:])
         dt = (t_arr - times)[..., None, None]  # (..., T, 1, 1)
         x = np.stack([tr.x for tr in tracks]) + dt * np.stack([tr.v for tr in tracks])
@@ -257,11 +259,13 @@ class Tracker:
     ) -> None:
         """Kalman predict + update of n tracks at once with skeleton rows ks (n,), per joint
         (compiled: `kf_step`)."""
-        c = np.ascontiguousarray
+        def c(a: NDArray[Any]) -> NDArray[np.float64]:  # the kernel's signature: C-contiguous float64
+            return np.ascontiguousarray(a, dtype=np.float64)
+
         x, P = kf_step(c(np.stack([tr.x for tr in tracks])), c(np.stack([tr.v for tr in tracks])),
-                       c(np.stack([tr.P for tr in tracks])), t - np.array([tr.time_s for tr in tracks]),
-                       c(skel.xyz_m[ks]), c(skel.cov_m2[ks]), c(skel.measured[ks] & skel.valid[ks]),
-                       c(skel.valid[ks]), float(self.accel_psd), KF_INIT_VEL_SIGMA_MPS**2)
+                       c(np.stack([tr.P for tr in tracks])), c(t - np.array([tr.time_s for tr in tracks])),
+                       c(skel.xyz_m[ks]), c(skel.cov_m2[ks]), np.ascontiguousarray(skel.measured[ks] & skel.valid[ks]),
+                       np.ascontiguousarray(skel.valid[ks]), float(self.accel_psd), KF_INIT_VEL_SIGMA_MPS**2)
         for i, tr in enumerate(tracks):
             tr.x, tr.v, tr.P = x[i, :, :3].copy(), x[i, :, 3:].copy(), P[i]
 
