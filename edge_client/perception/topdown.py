@@ -123,7 +123,7 @@ def fused_joints(
     """
     fs = settings.feedback
     hm = float(heatmap_px(det.box_px, settings.crop_scale))
-    model = CandidateSigmaModel(sigma1_px=settings.sigma1_hm_px * hm, sigma_max_px=fs.sigma_cap_hm_px * hm)
+    model = _sigma_model(det.box_px, settings)
     K = int(np.size(det.conf)) // N_COCO  # explicit: numpy cannot infer a -1 axis of a size-0 array
     uv = np.asarray(det.uv_px, dtype=np.float64).reshape(N_COCO, K, 2)
     conf = np.asarray(det.conf, dtype=np.float64).reshape(N_COCO, K)

@@ -23,7 +23,7 @@ import httpx
 import psutil
 
 from api.codec import encode
-from api.messages import Encoding
+from api.messages import Encoding, Percepts
 from edge_client.recording import iter_percepts
 from smartedge.bench.report import percentiles, print_summary, print_table
 from smartedge.bench.stalls import measure_stalls
@@ -40,17 +40,16 @@ STARTUP_TIMEOUT_S = 90.0  # for every sensor to connect and stream
 SETTLE_S = 1.0  # after that, before latency and CPU count (the last start-ups finish)
 
 
-def _bytes_per_person(recordings: list[Path]) -> dict[str, float | None]:
+def _bytes_per_person(recorded: list[list[Percepts]]) -> dict[str, float | None]:
     sizes = {Encoding.json: 0, Encoding.msgpack: 0}
     persons = 0
-    for path in recordings:
-        for percepts in iter_percepts(path):
-            if not percepts.persons:
-                continue
-            persons += len(percepts.persons)
-            for enc in sizes:
-                payload = encode(percepts, enc)
-                sizes[enc] += len(payload.encode() if isinstance(payload, str) else payload)
+    for percepts in (pc for rec in recorded for pc in rec):
+        if not percepts.persons:
+            continue
+        persons += len(percepts.persons)
+        for enc in sizes:
+            payload = encode(percepts, enc)
+            sizes[enc] += len(payload.encode() if isinstance(payload, str) else payload)
     return {"json": round(sizes[Encoding.json] / persons, 1) if persons else None,
             "binary": round(sizes[Encoding.msgpack] / persons, 1) if persons else None}
 
@@ -68,26 +67,23 @@ def _latencies_ms(logs: list[Path], from_capture_s: float, to_capture_s: float) 
     return out
 
 
-def _latency_split_ms(recordings: list[Path], logs: list[Path], from_capture_s: float,
+def _latency_split_ms(built_s: list[dict[float, float]], logs: list[Path], from_capture_s: float,
                       to_capture_s: float) -> dict[str, dict[str, float | None]]:
     """Where the round trips of the percepts captured in the window went (all clocks are this
-    machine's): `sensor` capture → percepts built (the recording's sent_time_s), `backend` → the
-    feedback built (socket up, the frameset waiting for the instant's last view, the pipeline),
-    `down` → feedback arrival at the sensor."""
+    machine's): `sensor` capture → percepts built (built_s per sensor: capture → the recording's
+    sent_time_s), `backend` → the feedback built (socket up, the frameset waiting for the
+    instant's last view, the pipeline), `down` → feedback arrival at the sensor."""
     split: dict[str, list[float]] = {"sensor": [], "backend": [], "down": []}
-    for rec_path, log_path in zip(recordings, logs, strict=True):
-        if not (rec_path.exists() and log_path.exists()):
+    for built, log_path in zip(built_s, logs, strict=True):
+        if not log_path.exists():
             continue
-        with rec_path.open(encoding="utf-8") as f:
-            f.readline()  # the header
-            built_s = {(r := json.loads(line))["capture_time_s"]: r["sent_time_s"] for line in f if line.strip()}
         for line in log_path.read_text().splitlines():
             fb = json.loads(line)
             capture_s = fb["source_capture_time_s"]
-            if not from_capture_s <= capture_s < to_capture_s or capture_s not in built_s:
+            if not from_capture_s <= capture_s < to_capture_s or capture_s not in built:
                 continue
-            split["sensor"].append((built_s[capture_s] - capture_s) * 1e3)
-            split["backend"].append((fb["server_time_s"] - built_s[capture_s]) * 1e3)
+            split["sensor"].append((built[capture_s] - capture_s) * 1e3)
+            split["backend"].append((fb["server_time_s"] - built[capture_s]) * 1e3)
             split["down"].append((fb["arrival_time_s"] - fb["server_time_s"]) * 1e3)
     return {k: percentiles(v) for k, v in split.items()}
 
@@ -190,14 +186,17 @@ def main(args: argparse.Namespace) -> int:
         for name in failed:
             print(f"{name} failed:\n{group.tail(name)}", file=sys.stderr)
     accepted = sum(i["percepts_total"] for i in infos if i["sensor_id"] in tokens)
-    recordings = [work / f"{cid}.rec.jsonl" for cid in camera_ids]
-    captures = [pc.capture_time_s for p in recordings if p.exists() for pc in iter_percepts(p)]
+    # The sensors' recordings, read once: what they produced, its sizes, when each was built.
+    recorded = [list(iter_percepts(p)) if p.exists() else []
+                for p in (work / f"{cid}.rec.jsonl" for cid in camera_ids)]
+    captures = [pc.capture_time_s for rec in recorded for pc in rec]
     produced = len(captures)
     sent_window = sum(1 for t in captures if started_s <= t < stopped_s)
     fb_logs = [work / f"{cid}.fb.jsonl" for cid in camera_ids]
     latency = percentiles(_latencies_ms(fb_logs, started_s, stopped_s))
-    split = _latency_split_ms(recordings, fb_logs, started_s, stopped_s)
-    bpp = _bytes_per_person(recordings)
+    split = _latency_split_ms([{pc.capture_time_s: pc.sent_time_s for pc in rec} for rec in recorded],
+                              fb_logs, started_s, stopped_s)
+    bpp = _bytes_per_person(recorded)
     sensor_summaries = _sensor_summaries([work / "logs" / f"sensor-{cid}.log" for cid in camera_ids])
     sensor_cpu = _cpu_ms_per_frame(sensor_summaries)
     feedback_received = sum(int(s.get("link", {}).get("feedback_received", 0))  # type: ignore[union-attr]

@@ -10,27 +10,23 @@ import pytest
 from smartedge.bench.loop import _latency_split_ms
 
 
-def _write(path: Path, lines: list[dict[str, float]], header: bool) -> Path:
-    rows = ([{"format": "smartedge-percepts"}] if header else []) + lines
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+def _write(path: Path, lines: list[dict[str, float]]) -> Path:
+    path.write_text("".join(json.dumps(r) + "\n" for r in lines))
     return path
 
 
 def test_split_joins_each_feedback_to_its_percepts_and_keeps_the_window(tmp_path: Path) -> None:
     t = 1_700_000_000.0
-    rec = _write(tmp_path / "a.rec.jsonl", [
-        {"capture_time_s": t + 0.0, "sent_time_s": t + 0.002},
-        {"capture_time_s": t + 0.1, "sent_time_s": t + 0.104},
-        {"capture_time_s": t + 5.0, "sent_time_s": t + 5.001},  # outside the window
-    ], header=True)
+    built = {t + 0.0: t + 0.002, t + 0.1: t + 0.104, t + 5.0: t + 5.001}  # the last: outside the window
     log = _write(tmp_path / "a.fb.jsonl", [
         {"source_capture_time_s": t + 0.0, "server_time_s": t + 0.010, "arrival_time_s": t + 0.011},
         {"source_capture_time_s": t + 0.1, "server_time_s": t + 0.110, "arrival_time_s": t + 0.113},
         {"source_capture_time_s": t + 0.2, "server_time_s": t + 0.21, "arrival_time_s": t + 0.22},  # no percepts
         {"source_capture_time_s": t + 5.0, "server_time_s": t + 5.01, "arrival_time_s": t + 5.02},
-    ], header=False)
-    split = _latency_split_ms([rec], [log], t, t + 1.0)
+    ])
+    split = _latency_split_ms([built], [log], t, t + 1.0)
     assert split["sensor"] == {"p50": pytest.approx(3.0, abs=1e-3), "p95": pytest.approx(3.9, abs=1e-3)}
     assert split["backend"]["p50"] == pytest.approx(7.0, abs=1e-3)
     assert split["down"]["p50"] == pytest.approx(2.0, abs=1e-3)
-    assert _latency_split_ms([tmp_path / "missing"], [log], t, t + 1.0)["sensor"] == {"p50": None, "p95": None}
+    assert _latency_split_ms([{}], [log], t, t + 1.0)["sensor"] == {"p50": None, "p95": None}
+    assert _latency_split_ms([built], [tmp_path / "missing"], t, t + 1.0)["down"] == {"p50": None, "p95": None}
