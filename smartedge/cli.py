@@ -71,7 +71,8 @@ def _bench(sub: argparse._SubParsersAction, wanted_bench: str | None) -> None:
     loop.add_argument("--encoding", choices=["msgpack", "json"], default="msgpack",
                       help="socket encoding the sensors use (both are sized from the recordings)")
     loop.add_argument("--pipeline", choices=["passthrough", "fusion"], default="passthrough")
-    loop.add_argument("--keep", default=None, help="keep logs and recordings in this folder")
+    loop.add_argument("--keep", default=None,
+                      help="keep logs, recordings and the stall probe's gaps in this (new or empty) folder")
     loop.set_defaults(func=lambda a: __import__("smartedge.bench.loop", fromlist=["x"]).main(a))
 
     shelf = bsub.add_parser("shelf", help="Shelf benchmark: PCP, fusion time, feedback latency, live")

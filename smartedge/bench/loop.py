@@ -26,7 +26,7 @@ from api.codec import encode
 from api.messages import Encoding, Percepts
 from edge_client.recording import iter_percepts
 from smartedge.bench.report import percentiles, print_summary, print_table
-from smartedge.bench.stalls import measure_stalls
+from smartedge.bench.stalls import StallProbe, less_stalled_ms, stalls_text
 from smartedge.orchestrate import (
     API,
     ProcessGroup,
@@ -54,17 +54,19 @@ def _bytes_per_person(recorded: list[list[Percepts]]) -> dict[str, float | None]
             "binary": round(sizes[Encoding.msgpack] / persons, 1) if persons else None}
 
 
-def _latencies_ms(logs: list[Path], from_capture_s: float, to_capture_s: float) -> list[float]:
-    """Round trips of the percepts captured in [from_capture_s, to_capture_s)."""
-    out = []
+def _round_trips(logs: list[Path], from_capture_s: float, to_capture_s: float) -> tuple[list[float], list[float]]:
+    """Round trips (ms) of the percepts captured in [from_capture_s, to_capture_s), and their
+    feedback's arrival times (s)."""
+    round_trip_ms, arrival_s = [], []
     for path in logs:
         if not path.exists():
             continue
         for line in path.read_text().splitlines():
             rec = json.loads(line)
             if from_capture_s <= rec["source_capture_time_s"] < to_capture_s:
-                out.append(rec["round_trip_ms"])
-    return out
+                round_trip_ms.append(rec["round_trip_ms"])
+                arrival_s.append(rec["arrival_time_s"])
+    return round_trip_ms, arrival_s
 
 
 def _latency_split_ms(built_s: list[dict[float, float]], logs: list[Path], from_capture_s: float,
@@ -131,6 +133,11 @@ def main(args: argparse.Namespace) -> int:
     from edge_client.sim.world import World
 
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="smartedge-bench-loop-"))
+    if (work / "server").exists():
+        # Its store holds the last run's sensor tokens: the new sensors would be refused.
+        print(f"bench loop: {work} already holds a run (server/); give --keep a new or empty folder",
+              file=sys.stderr)
+        return 2
     work.mkdir(parents=True, exist_ok=True)
     world = World("room", args.persons, seed=1, n_cameras=args.sensors)
     camera_ids = sorted(world.cameras, key=lambda c: int(c.split("_")[-1]))[: args.sensors]
@@ -138,8 +145,6 @@ def main(args: argparse.Namespace) -> int:
     epoch_s = math.floor(time.time())
     print(f"bench loop: {args.sensors} sensors × {args.rate:g} Hz, {args.persons} persons, "
           f"{args.duration:g} s, pipeline {args.pipeline}, work dir {work}", file=sys.stderr, flush=True)
-    # Before anything starts: how often the machine itself stops a process (context for the tail).
-    stalls = measure_stalls()
     with ProcessGroup(work / "logs") as group:
         base_url = start_server(group, port=free_port(), data_dir=work / "server", admin_token=admin,
                                 pipeline=args.pipeline)
@@ -160,15 +165,18 @@ def main(args: argparse.Namespace) -> int:
         # take seconds of CPU on two cores, and a fixed warm-up counted that start-up as latency.
         _wait_streaming(base_url, admin, camera_ids, group, sensors_timeout_s=STARTUP_TIMEOUT_S)
         time.sleep(SETTLE_S)
-        started_s = time.time()
-        server_proc.cpu_percent(None)
-        cpu_t0 = time.monotonic()
-        sensors = [n for n in group.procs if n.startswith("sensor-")]
-        while time.monotonic() - cpu_t0 < args.duration and any(group.procs[n].poll() is None for n in sensors):
-            time.sleep(0.1)
-        cpu_percent = server_proc.cpu_percent(None)
-        cpu_window_s = time.monotonic() - cpu_t0
-        stopped_s = time.time()
+        # Through the window: when the machine itself ran nothing (context for the tail).
+        with StallProbe() as probe:
+            started_s = time.time()
+            server_proc.cpu_percent(None)
+            cpu_t0 = time.monotonic()
+            sensors = [n for n in group.procs if n.startswith("sensor-")]
+            while time.monotonic() - cpu_t0 < args.duration and any(group.procs[n].poll() is None for n in sensors):
+                time.sleep(0.1)
+            cpu_percent = server_proc.cpu_percent(None)
+            cpu_window_s = time.monotonic() - cpu_t0
+            stopped_s = time.time()
+            time.sleep(0.2)  # the last round trips of the window end inside the probe's span
         for n in sensors:  # all at once, so they shut down in parallel
             if group.procs[n].poll() is None:
                 group.procs[n].send_signal(signal.SIGINT)
@@ -193,7 +201,12 @@ def main(args: argparse.Namespace) -> int:
     produced = len(captures)
     sent_window = sum(1 for t in captures if started_s <= t < stopped_s)
     fb_logs = [work / f"{cid}.fb.jsonl" for cid in camera_ids]
-    latency = percentiles(_latencies_ms(fb_logs, started_s, stopped_s))
+    round_trip_ms, arrival_s = _round_trips(fb_logs, started_s, stopped_s)
+    latency = percentiles(round_trip_ms)
+    stalls = probe.stalls
+    if stalls is not None:  # beside the sensors' logs, for reading a tail against the stalls
+        stalls.save(work / "stalls.json")
+    latency_less_stalled = percentiles(less_stalled_ms(round_trip_ms, arrival_s, stalls) if stalls else [])
     split = _latency_split_ms([{pc.capture_time_s: pc.sent_time_s for pc in rec} for rec in recorded],
                               fb_logs, started_s, stopped_s)
     bpp = _bytes_per_person(recorded)
@@ -207,6 +220,8 @@ def main(args: argparse.Namespace) -> int:
         "accepted_ratio": round(accepted / produced, 4) if produced else None,
         "bytes_per_person_frame": bpp,
         "feedback_latency_ms": latency,
+        # The same round trips less the machine's stalls inside each (smartedge.bench.stalls).
+        "feedback_latency_less_stalled_ms": latency_less_stalled,
         "latency_split_ms": split,
         "server_cpu_percent": round(cpu_percent, 1),
         # CPU of one sensor process per perceived frame (all its threads): what 16 × 30 Hz costs.
@@ -214,7 +229,7 @@ def main(args: argparse.Namespace) -> int:
         # Feedback messages that reached the sensors per percept they sent (1.0: every view fused).
         "feedback_per_percept": round(feedback_received / produced, 4) if produced else None,
         "sensors_failed": len(failed),
-        "machine_stalls": stalls,
+        "machine_stalls": stalls.summary() if stalls else None,
     }
     print_table([
         ("percepts sent / accepted", f"{produced} / {accepted} ({summary['accepted_ratio']})"),
@@ -223,11 +238,12 @@ def main(args: argparse.Namespace) -> int:
         ("bytes per person-frame msgpack", f"{bpp['binary']} (target ≤ 400)"),
         ("feedback latency p50 / p95 ms", f"{latency['p50']} / {latency['p95']} (target p95 ≤ 20)"),
         *[(f"  of which {part} p50 / p95 ms", f"{v['p50']} / {v['p95']}") for part, v in split.items()],
+        ("  less machine stalls p50 / p95 ms", f"{latency_less_stalled['p50']} / {latency_less_stalled['p95']}"),
         ("server CPU %", f"{cpu_percent:.1f} over {cpu_window_s:.1f} s (100 % = one core)"),
         ("sensor CPU ms/frame mean / max", f"{sensor_cpu['mean']} / {sensor_cpu['max']}"),
         ("feedback per percept sent", f"{summary['feedback_per_percept']}"),
         ("sensor processes failed", str(len(failed))),
-        ("machine stalls ≥ 10 ms (idle, before)", f"{stalls['per_s']}/s, max {stalls['max_ms']} ms"),
+        ("machine stalled (probe during the window)", stalls_text(summary["machine_stalls"])),
     ], "smartedge bench loop")
     print_summary(summary)
     return 1 if failed or not produced else 0

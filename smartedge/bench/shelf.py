@@ -25,7 +25,7 @@ from api.joints import N_COCO
 from api.rest import SceneState
 from smartedge.bench.pcp import joint_error_mm, load_ground_truth, pcp, pose_line
 from smartedge.bench.report import percentiles, print_summary, print_table
-from smartedge.bench.stalls import measure_stalls
+from smartedge.bench.stalls import StallProbe, less_stalled_ms, stalls_text
 from smartedge.orchestrate import API, ProcessGroup, free_port, register_sensor, smartedge_command, start_server
 
 N_CAMERAS = 5
@@ -93,6 +93,12 @@ def feedback_latency_parts_ms(logs: list[Path]) -> dict[str, list[float]]:
                 out["capture_to_fusion"].append((rec["server_time_s"] - rec["source_capture_time_s"]) * 1e3)
                 out["fusion_to_arrival"].append((rec["arrival_time_s"] - rec["server_time_s"]) * 1e3)
     return out
+
+
+def feedback_arrivals_s(logs: list[Path]) -> list[float]:
+    """Each feedback's arrival time at its sensor (s), in the order of feedback_latency_parts_ms."""
+    return [json.loads(line)["arrival_time_s"]
+            for path in logs if path.exists() for line in path.read_text().splitlines()]
 
 
 def sensor_frames_dropped(log_dir: Path) -> int | None:
@@ -231,7 +237,8 @@ def main(args: argparse.Namespace) -> int:
     load_start = _load()
     latency_parts: dict[str, dict[str, float | None]] = {}
     dropped: int | None = None
-    stalls: dict[str, float] | None = None
+    stalls: dict[str, float | bool] | None = None
+    latency_less_stalled: dict[str, float | None] = {}
     if offline:
         if not args.json:
             print(f"bench shelf: offline loop over frames 300–600 in one process, feedback "
@@ -243,12 +250,16 @@ def main(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"bench shelf: 5 sensor processes replaying frames 300–600, feedback "
                   f"{'on' if feedback else 'off'}, work dir {work}", file=sys.stderr, flush=True)
-        stalls = measure_stalls()  # how often the idle machine itself stops a process
-        scene_log, fb_logs = run_live(data, work, feedback)
+        with StallProbe() as probe:  # when the machine itself ran nothing (context for the tail)
+            scene_log, fb_logs = run_live(data, work, feedback)
         predictions = scene_predictions(scene_log)
         parts = feedback_latency_parts_ms(fb_logs)
         fusion, latency = percentiles(fusion_times_ms(scene_log)), percentiles(parts["round_trip"])
         latency_parts = {k: percentiles(v) for k, v in parts.items() if k != "round_trip"}
+        if probe.stalls is not None:
+            stalls = probe.stalls.summary()
+            latency_less_stalled = percentiles(less_stalled_ms(parts["round_trip"], feedback_arrivals_s(fb_logs),
+                                                               probe.stalls))
         cpu_ms = fusion_times_ms(scene_log, "fusion_cpu_ms")
         dropped = sensor_frames_dropped(work / "logs")
     if args.out:
@@ -276,6 +287,8 @@ def main(args: argparse.Namespace) -> int:
         summary["feedback_latency_parts_ms"] = latency_parts
         summary["sensor_frames_dropped"] = dropped
         summary["machine_stalls"] = stalls
+        # The round trips less the machine's stalls inside each (smartedge.bench.stalls).
+        summary["feedback_latency_less_stalled_ms"] = latency_less_stalled or None
     if not args.json:
         def fmt(v: float | None) -> str:
             return "—" if v is None else f"{v:.1f}"
@@ -292,8 +305,9 @@ def main(args: argparse.Namespace) -> int:
                 ("capture→fusion / fusion→arrival p95 ms",
                  " / ".join(fmt(latency_parts[k]["p95"]) for k in ("capture_to_fusion", "fusion_to_arrival"))),
                 ("sensor frames dropped", str(dropped)),
-                ("machine stalls ≥ 10 ms (idle, before)",
-                 "—" if stalls is None else f"{stalls['per_s']}/s, max {stalls['max_ms']} ms")]),
+                ("feedback latency less machine stalls p50 / p95 ms",
+                 f"{latency_less_stalled.get('p50')} / {latency_less_stalled.get('p95')}"),
+                ("machine stalled (probe during the run)", stalls_text(stalls))]),
             ("framesets scored", str(len(predictions))),
             ("feedback", "on" if feedback else "off"),
         ], "smartedge bench shelf")

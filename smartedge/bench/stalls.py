@@ -1,31 +1,172 @@
-"""How often this machine itself stops running a process: the context for wall-clock latencies.
+"""How often this machine itself stops running processes: the context for wall-clock latencies.
 
-A busy loop that only reads the clock sees a gap wherever the process did not run — other
-processes, or the virtual machine's vCPU descheduled by its host. On the shared 2-core VM this
-project is measured on, an idle machine showed 10-75 ms gaps at roughly 1 Hz; a 30 Hz loop whose
-feedback waits for the slowest of 16 processes meets every one of them.
+A probe process wakes every millisecond and notes each time it woke late. Run with real-time
+priority (SCHED_FIFO, when the user may), it preempts every ordinary process, so what it misses
+is time the machine ran nothing of ours — on a virtual machine, its vCPUs descheduled by the host.
+On the shared 2-core VM this project is measured on, such a probe on an *idle* machine, one per
+vCPU pinned, saw both vCPUs stop at the same instants, at a ~1 Hz rhythm, 5-7 % of the time, in
+gaps of up to 100-175 ms that the VM's `steal` counter does not show. A job of 5 ms of CPU
+started at every 30 Hz instant then completes with p95 25-30 ms whatever its software does: a
+capture → feedback p95 of 20 ms is out of reach on such a machine.
+
+The benches run the probe through their measurement window (`StallProbe`) and report, beside the
+measured round trips, the same round trips less the stalled time inside each (`less_stalled_ms`):
+what the software took while the machine was running it. (Everything that queued up behind a
+stall stays counted: only the stall itself is taken out.)
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
+import select
+import subprocess
+import sys
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
-STALL_MIN_MS = 10.0
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+TICK_S = 0.001  # the probe's sleep
+LATE_MIN_S = 0.001  # a wake-up this much later than asked is a gap (timer slack is ~50 µs)
+STALL_MIN_MS = 10.0  # gaps counted in `per_s` (the ones that matter at 30 Hz)
 
 
-def measure_stalls(duration_s: float = 3.0, min_gap_ms: float = STALL_MIN_MS) -> dict[str, float]:
-    """Spin for `duration_s` on one core reading time.perf_counter(); gaps ≥ min_gap_ms between
-    two reads are stalls. Returns {"per_s", "max_ms", "total_ms_per_s"}."""
-    if duration_s <= 0:
-        raise ValueError("duration_s must be positive")
-    gaps_ms: list[float] = []
-    start = last = time.perf_counter()
-    end = start + duration_s
-    while last < end:
-        now = time.perf_counter()
-        if (gap_ms := (now - last) * 1e3) >= min_gap_ms:
-            gaps_ms.append(gap_ms)
-        last = now
-    span_s = last - start
-    return {"per_s": round(len(gaps_ms) / span_s, 2), "max_ms": round(max(gaps_ms, default=0.0), 1),
-            "total_ms_per_s": round(sum(gaps_ms) / span_s, 1)}
+@dataclass(frozen=True)
+class Stalls:
+    """Gaps the probe saw, wall clock (time.time(), the clock of capture and arrival stamps)."""
+
+    gaps_s: NDArray[np.float64]  # (G, 2) [start, end], sorted, disjoint
+    start_s: float
+    end_s: float
+    realtime: bool  # the probe ran SCHED_FIFO: gaps are the machine's, not our own load
+
+    def to_json(self) -> dict[str, object]:
+        return {"start_s": self.start_s, "end_s": self.end_s, "realtime": self.realtime,
+                "gaps_s": self.gaps_s.round(6).tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict[str, object]) -> Stalls:
+        return cls(np.asarray(d["gaps_s"], dtype=np.float64).reshape(-1, 2), float(d["start_s"]),  # type: ignore[arg-type]
+                   float(d["end_s"]), bool(d["realtime"]))  # type: ignore[arg-type]
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_json()))
+
+    def summary(self, min_gap_ms: float = STALL_MIN_MS) -> dict[str, float | bool]:
+        span_s = max(self.end_s - self.start_s, 1e-9)
+        dur_ms = np.diff(self.gaps_s, axis=1)[:, 0] * 1e3 if len(self.gaps_s) else np.zeros(0)
+        big = dur_ms[dur_ms >= min_gap_ms]
+        return {"per_s": round(len(big) / span_s, 2), "max_ms": round(float(dur_ms.max(initial=0.0)), 1),
+                "stalled_percent": round(float(dur_ms.sum()) / 1e3 / span_s * 100, 2),
+                "realtime": self.realtime}
+
+
+def stalls_text(s: dict[str, float | bool] | None) -> str:
+    """One table cell for Stalls.summary() (None: the probe gave nothing)."""
+    if s is None:
+        return "— (probe failed)"
+    how = "real-time probe" if s["realtime"] else "ordinary-priority probe: includes our own load"
+    return f"{s['stalled_percent']} % of the time, {s['per_s']}/s ≥ 10 ms, max {s['max_ms']} ms ({how})"
+
+
+def stalled_s_between(gaps_s: ArrayLike, from_s: ArrayLike, to_s: ArrayLike) -> NDArray[np.float64]:
+    """Stalled time inside each window [from_s, to_s] (shapes broadcast) given sorted, disjoint
+    gaps (G, 2): S(to) − S(from), S(t) the stalled time before t."""
+    gaps = np.asarray(gaps_s, dtype=np.float64).reshape(-1, 2)
+    a, b = np.broadcast_arrays(np.asarray(from_s, dtype=np.float64), np.asarray(to_s, dtype=np.float64))
+    if len(gaps) == 0:
+        return np.zeros(a.shape)
+    starts, ends = gaps[:, 0], gaps[:, 1]
+    before = np.concatenate([[0.0], np.cumsum(ends - starts)])  # stalled time before gap k
+
+    def stalled_before(t: NDArray[np.float64]) -> NDArray[np.float64]:
+        k = np.searchsorted(starts, t, side="right")  # gaps starting at or before t
+        inside = np.clip(t - starts[np.maximum(k - 1, 0)], 0.0, (ends - starts)[np.maximum(k - 1, 0)])
+        return before[np.maximum(k - 1, 0)] + np.where(k > 0, inside, 0.0)
+
+    return np.maximum(stalled_before(b) - stalled_before(a), 0.0)
+
+
+def less_stalled_ms(round_trip_ms: Sequence[float], arrival_s: Sequence[float], stalls: Stalls) -> list[float]:
+    """Round trips (ending at arrival_s) less the machine-stall time inside each."""
+    rt_ms = np.asarray(round_trip_ms, dtype=np.float64)
+    end_s = np.asarray(arrival_s, dtype=np.float64)
+    return list(rt_ms - stalled_s_between(stalls.gaps_s, end_s - rt_ms / 1e3, end_s) * 1e3)
+
+
+def _become_realtime() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(os.sched_get_priority_min(os.SCHED_FIFO)))
+        return True
+    except (AttributeError, OSError):  # not Linux, or not allowed: an ordinary process
+        return False
+
+
+def probe(stop_readable: object, tick_s: float = TICK_S, late_min_s: float = LATE_MIN_S,
+          started: Callable[[bool], None] | None = None) -> Stalls:
+    """Sleep `tick_s` at a time (in select() on `stop_readable`) until it becomes readable (data or
+    EOF); every wake-up later than late_min_s past its tick is a gap [asked wake-up, actual].
+    `started(realtime)` is called once the probe is about to watch."""
+    realtime = _become_realtime()
+    if started is not None:
+        started(realtime)
+    gaps: list[tuple[float, float]] = []
+    start_s = time.time()
+    while True:
+        t0 = time.time()
+        ready, _, _ = select.select([stop_readable], [], [], tick_s)
+        t1 = time.time()
+        if ready:
+            break
+        if t1 - t0 >= tick_s + late_min_s:
+            gaps.append((t0 + tick_s, t1))
+    return Stalls(np.asarray(gaps, dtype=np.float64).reshape(-1, 2), start_s, time.time(), realtime)
+
+
+class StallProbe:
+    """The probe in its own process (no GIL shared with the bench) for the `with` block's span:
+    `with StallProbe() as p: …` then `p.stalls`."""
+
+    def __init__(self) -> None:
+        self.stalls: Stalls | None = None
+        self._proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> StallProbe:
+        self._proc = subprocess.Popen([sys.executable, "-m", "smartedge.bench.stalls"],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self._proc.stdout is not None
+        self._proc.stdout.readline()  # "watching": the span measured starts now
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self._proc is not None
+        try:  # stdin closed (EOF): the probe stops and prints what it saw
+            out, _ = self._proc.communicate(input="", timeout=10.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.communicate()
+            return
+        if self._proc.returncode == 0 and out.strip():
+            self.stalls = Stalls.from_json(json.loads(out.strip().splitlines()[-1]))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m smartedge.bench.stalls",
+        description="Note every millisecond tick this process woke up late, until stdin closes: "
+                    "prints a line {watching} when it starts, then the gaps as one JSON line "
+                    "{start_s, end_s, realtime, gaps_s} (wall-clock seconds).")
+    parser.parse_args(argv)
+    s = probe(sys.stdin, started=lambda realtime: print(json.dumps({"watching": True, "realtime": realtime}),
+                                                       flush=True))
+    print(json.dumps(s.to_json()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

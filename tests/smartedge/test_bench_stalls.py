@@ -1,23 +1,75 @@
-"""The machine-stall probe counts the gaps of a busy loop."""
+"""The machine-stall probe: the stalled time inside windows, and the probe process itself."""
 
 from __future__ import annotations
 
-import itertools
-import time
+import json
+import subprocess
+import sys
 
+import numpy as np
 import pytest
 
 from smartedge.bench import stalls
 
+GAPS_S = np.array([[1.0, 1.1], [2.0, 2.05], [3.0, 3.2]])
 
-def test_gaps_at_or_above_the_threshold_are_counted(monkeypatch: pytest.MonkeyPatch) -> None:
-    # A clock stepping 1 ms, with a 25 ms and a 12 ms jump: two stalls in the 1 s the loop spins.
-    steps = itertools.chain([0.0], itertools.accumulate(
-        [0.001] * 400 + [0.025] + [0.001] * 300 + [0.012] + [0.001] * 400))
-    monkeypatch.setattr(time, "perf_counter", lambda: next(steps))
-    out = stalls.measure_stalls(duration_s=1.0, min_gap_ms=10.0)
-    assert out["max_ms"] == pytest.approx(25.0, abs=0.1)
-    assert out["per_s"] == pytest.approx(2.0, abs=0.01)
-    assert out["total_ms_per_s"] == pytest.approx(37.0, abs=0.1)
-    with pytest.raises(ValueError):
-        stalls.measure_stalls(0.0)
+
+def test_stalled_time_is_the_overlap_of_each_window_with_the_gaps() -> None:
+    from_s = np.array([0.0, 1.05, 0.5, 2.01, 2.06, 3.1, 4.0, 0.0])
+    to_s = np.array([0.9, 1.5, 2.5, 2.02, 2.9, 3.15, 5.0, 10.0])
+    got = stalls.stalled_s_between(GAPS_S, from_s, to_s)
+    # Brute force: sample each window finely and count the samples inside a gap.
+    t = np.linspace(0.0, 10.0, 1_000_001)
+    in_gap = np.any((t[:, None] >= GAPS_S[:, 0]) & (t[:, None] < GAPS_S[:, 1]), axis=1)
+    dt = t[1] - t[0]
+    want = [in_gap[(t >= a) & (t < b)].sum() * dt for a, b in zip(from_s, to_s, strict=True)]
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    np.testing.assert_allclose(got[[0, 1, 2, 6, 7]], [0.0, 0.05, 0.15, 0.0, 0.35], atol=1e-12)
+    assert stalls.stalled_s_between(np.zeros((0, 2)), from_s, to_s).tolist() == [0.0] * len(from_s)
+
+
+def test_round_trips_lose_only_the_stalled_time_inside_them() -> None:
+    s = stalls.Stalls(GAPS_S, 0.0, 10.0, realtime=True)
+    # 250 ms ending at 3.25 s spans the 200 ms gap at 3.0 s; 20 ms ending at 1.5 s spans none.
+    out = stalls.less_stalled_ms([250.0, 20.0], [3.25, 1.5], s)
+    np.testing.assert_allclose(out, [50.0, 20.0])
+
+
+def test_summary_counts_big_gaps_and_the_stalled_share() -> None:
+    summary = stalls.Stalls(GAPS_S, 0.0, 10.0, realtime=False).summary(min_gap_ms=60.0)
+    assert summary == {"per_s": 0.2, "max_ms": 200.0, "stalled_percent": 3.5, "realtime": False}
+    assert "includes our own load" in stalls.stalls_text(summary)
+    assert stalls.stalls_text(None).startswith("—")
+
+
+def test_probe_process_reports_when_it_starts_and_what_it_saw_when_stdin_closes() -> None:
+    with subprocess.Popen([sys.executable, "-m", "smartedge.bench.stalls"],
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) as proc:
+        assert proc.stdout is not None
+        assert json.loads(proc.stdout.readline())["watching"] is True
+        out, _ = proc.communicate(input="", timeout=10)
+    assert proc.returncode == 0
+    d = json.loads(out.strip().splitlines()[-1])
+    assert d["end_s"] >= d["start_s"] and isinstance(d["realtime"], bool)
+    gaps = np.asarray(d["gaps_s"]).reshape(-1, 2)
+    assert np.all(gaps[:, 1] > gaps[:, 0]) and np.all(np.diff(gaps[:, 0]) > 0)
+
+
+def test_stall_probe_context_gives_stalls_spanning_the_block() -> None:
+    with stalls.StallProbe() as probe:
+        pass
+    assert probe.stalls is not None
+    assert probe.stalls.end_s >= probe.stalls.start_s
+
+
+def test_probe_notes_a_wake_up_later_than_asked(monkeypatch: pytest.MonkeyPatch) -> None:
+    late_s = 0.03
+    # A clock that jumps 30 ms across one select(): one gap from the asked wake-up to the real one.
+    clock = iter([100.0, 100.0, 100.001, 100.001, 100.001 + stalls.TICK_S + late_s, 100.05, 100.06, 100.07])
+    monkeypatch.setattr(stalls.time, "time", lambda: next(clock))
+    calls = iter([([], [], []), ([], [], []), ([object()], [], [])])
+    monkeypatch.setattr(stalls.select, "select", lambda *a: next(calls))
+    monkeypatch.setattr(stalls, "_become_realtime", lambda: False)
+    s = stalls.probe(object())
+    assert s.gaps_s.shape == (1, 2)
+    np.testing.assert_allclose(s.gaps_s[0], [100.001 + stalls.TICK_S, 100.001 + stalls.TICK_S + late_s])
