@@ -52,6 +52,9 @@ class CalibrationSettings:
     # 20° it took seeds 0, 1, 3 to 0.12–0.23 m / < 1° but let seeds 2, 4, 5 run away (0.6–1.1 m),
     # also with the σ ceiling below (seed 2: 0.57 m vs 0.43 m without).
     inflation_max: float = 1.0  # per-cycle cap of the factor (1: off)
+    # A cycle's information enters the filters' covariance only for the hypotheses no earlier cycle
+    # used (refine.information_update's new_fraction); False: every reuse counted again.
+    count_hypotheses_once: bool = True
     inflation_ceiling_m: float = 0.10  # inflation never takes a σ above these
     inflation_ceiling_deg: float = 4.0
     duration_s: float | None = None
@@ -81,8 +84,6 @@ class CalibrationSettings:
     archive_frames_per_cycle: int = 5
     archive_frames_len: int = 2000
     bundle_rounds: int = 2
-    # A bundle's marginals scaled by its variance of unit weight (optimise.variance_factor).
-    honest_covariance: bool = True
     archive_len: int = 4000
     bundle_hypotheses: int = 600
     final_bundle_hypotheses: int = 4000

@@ -67,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="frameset rate, Hz")
     parser.add_argument("--trace", default=None,
                         help="write per-cycle [t_s, max σ m, max σ deg, mean pos err m, mean rot err deg, "
-                             "max pos err m] of every run to this JSON file (to validate the convergence test)")
+                             "max pos err m, max move m, max move deg (over the convergence test's window), "
+                             "max rot err deg] of every run to this JSON file (to validate the convergence test)")
     parser.add_argument("--shelf", action="store_true", help="also the real Shelf scenario (data/shelf/)")
     parser.add_argument("--shelf-passes", type=int, default=SHELF_PASSES,
                         help="replays of Shelf frames 300-450 (each 6 s of capture time, 12 cycles)")
@@ -135,8 +136,9 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
         if stats is not None:  # the convergence test's inputs beside the true error, per cycle
             sig_m, sig_deg = e.sigma()
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)
+            move_m, move_deg = e.movement()
             trace.append([stats.time_s, float(sig_m.max()), float(sig_deg.max()), float(pc.mean()),
-                          float(rc.mean()), float(pc.max())])
+                          float(rc.mean()), float(pc.max()), move_m, move_deg, float(rc.max())])
         if e.converged_at_s is not None and not np.isfinite(at_converge[0]):
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)  # validates the convergence test
             at_converge = (float(pc.mean()), float(rc.mean()))
@@ -332,7 +334,8 @@ def main(args: argparse.Namespace) -> int:
                          f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
                          f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
                          f"actual/claimed {r['sigma0']:.2f}), "
-                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m, "
+                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m / "
+                         f"{r['rot_at_converge_deg']:.2f}°, cycle {r['cycle_s']:.3f} s, "
                          f"mixed {100 * r['mixed_rate']:.1f} %, final max σ {r['sigma_max_m']:.3f} m / "
                          f"{r['sigma_max_deg']:.2f}°"))
     for (n, pm, rd), rs in results.items():
