@@ -237,7 +237,7 @@ def main(args: argparse.Namespace) -> int:
     load_start = _load()
     latency_parts: dict[str, dict[str, float | None]] = {}
     dropped: int | None = None
-    stalls: dict[str, float | bool] | None = None
+    stalls: dict[str, object] | None = None
     latency_less_stalled: dict[str, float | None] = {}
     if offline:
         if not args.json:

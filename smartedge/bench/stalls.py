@@ -11,8 +11,11 @@ capture → feedback p95 of 20 ms is out of reach on such a machine.
 
 The benches run the probe through their measurement window (`StallProbe`) and report, beside the
 measured round trips, the same round trips less the stalled time inside each (`less_stalled_ms`):
-what the software took while the machine was running it. (Everything that queued up behind a
-stall stays counted: only the stall itself is taken out.)
+what the software took while the machine was running it (everything that queued up behind a
+stall stays counted: only the stall itself is taken out), and the floor the window's stalls set:
+the p95 duration of a 5 / 10 ms job started at every 30 Hz instant (`job_latency_s`). 16 sensor
+processes on 2 cores need about 8-10 ms of the machine per instant before the last percept of it
+is even built.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from numpy.typing import ArrayLike, NDArray
 TICK_S = 0.001  # the probe's sleep
 LATE_MIN_S = 0.001  # a wake-up this much later than asked is a gap (timer slack is ~50 µs)
 STALL_MIN_MS = 10.0  # gaps counted in `per_s` (the ones that matter at 30 Hz)
+FLOOR_RATE_HZ = 30.0  # the grid of the stall floor's jobs (Stalls.summary)
+FLOOR_JOBS_MS = (5, 10)  # their running times
 
 
 @dataclass(frozen=True)
@@ -57,39 +62,72 @@ class Stalls:
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(self.to_json()))
 
-    def summary(self, min_gap_ms: float = STALL_MIN_MS) -> dict[str, float | bool]:
+    def summary(self, min_gap_ms: float = STALL_MIN_MS, rate_hz: float = FLOOR_RATE_HZ) -> dict[str, object]:
+        """per_s (gaps ≥ min_gap_ms), max_ms, stalled_percent, realtime, and job_p95_ms: the p95
+        time a job of 5 / 10 ms of running time takes when started at every instant of a rate_hz
+        grid through the span (job_latency_s) — what the stalls alone do to such a loop."""
         span_s = max(self.end_s - self.start_s, 1e-9)
         dur_ms = np.diff(self.gaps_s, axis=1)[:, 0] * 1e3 if len(self.gaps_s) else np.zeros(0)
         big = dur_ms[dur_ms >= min_gap_ms]
+        instants_s = np.arange(self.start_s, self.end_s - 0.5, 1.0 / rate_hz)  # jobs end inside the span
+        job_p95 = {str(w): round(float(np.percentile(job_latency_s(self.gaps_s, instants_s, w / 1e3), 95)) * 1e3, 1)
+                   if len(instants_s) else None for w in FLOOR_JOBS_MS}
         return {"per_s": round(len(big) / span_s, 2), "max_ms": round(float(dur_ms.max(initial=0.0)), 1),
                 "stalled_percent": round(float(dur_ms.sum()) / 1e3 / span_s * 100, 2),
-                "realtime": self.realtime}
+                "realtime": self.realtime, "job_p95_ms": job_p95}
 
 
-def stalls_text(s: dict[str, float | bool] | None) -> str:
+def stalls_text(s: dict[str, object] | None) -> str:
     """One table cell for Stalls.summary() (None: the probe gave nothing)."""
     if s is None:
         return "— (probe failed)"
     how = "real-time probe" if s["realtime"] else "ordinary-priority probe: includes our own load"
-    return f"{s['stalled_percent']} % of the time, {s['per_s']}/s ≥ 10 ms, max {s['max_ms']} ms ({how})"
+    jobs = s["job_p95_ms"]
+    assert isinstance(jobs, dict)
+    floor = ", ".join(f"a {w} ms job p95 {v} ms" for w, v in jobs.items())
+    return (f"{s['stalled_percent']} % of the time, {s['per_s']}/s ≥ 10 ms, max {s['max_ms']} ms ({how}); "
+            f"at every 30 Hz instant {floor}")
+
+
+def _gap_arrays(gaps_s: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Sorted, disjoint gaps (G, 2) → their starts, durations, and the stalled time before each
+    (G + 1: before gap k, the last entry is the total)."""
+    gaps = np.asarray(gaps_s, dtype=np.float64).reshape(-1, 2)
+    starts, durations = gaps[:, 0], gaps[:, 1] - gaps[:, 0]
+    return starts, durations, np.concatenate([[0.0], np.cumsum(durations)])
+
+
+def stalled_before_s(gaps_s: ArrayLike, t_s: ArrayLike) -> NDArray[np.float64]:
+    """S(t): the stalled time before each t, given sorted, disjoint gaps (G, 2)."""
+    starts, durations, before = _gap_arrays(gaps_s)
+    t = np.asarray(t_s, dtype=np.float64)
+    if len(starts) == 0:
+        return np.zeros(t.shape)
+    k = np.searchsorted(starts, t, side="right")  # gaps starting at or before t
+    last = np.maximum(k - 1, 0)
+    inside = np.where(k > 0, np.clip(t - starts[last], 0.0, durations[last]), 0.0)
+    return np.where(k > 0, before[last], 0.0) + inside
 
 
 def stalled_s_between(gaps_s: ArrayLike, from_s: ArrayLike, to_s: ArrayLike) -> NDArray[np.float64]:
-    """Stalled time inside each window [from_s, to_s] (shapes broadcast) given sorted, disjoint
-    gaps (G, 2): S(to) − S(from), S(t) the stalled time before t."""
-    gaps = np.asarray(gaps_s, dtype=np.float64).reshape(-1, 2)
+    """Stalled time inside each window [from_s, to_s] (shapes broadcast): S(to) − S(from)."""
     a, b = np.broadcast_arrays(np.asarray(from_s, dtype=np.float64), np.asarray(to_s, dtype=np.float64))
-    if len(gaps) == 0:
-        return np.zeros(a.shape)
-    starts, ends = gaps[:, 0], gaps[:, 1]
-    before = np.concatenate([[0.0], np.cumsum(ends - starts)])  # stalled time before gap k
+    return np.maximum(stalled_before_s(gaps_s, b) - stalled_before_s(gaps_s, a), 0.0)
 
-    def stalled_before(t: NDArray[np.float64]) -> NDArray[np.float64]:
-        k = np.searchsorted(starts, t, side="right")  # gaps starting at or before t
-        inside = np.clip(t - starts[np.maximum(k - 1, 0)], 0.0, (ends - starts)[np.maximum(k - 1, 0)])
-        return before[np.maximum(k - 1, 0)] + np.where(k > 0, inside, 0.0)
 
-    return np.maximum(stalled_before(b) - stalled_before(a), 0.0)
+def job_latency_s(gaps_s: ArrayLike, start_s: ArrayLike, work_s: float) -> NDArray[np.float64]:
+    """How long a job needing `work_s` of running time takes from each start, on a machine that
+    stops during the gaps (and runs it at once otherwise): the floor the stalls alone set.
+
+    The running time before x is U(x) = x − S(x), flat inside gaps; the job ends at the first x with
+    U(x) = U(start) + work: between gap k−1 and gap k, x = u + (stalled time before gap k)."""
+    if work_s < 0:
+        raise ValueError("work_s must be non-negative")
+    starts, _, before = _gap_arrays(gaps_s)
+    t = np.asarray(start_s, dtype=np.float64)
+    u = t - stalled_before_s(gaps_s, t) + work_s
+    k = np.searchsorted(starts - before[:-1], u, side="left")  # gaps whose start U(s_k) < u
+    return u + before[k] - t
 
 
 def less_stalled_ms(round_trip_ms: Sequence[float], arrival_s: Sequence[float], stalls: Stalls) -> list[float]:

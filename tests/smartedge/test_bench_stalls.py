@@ -35,9 +35,27 @@ def test_round_trips_lose_only_the_stalled_time_inside_them() -> None:
     np.testing.assert_allclose(out, [50.0, 20.0])
 
 
-def test_summary_counts_big_gaps_and_the_stalled_share() -> None:
+def test_a_job_runs_only_outside_the_gaps() -> None:
+    starts = np.array([0.5, 0.95, 1.02, 1.99, 2.0, 2.04, 3.19, 5.0])
+    got = stalls.job_latency_s(GAPS_S, starts, 0.03)
+    # 0.5: clear; 0.95: 0.05 s of work before the gap at 1.0 → 0.03 done at 0.98; 1.02: waits to 1.1;
+    # 1.99: 0.01 s, the 0.05 s gap at 2.0, then 0.02 s (2.07); 2.0 and 2.04: from 2.05; 3.19: to 3.2 then 0.03.
+    np.testing.assert_allclose(got, [0.03, 0.03, 0.11, 0.08, 0.08, 0.04, 0.04, 0.03], atol=1e-12)
+    # A job spanning several gaps: 0.9 → 0.1 s by 1.0, the 0.1 s gap, 0.9 s by 2.0, 0.05 s gap, 0.1 s more.
+    np.testing.assert_allclose(stalls.job_latency_s(GAPS_S, [0.9], 1.1), [1.25], atol=1e-12)
+    np.testing.assert_allclose(stalls.job_latency_s(np.zeros((0, 2)), [1.0, 2.0], 0.01), [0.01, 0.01])
+    with pytest.raises(ValueError):
+        stalls.job_latency_s(GAPS_S, [0.0], -1.0)
+
+
+def test_summary_counts_big_gaps_the_stalled_share_and_the_floor() -> None:
     summary = stalls.Stalls(GAPS_S, 0.0, 10.0, realtime=False).summary(min_gap_ms=60.0)
-    assert summary == {"per_s": 0.2, "max_ms": 200.0, "stalled_percent": 3.5, "realtime": False}
+    jobs = summary["job_p95_ms"]
+    assert {k: v for k, v in summary.items() if k != "job_p95_ms"} == {"per_s": 0.2, "max_ms": 200.0, "stalled_percent": 3.5, "realtime": False}
+    # 285 instants, of which the few that start in or just before a gap are slowed.
+    assert jobs == {"5": 5.0, "10": 10.0}
+    heavy = stalls.Stalls(np.array([[k + 0.5, k + 0.6] for k in range(10)]), 0.0, 10.0, realtime=True)
+    assert heavy.summary()["job_p95_ms"]["5"] > 50.0  # 10 % of the time stalled: p95 inside the gaps
     assert "includes our own load" in stalls.stalls_text(summary)
     assert stalls.stalls_text(None).startswith("—")
 
