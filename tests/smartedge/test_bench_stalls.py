@@ -51,7 +51,8 @@ def test_a_job_runs_only_outside_the_gaps() -> None:
 def test_summary_counts_big_gaps_the_stalled_share_and_the_floor() -> None:
     summary = stalls.Stalls(GAPS_S, 0.0, 10.0, realtime=False).summary(min_gap_ms=60.0)
     jobs = summary["job_p95_ms"]
-    assert {k: v for k, v in summary.items() if k != "job_p95_ms"} == {"per_s": 0.2, "max_ms": 200.0, "stalled_percent": 3.5, "realtime": False}
+    assert {k: v for k, v in summary.items() if k != "job_p95_ms"} == {
+        "per_s": 0.2, "max_ms": 200.0, "stalled_percent": 3.5, "realtime": False}
     # 285 instants, of which the few that start in or just before a gap are slowed.
     assert jobs == {"5": 5.0, "10": 10.0}
     heavy = stalls.Stalls(np.array([[k + 0.5, k + 0.6] for k in range(10)]), 0.0, 10.0, realtime=True)
