@@ -52,11 +52,15 @@ class CalibrationSettings:
     # 20° it took seeds 0, 1, 3 to 0.12–0.23 m / < 1° but let seeds 2, 4, 5 run away (0.6–1.1 m),
     # also with the σ ceiling below (seed 2: 0.57 m vs 0.43 m without).
     inflation_max: float = 1.0  # per-cycle cap of the factor (1: off)
-    # A cycle's information enters the filters' covariance only for the hypotheses no earlier cycle
-    # used (refine.information_update's new_fraction); False: every reuse counted again.
-    count_hypotheses_once: bool = True
     inflation_ceiling_m: float = 0.10  # inflation never takes a σ above these
     inflation_ceiling_deg: float = 4.0
+    # A cycle's information enters the filters' covariance only for the hypotheses no earlier cycle
+    # used (refine.information_update's new_fraction); False: every reuse counted again. Measured at
+    # 0.25 m / 10°, 2 persons, 180 s (seeds 0 / 5), on vs off: the online σ at the end is more
+    # honest (largest 0.045 / 0.091 m vs 0.026 / 0.028 m, against worst-camera errors of 0.15 / 0.95
+    # vs 0.12 / 0.29 m), but the wider prior lets mixed hypotheses pull cameras further mid-run and
+    # the result is no better (0.029 / 0.081 m vs 0.031 / 0.077 m after the end solve): off.
+    count_hypotheses_once: bool = False
     duration_s: float | None = None
     auto_stop: bool = False
     converged_m: float = 0.01
