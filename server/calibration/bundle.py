@@ -6,7 +6,10 @@ faster than the information really grows, and the estimate freezes with the erro
 The bundle adjustment solves one graph over a well-spread sample of the whole run (the archive),
 with only a weak prior on the poses (for conditioning, not for information), so the result rests
 on the data alone. Between two solves, views whose reprojection stays far off (mixed hypotheses:
-another person's detection, associated under the poorer estimate of the time) are dropped.
+another person's detection, associated under the poorer estimate of the time) are dropped, and so
+are single keypoints whose residual is more than OBSERVATION_GATE σ of what the keypoints really
+scatter (the solve's variance of unit weight), e.g. a bottom-up detector's limb given to the wrong
+person or side.
 
     res = bundle_adjust(hyps, T_est, ref_index, focal_px, robust_k=2.0)
     res.T_world_camera, res.cov, res.views_dropped
@@ -22,7 +25,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.calibration.hypotheses import Hypothesis
-from server.calibration.optimise import CycleResult, solve_cycle
+from server.calibration.optimise import (
+    CycleResult,
+    reprojection_px,
+    solve_cycle,
+    stack_observations,
+    whitened_sq_dense,
+)
 from server.calibration.refine import pose_covariance
 
 # The pose prior of the bundle adjustment: wide against any plausible initial error, present only so
@@ -37,18 +46,54 @@ OUTLIER_MIN_PX: Final = 8.0
 # has switched off all views of a joint (at 0.50 m / 20°, seed 0, the end solve's marginals failed
 # without it and the run reported the pose prior's 1 m / 30° as its σ).
 LANDMARK_PRIOR_SIGMA_M: Final = 10.0
+# A single observation (one joint in one view) is dropped when its whitened residual exceeds this
+# many σ of the solve's actual keypoint scatter (its keypoint covariance × the variance of unit weight;
+# χ²₂ beyond 3² has a 1.1 % tail). The robust kernel alone does not do it: its width is in units of the
+# claimed covariances, which OpenPose on Shelf overstates ≈ 4.5× in σ (≈ 9 actual σ, ≈ 40 px), so the
+# 10–40 px limb mix-ups of its bottom-up detections kept almost their full quadratic weight. Chosen by
+# a 2-fold cross-validation inside Shelf's calibration frames (end solve on 300–375, median keypoint
+# reprojection on 376–450 and the reverse, seeds 0–2; the official calibration: 2.82 px): without the
+# gate 3.40 px, with it 3.09 / 3.03 / 3.05 px at 2.5 / 3 / 4 σ (a per-camera σ: 3.04 px at 3 σ).
+# Narrowing the kernel itself to 2 actual σ did better there (2.88 px) but took the simulated lab's
+# 60 s runs from 0.055 to 0.107 m (a weakly seen camera slid 0.5 m); the gate leaves them as they were.
+OBSERVATION_GATE: Final = 3.0
+# ... and only when it is also over this many pixels (the view gate's floor, halved): with exact
+# keypoints the actual scatter is rounding noise, and a multiple of it would gate good observations.
+OBSERVATION_GATE_MIN_PX: Final = 4.0
+
+
+def gated_observations(
+    res: CycleResult, hyps: Sequence[Hypothesis], focal_px: NDArray[np.float64], gate: float, min_px: float,
+) -> NDArray[np.bool_] | None:
+    """Observations (H, C, 17) of the solve `res` over hyps whose whitened residual is over `gate` σ
+    of the solve's actual keypoint scatter and whose reprojection error is over min_px (focal_px (C,));
+    None when the solve has no landmarks or variance factor."""
+    vf = res.variance_factor
+    if res.xyz_world_m is None or res.used is None or not np.isfinite(vf) or vf <= 0:
+        return None
+    obs = stack_observations(hyps, res.T_world_camera.shape[0])
+    d2 = whitened_sq_dense(res.xyz_world_m, obs, res.T_world_camera, res.used)
+    px = reprojection_px(res.xyz_world_m, obs, res.T_world_camera, focal_px, res.used)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(d2) & (d2 > vf * gate**2) & (px > min_px)
+
+
+def without_observations(hyp: Hypothesis, drop: NDArray[np.bool_]) -> Hypothesis:
+    """The hypothesis with the joints drop (V, 17) marks set to no observation (confidence 0)."""
+    return replace(hyp, conf=np.where(drop, 0.0, hyp.conf))
 
 
 @dataclass(frozen=True)
 class BundleResult:
     """The last round's solve (poses, marginals, factors per camera, co-observation, its reprojection
     error after), the mean reprojection error (px) before the first round, the hypotheses of the final
-    round and how many views were dropped as outliers."""
+    round, how many views were dropped as outliers and how many single observations were gated."""
 
     solve: CycleResult
     reproj_px_before: float
     hypotheses: int
     views_dropped: int
+    observations_gated: int = 0
 
 
 def outlier_views(
@@ -78,12 +123,12 @@ def bundle_adjust(
 ) -> BundleResult:
     """Refine all poses T_est (C, 4, 4) against every hypothesis in hyps at once (the reference fixed,
     the reference–farthest-camera distance pinned as in the cycles). `rounds` solves, each followed by
-    dropping the outlier views of the solution."""
+    dropping the outlier views of the solution and the observations over OBSERVATION_GATE."""
     C = T_est.shape[0]
     P_prior = np.broadcast_to(pose_covariance(PRIOR_SIGMA_M, PRIOR_SIGMA_DEG), (C, 6, 6)).copy()
     current = list(hyps)
     T = T_est
-    dropped = 0
+    dropped = gated = 0
     before = float("nan")
     for r in range(rounds):
         res = solve_cycle(current, T, P_prior, ref_index, focal_px, robust_k, max_iterations,
@@ -94,14 +139,21 @@ def bundle_adjust(
         if r == rounds - 1 or res.view_px is None:
             break
         drop = outlier_views(res.view_px, OUTLIER_FACTOR, OUTLIER_MIN_PX)  # (H, C)
-        if not np.any(drop):
+        bad = gated_observations(res, current, focal_px, OBSERVATION_GATE, OBSERVATION_GATE_MIN_PX)  # (H, C, 17)
+        if bad is not None:
+            bad &= ~drop[:, :, None]  # those go with their whole view
+        if not np.any(drop) and (bad is None or not np.any(bad)):
             break
         nxt = []
         for h, hyp in enumerate(current):
             d = drop[h, hyp.camera]
             dropped += int(d.sum())
-            kept = without_views(hyp, d) if np.any(d) else hyp
+            kept = hyp
+            if bad is not None and np.any(bad[h]):
+                gated += int(bad[h].sum())
+                kept = without_observations(kept, bad[h, hyp.camera])
+            kept = without_views(kept, d) if np.any(d) else kept
             if kept is not None:
                 nxt.append(kept)
         current = nxt
-    return BundleResult(res, before, len(current), dropped)
+    return BundleResult(res, before, len(current), dropped, gated)

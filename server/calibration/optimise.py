@@ -70,7 +70,8 @@ class CycleResult:
     median reprojection error (px) of each hypothesis' joints in each camera after the solve (NaN
     where not observed); marginals_ok: False when the marginals could not be computed (cov is then
     the prior's); variance_factor: the a-posteriori variance of unit weight (variance_factor()),
-    actual over claimed keypoint variance."""
+    actual over claimed keypoint variance; xyz_world_m (H, 17, 3): the solved landmarks (NaN where
+    none); used (H, C, 17): the observations that have a projection factor."""
 
     T_world_camera: NDArray[np.float64]
     cov: NDArray[np.float64]
@@ -82,6 +83,8 @@ class CycleResult:
     view_px: NDArray[np.float64] | None = None
     marginals_ok: bool = True
     variance_factor: float = float("nan")
+    xyz_world_m: NDArray[np.float64] | None = None
+    used: NDArray[np.bool_] | None = None
 
 
 def reprojection_px(
@@ -103,18 +106,29 @@ def mean_reprojection_px(
     return float(np.nanmean(err)) if np.any(used & np.isfinite(err)) else float("nan")
 
 
+def whitened_sq_dense(
+    xyz_world_m: NDArray[np.float64], obs: Observations, T_world_camera: NDArray[np.float64],
+    used: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """Squared Mahalanobis residuals rᵀ Σ⁻¹ r (H, C, J) of the observations under their keypoint
+    covariances (normalised coordinates), NaN where not `used`."""
+    P = projection_matrices(T_world_camera)
+    pc = np.einsum("cab,hjb->hcja", P[:, :, :3], np.nan_to_num(xyz_world_m)) + P[None, :, None, :, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = pc[..., :2] / pc[..., 2:3] - obs.xn
+    out = np.full(used.shape, np.nan)
+    ru = r[used]
+    out[used] = np.einsum("ni,ni->n", ru, np.linalg.solve(obs.cov_n[used], ru[..., None])[..., 0])
+    return out
+
+
 def whitened_sq(
     xyz_world_m: NDArray[np.float64], obs: Observations, T_world_camera: NDArray[np.float64],
     used: NDArray[np.bool_],
 ) -> NDArray[np.float64]:
     """Squared Mahalanobis residuals rᵀ Σ⁻¹ r (N,) of the `used` observations under their keypoint
     covariances (normalised coordinates)."""
-    P = projection_matrices(T_world_camera)
-    pc = np.einsum("cab,hjb->hcja", P[:, :, :3], np.nan_to_num(xyz_world_m)) + P[None, :, None, :, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = pc[..., :2] / pc[..., 2:3] - obs.xn
-    r, cov = r[used], obs.cov_n[used]
-    d2 = np.einsum("ni,ni->n", r, np.linalg.solve(cov, r[..., None])[..., 0])
+    d2 = whitened_sq_dense(xyz_world_m, obs, T_world_camera, used)[used]
     return d2[np.isfinite(d2)]
 
 
@@ -240,4 +254,4 @@ def solve_cycle(
     after = float(np.nanmean(err)) if np.any(np.isfinite(err)) else float("nan")
     n_lm = int(np.unique(landmark).size)
     vf = variance_factor(whitened_sq(xyz, obs, T_out, used & np.isfinite(err)), n_lm, int(np.sum(n_obs > 0)) - 1)
-    return CycleResult(T_out, cov, n_obs, co, before, after, n_lm, view_px, marginals_ok, vf)
+    return CycleResult(T_out, cov, n_obs, co, before, after, n_lm, view_px, marginals_ok, vf, xyz, used)

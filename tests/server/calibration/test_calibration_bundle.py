@@ -7,7 +7,7 @@ import pytest
 from synthetic import perfect_frameset
 
 from edge_client.sim import World
-from server.calibration.bundle import bundle_adjust, outlier_views, without_views
+from server.calibration.bundle import bundle_adjust, gated_observations, outlier_views, without_views
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import CalibrationEngine
 from server.calibration.refine import rigid_alignment_errors, umeyama
@@ -88,6 +88,40 @@ def test_bundle_adjustment_drops_views_of_another_person(
     pos, rot = rigid_alignment_errors(res.solve.T_world_camera, truth)
     seen = res.solve.n_obs > 0
     assert pos[seen].mean() < 0.01 and rot[seen].mean() < 0.1
+
+
+def test_bundle_adjustment_gates_single_keypoints_far_off_and_keeps_their_views(
+    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
+) -> None:
+    engine, truth, _ = archive_engine
+    hyps = engine.archive.items()[:200]
+    rng = np.random.default_rng(6)
+    bad = set(rng.choice(len(hyps), 20, replace=False).tolist())
+    # One wrist of the first view 0.05 normalised units (tens of px) off: a limb given to the wrong
+    # person; the view's other joints are exact, so its median (the view gate) does not see it.
+    wrist = np.zeros((17, 2))
+    wrist[9] = [0.05, 0.0]
+    moved = [replace(h, xn=h.xn + wrist * (np.arange(len(h.camera)) == 0)[:, None, None])
+             if i in bad and h.conf[0, 9] > 0 else h for i, h in enumerate(hyps)]
+    n_moved = sum(m is not h for m, h in zip(moved, hyps, strict=True))
+    assert n_moved >= 10
+    res = bundle_adjust(moved, truth, engine.ref_index, engine.focal_px, robust_k=2.0)
+    assert res.observations_gated >= n_moved
+    assert res.views_dropped == 0
+    pos, rot = rigid_alignment_errors(res.solve.T_world_camera, truth)
+    seen = res.solve.n_obs > 0
+    assert pos[seen].mean() < 0.005 and rot[seen].mean() < 0.05
+
+
+def test_gated_observations_need_both_the_sigma_and_the_pixel_bound(
+    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
+) -> None:
+    engine, truth, _ = archive_engine
+    hyps = engine.archive.items()[:60]
+    res = bundle_adjust(hyps, truth, engine.ref_index, engine.focal_px, robust_k=2.0, rounds=1).solve
+    # Exact keypoints: the actual scatter is rounding noise, so σ alone would gate about 1 % of them.
+    assert not gated_observations(res, hyps, engine.focal_px, 3.0, 4.0).any()
+    assert gated_observations(res, hyps, engine.focal_px, 3.0, 0.0).any()
 
 
 def test_a_view_less_hypothesis_keeps_at_least_two_views(
