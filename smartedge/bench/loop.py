@@ -206,7 +206,9 @@ def main(args: argparse.Namespace) -> int:
     stalls = probe.stalls
     if stalls is not None:  # beside the sensors' logs, for reading a tail against the stalls
         stalls.save(work / "stalls.json")
-    latency_less_stalled = percentiles(less_stalled_ms(round_trip_ms, arrival_s, stalls) if stalls else [])
+    # Only a real-time probe's gaps are the machine's alone (else they hold our own load too).
+    latency_less_stalled = percentiles(less_stalled_ms(round_trip_ms, arrival_s, stalls)
+                                       if stalls is not None and stalls.realtime else [])
     split = _latency_split_ms([{pc.capture_time_s: pc.sent_time_s for pc in rec} for rec in recorded],
                               fb_logs, started_s, stopped_s)
     bpp = _bytes_per_person(recorded)

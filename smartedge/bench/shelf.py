@@ -79,26 +79,24 @@ def feedback_latencies_ms(logs: list[Path]) -> list[float]:
     return feedback_latency_parts_ms(logs)["round_trip"]
 
 
+def read_feedback_logs(logs: list[Path]) -> list[dict[str, float]]:
+    """Every feedback record the sensors logged (edge_client's --feedback-log), missing logs skipped."""
+    return [json.loads(line) for path in logs if path.exists() for line in path.read_text().splitlines()]
+
+
 def feedback_latency_parts_ms(logs: list[Path]) -> dict[str, list[float]]:
+    """latency_parts_ms of the logs' records."""
+    return latency_parts_ms(read_feedback_logs(logs))
+
+
+def latency_parts_ms(records: list[dict[str, float]]) -> dict[str, list[float]]:
     """Each feedback's round trip (capture → arrival at its sensor) and its two halves at the fusion
     start (the feedback's server_time_s; one clock on loopback): capture → fusion (sensor
     perception, upload, frameset wait, pipeline queue) and fusion → arrival (fusion, encoding,
     download, the sensor's decoding)."""
-    out: dict[str, list[float]] = {"round_trip": [], "capture_to_fusion": [], "fusion_to_arrival": []}
-    for path in logs:
-        if path.exists():
-            for line in path.read_text().splitlines():
-                rec = json.loads(line)
-                out["round_trip"].append(rec["round_trip_ms"])
-                out["capture_to_fusion"].append((rec["server_time_s"] - rec["source_capture_time_s"]) * 1e3)
-                out["fusion_to_arrival"].append((rec["arrival_time_s"] - rec["server_time_s"]) * 1e3)
-    return out
-
-
-def feedback_arrivals_s(logs: list[Path]) -> list[float]:
-    """Each feedback's arrival time at its sensor (s), in the order of feedback_latency_parts_ms."""
-    return [json.loads(line)["arrival_time_s"]
-            for path in logs if path.exists() for line in path.read_text().splitlines()]
+    return {"round_trip": [r["round_trip_ms"] for r in records],
+            "capture_to_fusion": [(r["server_time_s"] - r["source_capture_time_s"]) * 1e3 for r in records],
+            "fusion_to_arrival": [(r["arrival_time_s"] - r["server_time_s"]) * 1e3 for r in records]}
 
 
 def sensor_frames_dropped(log_dir: Path) -> int | None:
@@ -253,13 +251,15 @@ def main(args: argparse.Namespace) -> int:
         with StallProbe() as probe:  # when the machine itself ran nothing (context for the tail)
             scene_log, fb_logs = run_live(data, work, feedback)
         predictions = scene_predictions(scene_log)
-        parts = feedback_latency_parts_ms(fb_logs)
+        records = read_feedback_logs(fb_logs)
+        parts = latency_parts_ms(records)
         fusion, latency = percentiles(fusion_times_ms(scene_log)), percentiles(parts["round_trip"])
         latency_parts = {k: percentiles(v) for k, v in parts.items() if k != "round_trip"}
         if probe.stalls is not None:
             stalls = probe.stalls.summary()
-            latency_less_stalled = percentiles(less_stalled_ms(parts["round_trip"], feedback_arrivals_s(fb_logs),
-                                                               probe.stalls))
+            if probe.stalls.realtime:  # else the gaps hold our own load too: nothing to take out
+                latency_less_stalled = percentiles(less_stalled_ms(
+                    parts["round_trip"], [r["arrival_time_s"] for r in records], probe.stalls))
         cpu_ms = fusion_times_ms(scene_log, "fusion_cpu_ms")
         dropped = sensor_frames_dropped(work / "logs")
     if args.out:

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-TICK_S = 0.001  # the probe's sleep
+TICK_S = 0.002  # the probe's sleep (at 1 ms the Python loop cost ~4 % of a core, inside the window)
 LATE_MIN_S = 0.001  # a wake-up this much later than asked is a gap (timer slack is ~50 µs)
 STALL_MIN_MS = 10.0  # gaps counted in `per_s` (the ones that matter at 30 Hz)
 FLOOR_RATE_HZ = 30.0  # the grid of the stall floor's jobs (Stalls.summary)
@@ -85,8 +85,8 @@ def stalls_text(s: dict[str, object] | None) -> str:
     jobs = s["job_p95_ms"]
     assert isinstance(jobs, dict)
     floor = ", ".join(f"a {w} ms job p95 {v} ms" for w, v in jobs.items())
-    return (f"{s['stalled_percent']} % of the time, {s['per_s']}/s ≥ 10 ms, max {s['max_ms']} ms ({how}); "
-            f"at every 30 Hz instant {floor}")
+    return (f"{s['stalled_percent']} % of the time, {s['per_s']}/s ≥ {STALL_MIN_MS:g} ms, max {s['max_ms']} ms "
+            f"({how}); at every {FLOOR_RATE_HZ:g} Hz instant {floor}")
 
 
 def _gap_arrays(gaps_s: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -126,7 +126,9 @@ def job_latency_s(gaps_s: ArrayLike, start_s: ArrayLike, work_s: float) -> NDArr
     starts, _, before = _gap_arrays(gaps_s)
     t = np.asarray(start_s, dtype=np.float64)
     u = t - stalled_before_s(gaps_s, t) + work_s
-    k = np.searchsorted(starts - before[:-1], u, side="left")  # gaps whose start U(s_k) < u
+    # Gaps whose start U(s_k) ≤ u: a job that reaches u at a gap's start runs on after that gap
+    # (a zero-work job started inside a gap ends at its end, never before its own start).
+    k = np.searchsorted(starts - before[:-1], u, side="right")
     return u + before[k] - t
 
 

@@ -44,6 +44,9 @@ def test_a_job_runs_only_outside_the_gaps() -> None:
     # A job spanning several gaps: 0.9 → 0.1 s by 1.0, the 0.1 s gap, 0.9 s by 2.0, 0.05 s gap, 0.1 s more.
     np.testing.assert_allclose(stalls.job_latency_s(GAPS_S, [0.9], 1.1), [1.25], atol=1e-12)
     np.testing.assert_allclose(stalls.job_latency_s(np.zeros((0, 2)), [1.0, 2.0], 0.01), [0.01, 0.01])
+    # No work: done at once outside a gap, at the gap's end inside one (touching gaps: the last end).
+    np.testing.assert_allclose(stalls.job_latency_s(GAPS_S, [0.5, 1.05, 1.0], 0.0), [0.0, 0.05, 0.1], atol=1e-12)
+    np.testing.assert_allclose(stalls.job_latency_s([[1.0, 1.1], [1.1, 1.2]], [1.15], 0.0), [0.05], atol=1e-12)
     with pytest.raises(ValueError):
         stalls.job_latency_s(GAPS_S, [0.0], -1.0)
 
