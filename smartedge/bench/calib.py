@@ -15,6 +15,18 @@ The run ends with the bundle adjustment over the archived hypotheses (engine.fin
 the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's
 wall time (`bundle_s`, not part of `cycle_s`).
 
+Measured with the simulator's keypoint covariances honest (edge_client.sim.observe; commit db5491e,
+180 s, reference first, seeds 0–9, two benchmarks at a time on the shared 2-core machine):
+2 persons at 0.25 m / 10°: 0.046 ± 0.015 m, 0.32 ± 0.16°, cycle 0.25 ± 0.05 s; 2 persons at 0.50 m /
+20°: 0.130 ± 0.144 m (median 0.096; seed 2 ran away to 0.55 m), 0.89 ± 0.97°; 1 person at 0.25 m /
+10° (seeds 0, 5–9 only, time ran out): 0.060 ± 0.012 m, 0.72 ± 0.44°. The convergence test fired in
+none of the 26: the largest online σ never fell under 0.022 m, and no camera set stayed
+within 0.01 m / 0.1° for 30 s (the smallest 30 s motion per run was 0.04–0.29 m, in line with online
+errors of 0.05–0.76 m mean). Against the earlier, 2.4×-too-wide simulated covariances the same seed
+can be worse (0.25 m / 10°, seed 5: 0.046 m before, 0.076 m with the honest simulator and the old
+engine, 0.077 m with both changes; 0.50 m / 20°, seed 2: 0.095 m before, 0.93 m honest simulator
+and old engine, 0.55 m both): the honest simulator's keypoints are noisier (σ(c) of the box).
+
 Shelf (`--shelf`): the real OpenPose detections (edge_client.sources.shelf + BottomUpPerception,
 the live path) with the official calibration perturbed by `--init-m` / `--init-deg` (all cameras
 but the first); frames 300–450 are replayed SHELF_PASSES times, then the median keypoint
