@@ -75,9 +75,8 @@ LAB_CHAIR_MOVE: Final = Move(1, 20.0, (1.5, 1.2))
 # confidence. observe.NoiseModel's default (occluded joints at 0.05–0.35, a third missing) lets the
 # 0.30 part threshold drop nearly all of them, so the sensor would already ignore what occlusion
 # feedback is meant to fix. Here occluded joints come at 0.30–0.60 and 10 % are missing; their
-# pixel error is 3× the σ their confidence claims (the default detector's is the claimed σ).
-HALLUCINATING_DETECTOR: Final = NoiseModel(occluded_conf=(0.30, 0.60), occluded_missing_p=0.10,
-                                            occluded_sigma_factor=3.0)
+# pixel error stays the default's 3× the visible σ.
+HALLUCINATING_DETECTOR: Final = NoiseModel(occluded_conf=(0.30, 0.60), occluded_missing_p=0.10)
 
 
 def lab_furniture(moving: bool = True) -> Furniture:

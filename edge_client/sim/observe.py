@@ -6,34 +6,17 @@ The model, per camera frame (all vectorised over persons × joints):
   person's body (spheres on joints, bones and torso); the face is hidden from behind, the far ear
   from the side;
 - a person is detected when enough of it is in view (and not randomly missed); its box is the
-  extent of its (true) keypoints, padded — the person detector's box, which the keypoint net crops;
-- per joint a confidence: from the person's size in the image, low when occluded, lowered by
-  motion blur (below); occluded joints are sometimes missing, visible ones randomly dropped;
+  extent of its keypoints, padded;
+- per joint: Gaussian pixel noise σ = min(σ_max, σ0 + k_d·depth + k_b·blur) (blur = pixel streak
+  during the exposure), ×occluded factor when occluded; confidence from the person's size in the
+  image, low when occluded; occluded joints are sometimes missing, visible ones randomly dropped;
   joints out of the frame are missing;
-- per joint Gaussian pixel noise of σ = σ(c), the sensor's own σ(c) model for that confidence and
-  box (edge_client.perception.candidate_fusion.CandidateSigmaModel with topdown's scales): the
-  covariance the sensor reports for a keypoint is the one its error was drawn from;
 - K = 2 candidates per joint: the second is the mirror joint's location (what a heatmap's second
   peak usually is) at lower confidence; occasional left/right swaps put the partner's location on
   top and the true one second;
 - occasional false-positive persons.
 Randomness comes from a generator seeded by (seed, camera index, frame index): reproducible, and
 independent between cameras and frames.
-
-Why the noise follows the confidence, not the other way round. The sensor turns a confidence into a
-covariance with σ(c) = clip(2 heatmap px / max(c, 0.3), 1 px, 10 heatmap px), one heatmap pixel being
-1.25·box/64 image pixels. Two ways make the simulator agree with it: emit the confidence whose σ(c)
-is the σ drawn from a physical model (depth, blur), or draw the noise from σ(c) of the confidence
-emitted. The second is the real detector's: a top-down net sees every person resized into the same
-crop, so its localisation error lives in heatmap cells and scales with the person's box in image
-pixels (why COCO's OKS normalises keypoint errors by object scale), while its confidence is the
-peak height, lower where the evidence is weaker (a small, occluded or streaked joint). The old model
-had it backwards — σ grew with depth in image pixels, so near persons (large boxes, coarse cells)
-were the least noisy — and it could not be inverted: σ(c) never goes under 2 heatmap px (c ≤ 1),
-while its σ was under that for most large persons. Drawn that way the reported covariances were
-too wide by 1/0.79 in σ on average, 1/0.45 for the largest claims and 1/1.2 (too narrow) for the
-smallest, in the 20-camera lab. Motion blur enters through the confidence: a streak of L px widens
-a peak of σ to √(σ² + L²/12) (a uniform streak's variance) and lowers it accordingly.
 """
 
 from __future__ import annotations
@@ -45,9 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.joints import BONE_PAIRS, COCO_FLIP, N_BODY, N_COCO, B
-from edge_client.perception.candidate_fusion import CandidateSigmaModel
 from edge_client.perception.candidates import TopDownCandidates
-from edge_client.perception.topdown import HEATMAP_H, HEATMAP_W, TopDownSettings, heatmap_px
 from edge_client.sim.scenes import SimCamera, project_in_image
 
 K_CANDIDATES: Final = 2
@@ -57,16 +38,14 @@ _LR_PAIRS: Final = np.array([(i, COCO_FLIP[i]) for i in range(N_COCO) if COCO_FL
 
 @dataclass(frozen=True)
 class NoiseModel:
-    """Parameters of the simulated detector (pixels of the streamed image, probabilities per event).
+    """Parameters of the simulated detector (pixels of the streamed image, probabilities per event)."""
 
-    perception: the sensor settings whose σ(c) model (box scale, σ of a c = 1 peak, cap) the pixel
-    noise is drawn from. occluded_sigma_factor: occluded joints' noise × this (1: honest; a
-    hallucinating detector's occluded joints are worse than their confidence says).
-    """
-
-    perception: TopDownSettings = field(default_factory=TopDownSettings)
+    sigma_base_px: float = 2.0
+    sigma_per_m_px: float = 0.3  # σ grows with camera depth (smaller crops, coarser heatmaps)
+    sigma_blur: float = 0.3  # σ per pixel of motion streak during the exposure
+    sigma_max_px: float = 5.0
     exposure_s: float = 1.0 / 60.0
-    occluded_sigma_factor: float = 1.0
+    occluded_sigma_factor: float = 3.0
     occluded_missing_p: float = 0.35  # occluded joints: missing, else low confidence + large error
     occluded_conf: tuple[float, float] = (0.05, 0.35)
     visible_conf: tuple[float, float] = (0.45, 0.92)  # small/far … large/near person
@@ -153,35 +132,15 @@ _FP_TEMPLATE: Final = np.array([
 ])
 
 
-def candidate_sigma_px(
-    settings: TopDownSettings, box_px: NDArray[np.float64], conf: NDArray[np.float64]
+def joint_sigma_px(
+    noise: NoiseModel, depth_m: NDArray[np.float64], blur_px: NDArray[np.float64], occluded: NDArray[np.bool_]
 ) -> NDArray[np.float64]:
-    """σ (px) the sensor's σ(c) model gives confidences conf (P, 17) of persons with boxes box_px (P, 4)
-    (topdown.plain_joints' covariance): 2 heatmap px / max(c, 0.3), within [1 px, the cap]."""
-    hm = heatmap_px(box_px, settings.crop_scale)[:, None]
-    model = CandidateSigmaModel(sigma1_px=settings.sigma1_hm_px * hm,  # type: ignore[arg-type]
-                                sigma_max_px=settings.feedback.sigma_cap_hm_px * hm)
-    return model.sigma(conf)
-
-
-def keypoint_crop(box_px: NDArray[np.float64], crop_scale: float) -> NDArray[np.float64]:
-    """The region a top-down keypoint net sees for boxes (P, 4) → (P, 4): the box enlarged crop_scale×
-    about its centre and widened to the heatmaps' 48:64 aspect (topdown.heatmap_px's pixel); its
-    candidates lie inside."""
-    centre = 0.5 * (box_px[:, :2] + box_px[:, 2:])
-    half = 0.5 * heatmap_px(box_px, crop_scale)[:, None] * np.array([HEATMAP_W, HEATMAP_H])
-    return np.concatenate([centre - half, centre + half], axis=1)
-
-
-def blurred_confidence(
-    settings: TopDownSettings, box_px: NDArray[np.float64], conf: NDArray[np.float64],
-    blur_px: NDArray[np.float64],
-) -> NDArray[np.float64]:
-    """Peak height after a motion streak of blur_px (P, 17): a peak of σ = σ₁/c smeared over L px
-    has σ' = √(σ² + L²/12), so c' = σ₁/σ' (σ₁ the c = 1 σ of the box's crop, P boxes (P, 4))."""
-    sigma1 = settings.sigma1_hm_px * heatmap_px(box_px, settings.crop_scale)[:, None]
-    c = np.maximum(conf, 1e-9)
-    return np.where(conf > 0, sigma1 / np.hypot(sigma1 / c, blur_px / np.sqrt(12.0)), 0.0)
+    """Keypoint pixel noise σ (px), shapes broadcast: min(σ_max, σ0 + k_d·depth + k_b·blur), × the
+    occluded factor where occluded."""
+    sigma = np.minimum(
+        noise.sigma_max_px, noise.sigma_base_px + noise.sigma_per_m_px * depth_m + noise.sigma_blur * blur_px
+    )
+    return np.where(occluded, noise.occluded_sigma_factor * sigma, sigma)
 
 
 def box_occlusion(
@@ -288,8 +247,8 @@ def observe_frame(
     P = xyz_world_m.shape[0]
     model = camera.model
     J = xyz_world_m[:, :N_COCO]
-    uv_all, _, inside_all = project_in_image(model, np.stack([J, xyz_prev_world_m[:, :N_COCO]]))
-    uv, inside = uv_all[0], inside_all[0]
+    uv_all, z_all, inside_all = project_in_image(model, np.stack([J, xyz_prev_world_m[:, :N_COCO]]))
+    uv, z, inside = uv_all[0], z_all[0], inside_all[0]
     blur = np.linalg.norm(uv - uv_all[1], axis=-1)
     C = model.center_world_m
     occluded = box_occlusion(C, J, boxes_m) | person_occlusion(C, J, xyz_world_m)
@@ -303,37 +262,26 @@ def observe_frame(
     Up = rng.random((P, 2))
     Upair = rng.random((P, _LR_PAIRS.shape[0]))
 
+    sigma = np.where(inside, joint_sigma_px(nm, z, blur, occluded), 0.0)
+    uv_noisy = np.where(inside[..., None], uv, 0.0) + sigma[..., None] * gauss
+
     v_in = np.where(inside, uv[..., 1], np.nan)
     any_in = inside.any(axis=1)
     box_h = np.where(any_in, np.max(np.where(inside, v_in, -1e9), axis=1) - np.min(
         np.where(inside, v_in, 1e9), axis=1), 0.0)
     size = np.clip(box_h / nm.full_size_px, 0.0, 1.0)
     c_lo, c_hi = nm.visible_conf
-    conf_vis = c_lo + (c_hi - c_lo) * np.sqrt(size)[:, None] + nm.conf_jitter * (2 * U[..., 0] - 1)
+    conf_vis = np.clip(
+        c_lo + (c_hi - c_lo) * np.sqrt(size)[:, None] + nm.conf_jitter * (2 * U[..., 0] - 1), *nm.conf_range
+    )
     o_lo, o_hi = nm.occluded_conf
     conf_occ = o_lo + (o_hi - o_lo) * U[..., 1]
     occ_kept = occluded & (U[..., 2] >= nm.occluded_missing_p)
-    has = (visible & (U[..., 3] >= nm.dropout_p)) | occ_kept
-
-    # Boxes: the extent of the true keypoints that get a candidate, padded (more above the head),
-    # inside the image — what a person detector hands the keypoint net, before any keypoint noise.
-    w, h = model.width_px, model.height_px
-    b_lo = np.where(has[..., None], uv, np.inf).min(axis=1)
-    b_hi = np.where(has[..., None], uv, -np.inf).max(axis=1)
-    any_has = has.any(axis=1)[:, None]
-    b_lo, b_hi = np.where(any_has, b_lo, 0.0), np.where(any_has, b_hi, 0.0)
-    pad = nm.box_pad * (b_hi - b_lo) + 4.0
-    boxes = np.concatenate([b_lo - pad * np.array([1.0, 1.5]), b_hi + pad], axis=1)
-    boxes = np.clip(boxes, 0.0, np.array([w - 1.0, h - 1.0, w - 1.0, h - 1.0]))
-
-    sp = nm.perception
-    conf_vis = np.clip(blurred_confidence(sp, boxes, conf_vis, blur), *nm.conf_range)
-    conf = np.where(has, np.where(visible, conf_vis, conf_occ), 0.0)
-    sigma = np.where(has, candidate_sigma_px(sp, boxes, conf), 0.0)
-    sigma = np.where(occluded, nm.occluded_sigma_factor * sigma, sigma)
-    uv_noisy = np.where(inside[..., None], uv, 0.0) + sigma[..., None] * gauss
+    conf = np.where(visible, conf_vis, np.where(occ_kept, conf_occ, 0.0))
+    conf = np.where(visible & (U[..., 3] < nm.dropout_p), 0.0, conf)
 
     # Left/right swaps per joint pair, only where both joints have a candidate.
+    has = conf > 0
     pair_ok = has[:, _LR_PAIRS[:, 0]] & has[:, _LR_PAIRS[:, 1]] & (Upair < nm.swap_p)
     swapped = np.zeros((P, N_COCO), dtype=bool)
     swapped[:, _LR_PAIRS[:, 0]] = pair_ok
@@ -356,11 +304,9 @@ def observe_frame(
         np.where(second_mirror, partner_conf * (0.1 + 0.3 * U[..., 6]), 0.0),
     )
     cand_conf[:, :, 1] = np.minimum(second_conf, 0.95 * cand_conf[:, :, 0])
-    # Inside the net's crop (rare: a low-confidence joint at the box's edge) and the image.
-    crop = keypoint_crop(boxes, sp.crop_scale)
-    lo = np.maximum(crop[:, None, None, :2], 0.0)
-    hi = np.minimum(crop[:, None, None, 2:], np.array([w - 1.0, h - 1.0]))
-    cand_uv = np.clip(cand_uv, lo, hi)
+    w, h = model.width_px, model.height_px
+    cand_uv[..., 0] = np.clip(cand_uv[..., 0], 0.0, w - 1.0)
+    cand_uv[..., 1] = np.clip(cand_uv[..., 1], 0.0, h - 1.0)
 
     n_valid = (cand_conf[:, :, 0] > 0).sum(axis=1)
     occ_frac = occluded.sum(axis=1) / np.maximum(inside.sum(axis=1), 1)
@@ -370,6 +316,14 @@ def observe_frame(
         & (box_h >= nm.min_box_height_px)
         & (Up[:, 0] >= nm.miss_p + nm.occluded_miss_gain * occ_frac**2)
     )
+
+    # Boxes: the extent of the top candidates, padded (more above the head), inside the image.
+    valid = (cand_conf[:, :, 0] > 0)[..., None]
+    b_lo = np.where(valid, cand_uv[:, :, 0], np.inf).min(axis=1)
+    b_hi = np.where(valid, cand_uv[:, :, 0], -np.inf).max(axis=1)
+    pad = nm.box_pad * np.where(detected[:, None], b_hi - b_lo, 0.0) + 4.0
+    boxes = np.concatenate([b_lo - pad * np.array([1.0, 1.5]), b_hi + pad], axis=1)
+    boxes = np.clip(boxes, 0.0, np.array([w - 1.0, h - 1.0, w - 1.0, h - 1.0]))
     scores = (cand_conf[:, :, 0].sum(axis=1) / np.maximum(n_valid, 1)) * (0.9 + 0.1 * Up[:, 1])
 
     det = np.flatnonzero(detected)

@@ -54,13 +54,6 @@ class CalibrationSettings:
     inflation_max: float = 1.0  # per-cycle cap of the factor (1: off)
     inflation_ceiling_m: float = 0.10  # inflation never takes a σ above these
     inflation_ceiling_deg: float = 4.0
-    # A cycle's information enters the filters' covariance only for the hypotheses no earlier cycle
-    # used (refine.information_update's new_fraction); False: every reuse counted again. Measured at
-    # 0.25 m / 10°, 2 persons, 180 s (seeds 0 / 5), on vs off: the online σ at the end is more
-    # honest (largest 0.045 / 0.091 m vs 0.026 / 0.028 m, against worst-camera errors of 0.15 / 0.95
-    # vs 0.12 / 0.29 m), but the wider prior lets mixed hypotheses pull cameras further mid-run and
-    # the result is no better (0.029 / 0.081 m vs 0.031 / 0.077 m after the end solve): off.
-    count_hypotheses_once: bool = False
     duration_s: float | None = None
     auto_stop: bool = False
     converged_m: float = 0.01
@@ -88,6 +81,8 @@ class CalibrationSettings:
     archive_frames_per_cycle: int = 5
     archive_frames_len: int = 2000
     bundle_rounds: int = 2
+    # A bundle's marginals scaled by its variance of unit weight (optimise.variance_factor).
+    honest_covariance: bool = True
     archive_len: int = 4000
     bundle_hypotheses: int = 600
     final_bundle_hypotheses: int = 4000

@@ -10,8 +10,8 @@ Two estimators share the state. The online one (a GTSAM graph over 50 queued hyp
 fused by the per-camera SE(3) filter) follows the people live; the bundle adjustment (bundle.py) solves
 one graph over the archive — a few of every cycle's filtered framesets, associated afresh under the
 estimate of the solve — every `bundle_every_s` and at the end, and restarts the filters from its
-result (poses and marginals). The end solve is the run's result (CalibrationRun calls finish() when
-the run finishes, converges or is stopped).
+result (its marginals scaled by the solve's variance of unit weight). The end solve is the
+run's result (CalibrationRun calls finish() when the run finishes, converges or is stopped).
 """
 
 from __future__ import annotations
@@ -83,8 +83,7 @@ class BundleStats:
     max_step_m: float
     max_step_deg: float
     final: bool
-    # The solve's actual / claimed keypoint σ (√ optimise.variance_factor; a diagnostic, biased low
-    # when many landmarks have two or three views: 0.69 at two views with honest covariances).
+    # The solve's actual / claimed keypoint σ (√ optimise.variance_factor).
     sigma0: float = float("nan")
 
 
@@ -145,10 +144,6 @@ class CalibrationEngine:
         self._last_cycle_s: float | None = None
         self._history: list[NDArray[np.float64]] = []
         self.converged_at_s: float | None = None
-        # Queue sequence numbers (arrival order) of the hypotheses whose information P holds: those
-        # under the watermark (a bundle restarted P from all of them) and the set's.
-        self._counted_below = 0
-        self._counted: set[int] = set()
 
     # feeding -----------------------------------------------------------------------------------
     def add_frameset(self, frameset: Frameset) -> CycleStats | None:
@@ -190,9 +185,7 @@ class CalibrationEngine:
             self._set_reference(int(np.argmax(counts)))
         centres = np.stack([h.centre_world_m for h in items])
         order = biased_permutation(len(items), s.newer_bias, self.rng)
-        chosen = select_spaced(centres, order, s.hypotheses_per_cycle, s.min_spacing_m)
-        hyps = [items[i] for i in chosen]
-        new_fraction = self._count_new([int(i) for i in chosen], len(items)) if s.count_hypotheses_once else 1.0
+        hyps = [items[i] for i in select_spaced(centres, order, s.hypotheses_per_cycle, s.min_spacing_m)]
         P_prior = self.P + self.Q
         P_prior[self.ref_index] = self.P[self.ref_index]
         res = solve_cycle(hyps, self.T_world_camera, P_prior, self.ref_index, self.focal_px, s.robust_k,
@@ -207,7 +200,7 @@ class CalibrationEngine:
         if np.any(upd):
             nu_post = se3_log(invert(self.T_world_camera[upd]) @ res.T_world_camera[upd])
             T_new[upd], P_new[upd], _ = information_update(self.T_world_camera[upd], P_prior[upd], nu_post,
-                                                           res.cov[upd], new_fraction=new_fraction)
+                                                           res.cov[upd])
             if s.inflation_max > 1.0:
                 alpha = consistency_inflation(P_prior[upd], nu_post, res.cov[upd], s.inflation_max)
                 # Inflated without bound, a camera fed mixed hypotheses ran away (4.5 m in 3 of 6 seeds).
@@ -234,16 +227,6 @@ class CalibrationEngine:
             start_s = self.start_time_s if self.start_time_s is not None else time_s
             self.converged_at_s = time_s - start_s
         return stats
-
-    def _count_new(self, chosen: list[int], n_items: int) -> float:
-        """The share of the chosen queue items (indices into the queue's n_items, oldest first) whose
-        information the filters do not hold yet; they are counted from now on."""
-        first = self.queue.added_total - n_items  # sequence number of the oldest queued item
-        seqs = [first + i for i in chosen]
-        new = [q for q in seqs if q >= self._counted_below and q not in self._counted]
-        self._counted.update(new)
-        self._counted = {q for q in self._counted if q >= first}  # evicted ones cannot come back
-        return len(new) / max(len(seqs), 1)
 
     def _archive_arrived(self, arrived: list[Hypothesis]) -> None:
         """Keep a well-spread few of the hypotheses that arrived since the previous cycle."""
@@ -313,8 +296,6 @@ class CalibrationEngine:
 
     def _commit(self, T: NDArray[np.float64], P: NDArray[np.float64], stats: BundleStats) -> BundleStats:
         self.T_world_camera, self.P = T, P
-        # P restarts from the run's data so far: every queued hypothesis counts as held.
-        self._counted_below, self._counted = self.queue.added_total, set()
         self.bundles.append(stats)
         return stats
 
@@ -337,13 +318,11 @@ class CalibrationEngine:
         T_new[upd] = res.T_world_camera[upd]
         P_new = (self.P if P_start is None else P_start).copy()
         if res.marginals_ok:  # else the filters keep their covariance
-            # The marginals as they are: the keypoint covariances are honest (the simulated lab's
-            # errors / claimed σ: RMS 1.00 per axis in every σ bin). They used to be scaled by the
-            # solve's variance of unit weight, when the simulator's keypoints were 0.79× (bundle:
-            # 0.45×) as noisy as claimed; that estimator reads 0.67 in σ on honest keypoints (its
-            # median of few-view residuals is biased low), so the scaling would now make the
-            # marginals too narrow.
-            P_new[upd] = res.cov[upd]
+            # Scaled by the solve's variance of unit weight: the keypoint covariances the detector
+            # claims are not the residuals' (the simulated lab's ≈ 2.7× too wide in σ), and with
+            # them the marginals never fell under the convergence bounds.
+            vf = res.variance_factor if s.honest_covariance and np.isfinite(res.variance_factor) else 1.0
+            P_new[upd] = vf * res.cov[upd]
         T_new, _ = match_initial_scale(T_new, self.T_initial, self.ref_index)
         step = invert(self.T_world_camera) @ T_new
         stats = BundleStats(
@@ -384,16 +363,9 @@ class CalibrationEngine:
         sig_m, sig_deg = self.sigma()
         if np.max(sig_m) > s.converged_sigma_m or np.max(sig_deg) > s.converged_sigma_deg:
             return False
-        move_m, move_deg = self.movement()
-        return move_m < s.converged_m and move_deg < s.converged_deg
-
-    def movement(self) -> tuple[float, float]:
-        """The largest camera motion (m, deg) over the last converged_cycles cycles (inf before)."""
-        n = self.settings.converged_cycles
-        if len(self._history) < n + 1:
-            return float("inf"), float("inf")
         d = invert(self._history[-n - 1]) @ self._history[-1]
-        return float(np.max(np.linalg.norm(d[:, :3, 3], axis=-1))), float(np.max(angle_deg(d[:, :3, :3])))
+        return bool(np.max(np.linalg.norm(d[:, :3, 3], axis=-1)) < s.converged_m
+                    and np.max(angle_deg(d[:, :3, :3])) < s.converged_deg)
 
     # results -----------------------------------------------------------------------------------
     @property

@@ -60,7 +60,7 @@ def kalman_update(
 
 def information_update(
     T_pred: NDArray[np.float64], P_pred: NDArray[np.float64], nu_posterior: NDArray[np.float64],
-    cov_posterior: NDArray[np.float64], floor: float = 1e-12, new_fraction: float = 1.0,
+    cov_posterior: NDArray[np.float64], floor: float = 1e-12,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Kalman update (information form) of C camera filters with one optimisation cycle.
 
@@ -71,12 +71,6 @@ def information_update(
     no update) and b_data = Λ_post · nu_posterior. Fusing the graph's result with the prior again, as
     an independent measurement, would count the prior twice: every step shrunk twice, and the
     covariance shrinking every cycle however little was seen.
-
-    new_fraction: the share of the cycle's hypotheses whose information no earlier cycle counted
-    (the queue hands a hypothesis to many cycles). The estimate takes the graph's solution — solving
-    the same hypotheses again from a better estimate is a further Gauss–Newton step, not new data —
-    but the covariance only gains new_fraction · Λ_data: counted at every reuse, a camera's σ fell to
-    a third of its true error.
     Returns (T (C, 4, 4), P (C, 6, 6), the applied correction dx (C, 6)).
     """
     lam_post = np.linalg.inv(cov_posterior)
@@ -85,9 +79,8 @@ def information_update(
     w, U = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, -1, -2)))
     lam_data = (U * np.maximum(w, floor)[..., None, :]) @ np.swapaxes(U, -1, -2)
     b_data = (lam_post @ nu_posterior[..., None])[..., 0]
-    P_full = np.linalg.inv(lam_pred + lam_data)
-    dx = (P_full @ b_data[..., None])[..., 0]
-    P_new = P_full if new_fraction == 1.0 else np.linalg.inv(lam_pred + new_fraction * lam_data)
+    P_new = np.linalg.inv(lam_pred + lam_data)
+    dx = (P_new @ b_data[..., None])[..., 0]
     return T_pred @ se3_exp(dx), 0.5 * (P_new + np.swapaxes(P_new, -1, -2)), dx
 
 

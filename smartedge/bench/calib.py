@@ -15,18 +15,6 @@ The run ends with the bundle adjustment over the archived hypotheses (engine.fin
 the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's
 wall time (`bundle_s`, not part of `cycle_s`).
 
-Measured with the simulator's keypoint covariances honest (edge_client.sim.observe; commit db5491e,
-180 s, reference first, seeds 0–9, two benchmarks at a time on the shared 2-core machine):
-2 persons at 0.25 m / 10°: 0.046 ± 0.015 m, 0.32 ± 0.16°, cycle 0.25 ± 0.05 s; 2 persons at 0.50 m /
-20°: 0.130 ± 0.144 m (median 0.096; seed 2 ran away to 0.55 m), 0.89 ± 0.97°; 1 person at 0.25 m /
-10° (seeds 0, 5–9 only, time ran out): 0.060 ± 0.012 m, 0.72 ± 0.44°. The convergence test fired in
-none of the 26: the largest online σ never fell under 0.022 m, and no camera set stayed
-within 0.01 m / 0.1° for 30 s (the smallest 30 s motion per run was 0.04–0.29 m, in line with online
-errors of 0.05–0.76 m mean). Against the earlier, 2.4×-too-wide simulated covariances the same seed
-can be worse (0.25 m / 10°, seed 5: 0.046 m before, 0.076 m with the honest simulator and the old
-engine, 0.077 m with both changes; 0.50 m / 20°, seed 2: 0.095 m before, 0.93 m honest simulator
-and old engine, 0.55 m both): the honest simulator's keypoints are noisier (σ(c) of the box).
-
 Shelf (`--shelf`): the real OpenPose detections (edge_client.sources.shelf + BottomUpPerception,
 the live path) with the official calibration perturbed by `--init-m` / `--init-deg` (all cameras
 but the first); frames 300–450 are replayed SHELF_PASSES times, then the median keypoint
@@ -79,8 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="frameset rate, Hz")
     parser.add_argument("--trace", default=None,
                         help="write per-cycle [t_s, max σ m, max σ deg, mean pos err m, mean rot err deg, "
-                             "max pos err m, max move m, max move deg (over the convergence test's window), "
-                             "max rot err deg] of every run to this JSON file (to validate the convergence test)")
+                             "max pos err m] of every run to this JSON file (to validate the convergence test)")
     parser.add_argument("--shelf", action="store_true", help="also the real Shelf scenario (data/shelf/)")
     parser.add_argument("--shelf-passes", type=int, default=SHELF_PASSES,
                         help="replays of Shelf frames 300-450 (each 6 s of capture time, 12 cycles)")
@@ -148,9 +135,8 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
         if stats is not None:  # the convergence test's inputs beside the true error, per cycle
             sig_m, sig_deg = e.sigma()
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)
-            move_m, move_deg = e.movement()
             trace.append([stats.time_s, float(sig_m.max()), float(sig_deg.max()), float(pc.mean()),
-                          float(rc.mean()), float(pc.max()), move_m, move_deg, float(rc.max())])
+                          float(rc.mean()), float(pc.max())])
         if e.converged_at_s is not None and not np.isfinite(at_converge[0]):
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)  # validates the convergence test
             at_converge = (float(pc.mean()), float(rc.mean()))
@@ -346,8 +332,7 @@ def main(args: argparse.Namespace) -> int:
                          f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
                          f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
                          f"actual/claimed {r['sigma0']:.2f}), "
-                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m / "
-                         f"{r['rot_at_converge_deg']:.2f}°, cycle {r['cycle_s']:.3f} s, "
+                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m, "
                          f"mixed {100 * r['mixed_rate']:.1f} %, final max σ {r['sigma_max_m']:.3f} m / "
                          f"{r['sigma_max_deg']:.2f}°"))
     for (n, pm, rd), rs in results.items():

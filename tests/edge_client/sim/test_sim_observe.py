@@ -5,23 +5,20 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from api.camera import CameraModel
 from api.joints import COCO_FLIP, N_COCO, B
-from edge_client.perception.topdown import TopDownPerception, TopDownSettings
 from edge_client.sim import NoiseModel, SimObservation, World
 from edge_client.sim.bodies import PoseParams, pose_joints, sample_bones
 from edge_client.sim.observe import (
-    blurred_confidence,
     box_occlusion,
-    candidate_sigma_px,
     head_self_occlusion,
-    keypoint_crop,
+    joint_sigma_px,
     observe_frame,
     person_occlusion,
 )
 from edge_client.sim.scenes import BUILTIN_INTRINSICS, SimCamera, look_at
-from edge_client.sources.base import SourceFrame
 
 QUIET = NoiseModel(dropout_p=0.0, swap_p=0.0, miss_p=0.0, false_positive_p=0.0, second_candidate_p=0.0)
 
@@ -107,43 +104,25 @@ def test_mostly_hidden_people_are_missed_more_often() -> None:
     assert all(_observe(cam, X, f).candidates for f in range(200))
 
 
-def test_pixel_noise_is_what_the_sensor_claims() -> None:
-    """The covariance the top-down perception reports for a keypoint is the one its error was drawn
-    from: the same σ joint by joint, and the errors' RMS / σ ≈ 1 per axis, near and far alike."""
-    cam = _camera(target=(8.0, 0.0, 1.0))
-    X = _people([(3.0, 0.4), (9.0, -0.8)])
-    perception = TopDownPerception()
-    z = []
-    for f in range(300):
-        obs = _observe(cam, X, f)
-        persons = perception.perceive(SourceFrame(frame_index=f, capture_time_s=0.0, payload=obs.candidates), None)
-        for det, pp, pid in zip(obs.candidates, persons, obs.candidate_person_ids, strict=True):
-            ok = det.conf[:, 0] >= 0.3
-            claimed = np.sqrt(pp.cov_px2[ok, 0])
-            drawn = candidate_sigma_px(TopDownSettings(), det.box_px[None], det.conf[None, :, 0])[0, ok]
-            np.testing.assert_allclose(claimed, drawn, rtol=1e-9)
-            np.testing.assert_array_equal(pp.cov_px2[ok, 1], 0.0)
-            z.append(((pp.uv_px[ok] - obs.gt_uv_px[pid, ok]) / claimed[:, None], np.full(ok.sum(), pid)))
-    e = np.concatenate([a for a, _ in z])
-    who = np.concatenate([b for _, b in z])
-    for p in (0, 1):  # the near person's σ in pixels is ~3× the far one's; both honest
-        rms = np.sqrt(np.mean(e[who == p] ** 2, axis=0))
-        np.testing.assert_allclose(rms, 1.0, atol=0.05)
-    assert np.abs(e.mean(axis=0)).max() < 0.05  # unbiased
+def test_pixel_noise_matches_the_configured_sigma() -> None:
+    cam = _camera()
+    X = _people([(4.5, 0.3)])
+    noise = replace(QUIET, sigma_base_px=2.5, sigma_per_m_px=0.2)
+    obs = [_observe(cam, X, f, noise=noise) for f in range(400)]
+    err = np.stack([o.candidates[0].uv_px[:, 0] - o.gt_uv_px[0] for o in obs])  # (F, 17, 2)
+    depth = cam.model.world_to_camera(X[0, :N_COCO])[:, 2]
+    sigma = joint_sigma_px(noise, depth, np.zeros(N_COCO), np.zeros(N_COCO, bool))
+    assert np.all((sigma > 3.0) & (sigma < 3.6))
+    np.testing.assert_allclose(err.std(axis=(0, 2)).mean(), sigma.mean(), rtol=0.08)
+    assert np.abs(err.mean(axis=0)).max() < 0.6  # unbiased
 
 
-def test_noise_scales_with_the_box_and_blur_lowers_the_peak() -> None:
-    s = TopDownSettings()
-    boxes = np.array([[0.0, 0.0, 60.0, 128.0], [0.0, 0.0, 120.0, 256.0]])  # 2.5 and 5 px per heatmap px
-    sigma = candidate_sigma_px(s, boxes, np.full((2, 1), 0.8))
-    np.testing.assert_allclose(sigma[:, 0], [2.0 * 2.5 / 0.8, 2.0 * 5.0 / 0.8])
-    # Under the part threshold σ stops growing: σ(c) is that of c = 0.3.
-    np.testing.assert_allclose(candidate_sigma_px(s, boxes[:1], np.array([[0.1]])), 2.0 * 2.5 / 0.3)
-    c = blurred_confidence(s, boxes, np.full((2, 1), 0.8), np.full((2, 1), 12.0))
-    assert np.all(c < 0.8)
-    # σ of the blurred peak = √(σ² + L²/12)
-    np.testing.assert_allclose(candidate_sigma_px(s, boxes, c), np.hypot(sigma, 12.0 / np.sqrt(12.0)))
-    np.testing.assert_array_equal(blurred_confidence(s, boxes, np.zeros((2, 1)), np.ones((2, 1))), 0.0)
+def test_blur_and_distance_raise_sigma_up_to_the_cap() -> None:
+    nm = NoiseModel()
+    s = joint_sigma_px(nm, np.array([1.0, 8.0, 3.0, 3.0]), np.array([0.0, 0.0, 20.0, 0.0]),
+                       np.array([False, False, False, True]))
+    assert s[0] < s[1] <= nm.sigma_max_px and s[2] == nm.sigma_max_px
+    assert s[3] == pytest.approx(nm.occluded_sigma_factor * (nm.sigma_base_px + 3 * nm.sigma_per_m_px))
 
 
 def test_confidences_lower_for_far_people() -> None:
@@ -170,9 +149,7 @@ def test_swaps_put_the_partner_on_top_and_the_truth_second() -> None:
     assert o.candidate_swapped[0, sided].all() and not o.candidate_swapped[0, ~sided].any()
     top_err = np.linalg.norm(c.uv_px[sided, 0] - o.gt_uv_px[0, flip[sided]], axis=-1)
     second_err = np.linalg.norm(c.uv_px[sided, 1] - o.gt_uv_px[0, sided], axis=-1)
-    sigma = np.median(candidate_sigma_px(TopDownSettings(), c.box_px[None], c.conf[None, :, 0]))
-    assert np.median(top_err) < 3 * sigma and np.median(second_err) < 3 * sigma
-    assert np.median(top_err) < np.median(np.linalg.norm(c.uv_px[sided, 0] - o.gt_uv_px[0, sided], axis=-1))
+    assert np.median(top_err) < 10 and np.median(second_err) < 10
     assert np.all(c.conf[sided, 1] < c.conf[sided, 0]) and np.all(c.conf[sided, 1] > 0)
 
 
@@ -216,15 +193,13 @@ def test_world_observations_are_consistent_and_reproducible() -> None:
                 assert np.all(c.conf[:, 0] >= c.conf[:, 1]) and np.all((c.conf >= 0) & (c.conf <= 1))
                 valid = c.conf[:, 0] > 0
                 pts = c.uv_px[valid, 0]
-                crop = keypoint_crop(c.box_px[None], TopDownSettings().crop_scale)[0]
-                assert np.all(pts >= crop[:2] - 1e-9) and np.all(pts <= crop[2:] + 1e-9)
+                assert np.all(pts >= c.box_px[:2] - 1e-9) and np.all(pts <= c.box_px[2:] + 1e-9)
                 if pid >= 0:
                     # Visible, unswapped joints: near the truth with a confident top candidate.
                     k = o.candidate_person_ids.tolist().index(pid)
                     ok = o.gt_visible[pid] & valid & ~o.candidate_swapped[k]
                     err = np.linalg.norm(c.uv_px[ok, 0] - o.gt_uv_px[pid, ok], axis=-1)
-                    sigma = candidate_sigma_px(TopDownSettings(), c.box_px[None], c.conf[None, :, 0])[0, ok]
-                    assert np.all(err < 6.0 * sigma)  # P(|e| > 6σ) = e⁻¹⁸ per joint
+                    assert np.all(err < 25.0)
                     assert np.all(c.conf[ok, 0] >= 0.3)
                 else:
                     n_fp += 1

@@ -87,16 +87,3 @@ def test_convergence_waits_for_every_camera_to_be_measured(world: World) -> None
     assert engine._settled()
     engine.P[3] = np.diag([np.radians(0.5) ** 2] * 3 + [0.003**2] * 3)  # one camera still uncertain
     assert not engine._settled()
-
-
-def test_a_queued_hypothesis_adds_information_once(world: World) -> None:
-    ids = sorted(world.cameras)
-    engine = CalibrationEngine({c: world.cameras[c].model for c in ids},
-                               {c: world.cameras[c].T_world_camera for c in ids}, CalibrationSettings(), ids[0])
-    engine.queue.added_total = 10  # ten queued, sequence numbers 0..9
-    assert engine._count_new([0, 1, 2, 3], 10) == 1.0
-    assert engine._count_new([2, 3, 4, 5], 10) == 0.5
-    engine.queue.added_total = 14  # four more arrived, the four oldest evicted (queue of 10)
-    assert engine._count_new([0, 1, 9, 5], 10) == 0.5  # items 0, 1 are now sequence 4, 5
-    engine._counted_below = 14  # a bundle restarted the covariance from everything queued
-    assert engine._count_new([7, 8, 9], 10) == 0.0

@@ -56,22 +56,6 @@ def test_information_update_takes_the_graph_posterior_once() -> None:
     np.testing.assert_allclose(T1[1], T[1], atol=1e-12)
 
 
-def test_information_update_counts_reused_information_only_in_the_step() -> None:
-    T = se3_exp(RNG.normal(size=(1, 6)))
-    prior = pose_covariance(0.025, 1.0)[None]
-    data = pose_covariance(0.01, 0.3)
-    posterior = np.linalg.inv(np.linalg.inv(prior) + np.linalg.inv(data))
-    nu = np.array([[0.01, 0.0, -0.005, 0.02, 0.01, 0.0]])
-    _, P_all, dx_all = information_update(T, prior, nu, posterior)
-    T1, P1, dx = information_update(T, prior, nu, posterior, new_fraction=0.25)
-    np.testing.assert_allclose(dx, dx_all, atol=1e-12)  # the same Gauss–Newton step …
-    np.testing.assert_allclose(np.linalg.inv(P1[0]), np.linalg.inv(prior[0]) + 0.25 * np.linalg.inv(data),
-                               rtol=1e-9)  # … but a quarter of the data's information
-    assert np.all(np.diag(P1[0]) > np.diag(P_all[0]))
-    _, P0, _ = information_update(T, prior, nu, posterior, new_fraction=0.0)
-    np.testing.assert_allclose(P0, prior, rtol=1e-9)  # nothing new: the covariance stays
-
-
 def test_umeyama_recovers_a_similarity_and_scale_matching_keeps_the_reference() -> None:
     src = RNG.normal(size=(10, 3))
     R = so3_exp(np.array([0.3, -0.2, 0.5]))
