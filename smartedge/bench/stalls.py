@@ -1,13 +1,14 @@
 """How often this machine itself stops running processes: the context for wall-clock latencies.
 
-A probe process wakes every millisecond and notes each time it woke late. Run with real-time
+A probe process wakes every TICK_S and notes each time it woke late. Run with real-time
 priority (SCHED_FIFO, when the user may), it preempts every ordinary process, so what it misses
 is time the machine ran nothing of ours — on a virtual machine, its vCPUs descheduled by the host.
-On the shared 2-core VM this project is measured on, such a probe on an *idle* machine, one per
+On the shared 2-core VM this project is measured on, such probes on an *idle* machine, one per
 vCPU pinned, saw both vCPUs stop at the same instants, at a ~1 Hz rhythm, 5-7 % of the time, in
-gaps of up to 100-175 ms that the VM's `steal` counter does not show. A job of 5 ms of CPU
-started at every 30 Hz instant then completes with p95 25-30 ms whatever its software does: a
-capture → feedback p95 of 20 ms is out of reach on such a machine.
+gaps of up to 100-175 ms that the VM's `steal` counter does not show. Idle (20 s), a job of 5 / 10
+ms of running time started at every 30 Hz instant would take 11.8 / 16.8 ms at p95 on those gaps
+alone; during a 16-sensor `bench loop` run the machine stalls more (5.6-8 %) and the same jobs take
+13-23 / 25-31 ms.
 
 The benches run the probe through their measurement window (`StallProbe`) and report, beside the
 measured round trips, the same round trips less the stalled time inside each (`less_stalled_ms`):
@@ -198,7 +199,7 @@ class StallProbe:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m smartedge.bench.stalls",
-        description="Note every millisecond tick this process woke up late, until stdin closes: "
+        description=f"Note every {TICK_S * 1e3:g} ms tick this process woke up late, until stdin closes: "
                     "prints a line {watching} when it starts, then the gaps as one JSON line "
                     "{start_s, end_s, realtime, gaps_s} (wall-clock seconds).")
     parser.parse_args(argv)
