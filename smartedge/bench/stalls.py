@@ -8,7 +8,7 @@ vCPU pinned, saw both vCPUs stop at the same instants, at a ~1 Hz rhythm, 5-7 % 
 gaps of up to 100-175 ms that the VM's `steal` counter does not show. Idle (20 s), a job of 5 / 10
 ms of running time started at every 30 Hz instant would take 11.8 / 16.8 ms at p95 on those gaps
 alone; during a 16-sensor `bench loop` run the machine stalls more (5.6-8 %) and the same jobs take
-13-23 / 25-31 ms.
+9-23 / 25-31 ms.
 
 The benches run the probe through their measurement window (`StallProbe`) and report, beside the
 measured round trips, the same round trips less the stalled time inside each (`less_stalled_ms`):
