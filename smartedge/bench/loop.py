@@ -25,6 +25,7 @@ import psutil
 from api.codec import encode
 from api.messages import Encoding, Percepts
 from edge_client.recording import iter_percepts
+from smartedge.bench.feedback_logs import read_feedback_logs
 from smartedge.bench.report import percentiles, print_summary, print_table
 from smartedge.bench.stalls import StallProbe, less_stalled_ms, stalls_text
 from smartedge.orchestrate import (
@@ -54,35 +55,24 @@ def _bytes_per_person(recorded: list[list[Percepts]]) -> dict[str, float | None]
             "binary": round(sizes[Encoding.msgpack] / persons, 1) if persons else None}
 
 
-def _round_trips(logs: list[Path], from_capture_s: float, to_capture_s: float) -> tuple[list[float], list[float]]:
-    """Round trips (ms) of the percepts captured in [from_capture_s, to_capture_s), and their
-    feedback's arrival times (s)."""
-    round_trip_ms, arrival_s = [], []
-    for path in logs:
-        if not path.exists():
-            continue
-        for line in path.read_text().splitlines():
-            rec = json.loads(line)
-            if from_capture_s <= rec["source_capture_time_s"] < to_capture_s:
-                round_trip_ms.append(rec["round_trip_ms"])
-                arrival_s.append(rec["arrival_time_s"])
-    return round_trip_ms, arrival_s
+def _window_records(logs: list[Path], from_capture_s: float, to_capture_s: float) -> list[list[dict[str, float]]]:
+    """Each sensor's feedback records (one list per log) for the percepts captured in
+    [from_capture_s, to_capture_s)."""
+    return [[r for r in read_feedback_logs([path]) if from_capture_s <= r["source_capture_time_s"] < to_capture_s]
+            for path in logs]
 
 
-def _latency_split_ms(built_s: list[dict[float, float]], logs: list[Path], from_capture_s: float,
-                      to_capture_s: float) -> dict[str, dict[str, float | None]]:
-    """Where the round trips of the percepts captured in the window went (all clocks are this
+def _latency_split_ms(built_s: list[dict[float, float]],
+                      records: list[list[dict[str, float]]]) -> dict[str, dict[str, float | None]]:
+    """Where the round trips of each sensor's feedback records went (all clocks are this
     machine's): `sensor` capture → percepts built (built_s per sensor: capture → the recording's
     sent_time_s), `backend` → the feedback built (socket up, the frameset waiting for the
     instant's last view, the pipeline), `down` → feedback arrival at the sensor."""
     split: dict[str, list[float]] = {"sensor": [], "backend": [], "down": []}
-    for built, log_path in zip(built_s, logs, strict=True):
-        if not log_path.exists():
-            continue
-        for line in log_path.read_text().splitlines():
-            fb = json.loads(line)
+    for built, sensor_records in zip(built_s, records, strict=True):
+        for fb in sensor_records:
             capture_s = fb["source_capture_time_s"]
-            if not from_capture_s <= capture_s < to_capture_s or capture_s not in built:
+            if capture_s not in built:
                 continue
             split["sensor"].append((built[capture_s] - capture_s) * 1e3)
             split["backend"].append((fb["server_time_s"] - built[capture_s]) * 1e3)
@@ -201,7 +191,10 @@ def main(args: argparse.Namespace) -> int:
     produced = len(captures)
     sent_window = sum(1 for t in captures if started_s <= t < stopped_s)
     fb_logs = [work / f"{cid}.fb.jsonl" for cid in camera_ids]
-    round_trip_ms, arrival_s = _round_trips(fb_logs, started_s, stopped_s)
+    # The feedback logs, read once: the window's round trips, their arrivals and their split.
+    window = _window_records(fb_logs, started_s, stopped_s)
+    round_trip_ms = [r["round_trip_ms"] for sensor in window for r in sensor]
+    arrival_s = [r["arrival_time_s"] for sensor in window for r in sensor]
     latency = percentiles(round_trip_ms)
     stalls = probe.stalls
     if stalls is not None:  # beside the sensors' logs, for reading a tail against the stalls
@@ -209,8 +202,7 @@ def main(args: argparse.Namespace) -> int:
     # Only a real-time probe's gaps are the machine's alone (else they hold our own load too).
     latency_less_stalled = percentiles(less_stalled_ms(round_trip_ms, arrival_s, stalls)
                                        if stalls is not None and stalls.realtime else [])
-    split = _latency_split_ms([{pc.capture_time_s: pc.sent_time_s for pc in rec} for rec in recorded],
-                              fb_logs, started_s, stopped_s)
+    split = _latency_split_ms([{pc.capture_time_s: pc.sent_time_s for pc in rec} for rec in recorded], window)
     bpp = _bytes_per_person(recorded)
     sensor_summaries = _sensor_summaries([work / "logs" / f"sensor-{cid}.log" for cid in camera_ids])
     sensor_cpu = _cpu_ms_per_frame(sensor_summaries)

@@ -23,6 +23,7 @@ import numpy as np
 
 from api.joints import N_COCO
 from api.rest import SceneState
+from smartedge.bench.feedback_logs import read_feedback_logs
 from smartedge.bench.pcp import joint_error_mm, load_ground_truth, pcp, pose_line
 from smartedge.bench.report import percentiles, print_summary, print_table
 from smartedge.bench.stalls import StallProbe, less_stalled_ms, stalls_text
@@ -77,11 +78,6 @@ def fusion_times_ms(scene_log: Path, key: str = "fusion_ms") -> list[float]:
 
 def feedback_latencies_ms(logs: list[Path]) -> list[float]:
     return feedback_latency_parts_ms(logs)["round_trip"]
-
-
-def read_feedback_logs(logs: list[Path]) -> list[dict[str, float]]:
-    """Every feedback record the sensors logged (edge_client's --feedback-log), missing logs skipped."""
-    return [json.loads(line) for path in logs if path.exists() for line in path.read_text().splitlines()]
 
 
 def feedback_latency_parts_ms(logs: list[Path]) -> dict[str, list[float]]:

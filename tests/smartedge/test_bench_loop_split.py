@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from smartedge.bench.loop import _latency_split_ms
+from smartedge.bench.loop import _latency_split_ms, _window_records
 
 
 def _write(path: Path, lines: list[dict[str, float]]) -> Path:
@@ -24,9 +24,10 @@ def test_split_joins_each_feedback_to_its_percepts_and_keeps_the_window(tmp_path
         {"source_capture_time_s": t + 0.2, "server_time_s": t + 0.21, "arrival_time_s": t + 0.22},  # no percepts
         {"source_capture_time_s": t + 5.0, "server_time_s": t + 5.01, "arrival_time_s": t + 5.02},
     ])
-    split = _latency_split_ms([built], [log], t, t + 1.0)
+    split = _latency_split_ms([built], _window_records([log], t, t + 1.0))
     assert split["sensor"] == {"p50": pytest.approx(3.0, abs=1e-3), "p95": pytest.approx(3.9, abs=1e-3)}
     assert split["backend"]["p50"] == pytest.approx(7.0, abs=1e-3)
     assert split["down"]["p50"] == pytest.approx(2.0, abs=1e-3)
-    assert _latency_split_ms([{}], [log], t, t + 1.0)["sensor"] == {"p50": None, "p95": None}
-    assert _latency_split_ms([built], [tmp_path / "missing"], t, t + 1.0)["down"] == {"p50": None, "p95": None}
+    assert _latency_split_ms([{}], _window_records([log], t, t + 1.0))["sensor"] == {"p50": None, "p95": None}
+    missing = _window_records([tmp_path / "missing"], t, t + 1.0)
+    assert _latency_split_ms([built], missing)["down"] == {"p50": None, "p95": None}
