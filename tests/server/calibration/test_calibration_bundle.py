@@ -72,6 +72,19 @@ def test_final_bundle_adjustment_recovers_the_shape_from_exact_keypoints(
     assert pos.mean() < 0.02
 
 
+def _first_view_shifted(hyps: list, chosen: set[int], offset_xn: np.ndarray) -> list:
+    """The hypotheses with the first view's keypoints of the chosen ones moved by offset_xn
+    (normalised units; (2,) for all joints or (17, 2) per joint); the others are the same objects."""
+    return [replace(h, xn=h.xn + offset_xn * (np.arange(len(h.camera)) == 0)[:, None, None])
+            if i in chosen else h for i, h in enumerate(hyps)]
+
+
+def _seen_errors(res, truth: np.ndarray) -> tuple[float, float]:
+    """Mean position (m) and rotation (°) error, after rigid alignment, of the cameras the solve saw."""
+    pos, rot = rigid_alignment_errors(res.solve.T_world_camera, truth)
+    seen = res.solve.n_obs > 0
+    return float(pos[seen].mean()), float(rot[seen].mean())
+
 def test_bundle_adjustment_drops_views_of_another_person(
     archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
 ) -> None:
@@ -81,13 +94,11 @@ def test_bundle_adjustment_drops_views_of_another_person(
     rng = np.random.default_rng(5)
     bad = set(rng.choice(len(hyps), 15, replace=False).tolist())
     # In each of these, one view's person is 0.15 normalised units away (≈ 100+ px): a mixed association.
-    mixed = [replace(h, xn=h.xn + np.array([0.15, 0.0]) * (np.arange(len(h.camera)) == 0)[:, None, None])
-             if i in bad else h for i, h in enumerate(hyps)]
+    mixed = _first_view_shifted(hyps, bad, np.array([0.15, 0.0]))
     res = bundle_adjust(mixed, truth, engine.ref_index, engine.focal_px, robust_k=2.0)
     assert res.views_dropped >= 15
-    pos, rot = rigid_alignment_errors(res.solve.T_world_camera, truth)
-    seen = res.solve.n_obs > 0
-    assert pos[seen].mean() < 0.01 and rot[seen].mean() < 0.1
+    pos, rot = _seen_errors(res, truth)
+    assert pos < 0.01 and rot < 0.1
 
 
 def test_bundle_adjustment_gates_single_keypoints_far_off_and_keeps_their_views(
@@ -101,16 +112,14 @@ def test_bundle_adjustment_gates_single_keypoints_far_off_and_keeps_their_views(
     # person; the view's other joints are exact, so its median (the view gate) does not see it.
     wrist = np.zeros((17, 2))
     wrist[9] = [0.05, 0.0]
-    moved = [replace(h, xn=h.xn + wrist * (np.arange(len(h.camera)) == 0)[:, None, None])
-             if i in bad and h.conf[0, 9] > 0 else h for i, h in enumerate(hyps)]
+    moved = _first_view_shifted(hyps, {i for i in bad if hyps[i].conf[0, 9] > 0}, wrist)
     n_moved = sum(m is not h for m, h in zip(moved, hyps, strict=True))
     assert n_moved >= 10
     res = bundle_adjust(moved, truth, engine.ref_index, engine.focal_px, robust_k=2.0)
     assert res.observations_gated >= n_moved
     assert res.views_dropped == 0
-    pos, rot = rigid_alignment_errors(res.solve.T_world_camera, truth)
-    seen = res.solve.n_obs > 0
-    assert pos[seen].mean() < 0.005 and rot[seen].mean() < 0.05
+    pos, rot = _seen_errors(res, truth)
+    assert pos < 0.005 and rot < 0.05
 
 
 def test_gated_observations_need_both_the_sigma_and_the_pixel_bound(
