@@ -177,6 +177,7 @@ class CalibrationRun:
         self._child.join(JOIN_S)
         if self._child.is_alive():
             self._child.terminate()
+            self._child.join(JOIN_S)
         log.info(kv("calibration_run_ended", run=self.run_id, status=self.status, pid=self.child_pid,
                     cycles=self._snapshot.state.cycles if self._snapshot else 0))
 
@@ -225,8 +226,11 @@ class CalibrationRun:
         self._stop.set()
         if self._child.is_alive():
             self._child.terminate()
-        self._ended.wait(JOIN_S)
-        self._child.join(JOIN_S)
+        # The forwarder thread reaps the child; joined from two threads at once, the one whose
+        # waitpid comes second gets ECHILD and multiprocessing then takes the child for alive.
+        if self._forwarder is not None:
+            self._forwarder.join(2 * JOIN_S)
+        self._child.join(JOIN_S)  # after the forwarder: no second waitpid at the same time
 
     @property
     def revision(self) -> int:
