@@ -81,6 +81,9 @@ def add_sensor_arguments(parser: argparse.ArgumentParser) -> None:
                    help="feedback further than S from a frame's capture time is ignored (default 0.5)")
     p.add_argument("--buffer", type=int, metavar="N",
                    help="percepts kept while the backend is away (default 300, oldest dropped)")
+    p.add_argument("--catch-up", type=float, metavar="S", dest="catch_up_s",
+                   help="after a stall, frames up to S late are still perceived when perception has room "
+                        "(default 0.2; 0: the newest frame due always wins)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
@@ -89,7 +92,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     given: dict[str, Any] = {
         "server_url": args.server, "sensor_id": args.sensor_id, "token": args.token,
         "encoding": args.encoding, "kind": args.kind, "feedback_max_age_s": args.feedback_max_age,
-        "buffer_max_percepts": args.buffer,
+        "buffer_max_percepts": args.buffer, "catch_up_s": args.catch_up_s,
     }
     return Settings(**{k: v for k, v in given.items() if v is not None})
 
@@ -102,7 +105,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     except ValidationError as e:
         first = e.errors()[0]
         name = ".".join(map(str, first["loc"]))
-        flag = {"sensor_id": "--id", "server_url": "--server"}.get(name, name)
+        flag = {"sensor_id": "--id", "server_url": "--server", "catch_up_s": "--catch-up"}.get(name, name)
         print(f"error: {flag} (or SMARTEDGE_SENSOR_{name.upper()}): {first['msg']}", file=sys.stderr)
         return 2
     try:

@@ -7,7 +7,8 @@ Threads and the loop:
   On `bench loop` (16 × 30 Hz) that was no measurable CPU change (2.6-2.7 ms per frame either
   way; the frame's compute dominates), but one wake-up less per frame. When a frame is due while
   the previous one is still being perceived, only the newest frame that is due is perceived; the
-  ones it supersedes are counted as dropped, so latency never builds up;
+  ones it supersedes are counted as dropped, so latency never builds up — except that after a
+  short stall, when perception has room, the late frames are caught up (edge_client.pacing);
 - the link (socket, reconnects, buffering), feedback handling and the 1 Hz status run on the loop;
 - a source with a depth capability (`source.clouds`, edge_client.perception.cloud.CloudMaker)
   gets a second one-thread executor for its semantic clouds (about 1 Hz): a frame starts a cloud
@@ -24,8 +25,10 @@ import asyncio
 import gc
 import json
 import logging
+import statistics
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -35,6 +38,7 @@ from typing import IO, Any
 from api.camera import Extrinsics, Intrinsics
 from api.messages import Capability, Feedback, FeedbackGains, Hello, Percepts, SensorStatus
 from edge_client.link import SensorLink
+from edge_client.pacing import drop_late_frame
 from edge_client.perception.cloud import CloudMaker
 from edge_client.perception.feedback_fusion import FeedbackSettings
 from edge_client.recording import PerceptRecorder, RecordingHeader
@@ -43,6 +47,7 @@ from edge_client.sources.base import Perception, Source, SourceFrame
 
 log = logging.getLogger(__name__)
 
+PERCEIVE_TIMES_KEPT = 15  # the median of this many perception times tells whether it has room
 _MAX_REPORTED_DELAY_S = 60.0  # Percepts.feedback_delay_s is bounded by the contract
 
 
@@ -112,6 +117,7 @@ class SensorSummary:
     frames_captured: int = 0
     frames_perceived: int = 0
     frames_dropped: int = 0  # perception was busy: a newer frame replaced this one
+    frames_caught_up: int = 0  # perceived although late (after a stall; edge_client.pacing)
     perception_errors: int = 0
     percepts_recorded: int = 0
     clouds_made: int = 0
@@ -244,18 +250,25 @@ class Sensor:
         assert self._loop is not None
         period_s = 1.0 / max(self.source.nominal_rate_hz, 1e-3)
         cpu_start_s = time.thread_time()
+        perceive_wall_s: deque[float] = deque(maxlen=PERCEIVE_TIMES_KEPT)  # recent wall s per frame
         try:
             for frame in self.source.frames():
                 if self._capture_stop.is_set():
                     break
                 self.summary.frames_captured += 1
-                # Its successor is due already (the last perception overran): newest wins.
-                if self._clock() >= frame.capture_time_s + period_s:
+                # Its successor is due already: newest wins, unless catching up is cheap (pacing).
+                lag_s = self._clock() - frame.capture_time_s
+                perceive_s = statistics.median(perceive_wall_s) if perceive_wall_s else 0.0
+                if drop_late_frame(lag_s, period_s, perceive_s, self.settings.catch_up_s):
                     self.summary.frames_dropped += 1
                     continue
+                if lag_s >= period_s:
+                    self.summary.frames_caught_up += 1
                 if self.clouds is not None:  # else no wake-up of the loop before perceiving
                     self._call_on_loop(self._maybe_start_cloud, frame)
+                started_s = time.perf_counter()
                 percepts = self._perceive(frame, self.latest_feedback, self.feedback_delay.value)
+                perceive_wall_s.append(time.perf_counter() - started_s)
                 if percepts is None:
                     continue
                 self.summary.frames_perceived += 1

@@ -36,6 +36,12 @@ class Settings(BaseSettings):
     hello_timeout_s: Annotated[float, Field(gt=0)] = 5.0
     drain_timeout_s: Annotated[float, Field(ge=0)] = 2.0  # at shutdown: time to flush the buffer
 
+    # Pacing: after a stall, frames at most this late (s) are still perceived, oldest first, when
+    # perception has room (its median time per frame under half a frame period), so a stall of the
+    # whole machine does not take the same frame from every sensor; later ones, or any late frame
+    # when perception has no room, give way to the newest frame due (0: the newest always wins).
+    catch_up_s: Annotated[float, Field(ge=0)] = 0.2
+
     # Feedback and status.
     feedback_max_age_s: Annotated[float, Field(gt=0)] = 0.5
     feedback_delay_initial_s: Annotated[float, Field(ge=0)] = 0.10

@@ -219,3 +219,41 @@ def test_a_recording_replays_into_the_same_percepts(tmp_path: Path) -> None:
     assert start_s >= t_start, "capture times shifted to now"
     assert [p.capture_time_s - start_s for p in replayed] == pytest.approx(
         [original[p.frame_index].capture_time_s - original[0].capture_time_s for p in replayed], abs=1e-6)
+
+
+class StallingPerception(FakePerception):
+    """Instant, except that frame `stall_at` blocks for `stall_s` (the machine stalled the sensor)."""
+
+    def __init__(self, stall_at: int, stall_s: float) -> None:
+        super().__init__()
+        self.stall_at, self.stall_s = stall_at, stall_s
+
+    def perceive(self, frame: SourceFrame, feedback: Feedback | None) -> list[PersonPercept]:
+        if frame.frame_index == self.stall_at:
+            time.sleep(self.stall_s)
+        return super().perceive(frame, feedback)
+
+
+def test_after_a_short_stall_the_late_frames_are_caught_up_not_dropped() -> None:
+    async def scenario() -> Sensor:
+        # 0.15 s at 50 Hz: seven frames fall due during the stall; catch_up_s leaves slack for a loaded machine.
+        sensor = Sensor(settings(f"http://127.0.0.1:{free_port()}", catch_up_s=2.0), FakeSource(30, 50.0),
+                        StallingPerception(stall_at=10, stall_s=0.15))
+        await asyncio.wait_for(sensor.run(), 10.0)
+        return sensor
+
+    s = asyncio.run(scenario()).summary
+    assert s.frames_dropped == 0 and s.frames_perceived == 30
+    assert s.frames_caught_up >= 6
+
+
+def test_catch_up_zero_keeps_newest_wins_after_a_stall() -> None:
+    async def scenario() -> Sensor:
+        sensor = Sensor(settings(f"http://127.0.0.1:{free_port()}", catch_up_s=0.0), FakeSource(30, 50.0),
+                        StallingPerception(stall_at=10, stall_s=0.15))
+        await asyncio.wait_for(sensor.run(), 10.0)
+        return sensor
+
+    s = asyncio.run(scenario()).summary
+    assert s.frames_caught_up == 0 and s.frames_dropped >= 5
+    assert s.frames_perceived + s.frames_dropped == 30
