@@ -14,7 +14,7 @@ from edge_fake_backend import FakeBackend, wait_until
 from edge_samples import EXTRINSICS, INTRINSICS, free_port, person
 
 from api.messages import Bye, Feedback, Hello, Percepts, PersonPercept, SensorStatus
-from edge_client.daemon import MovingAverage, Sensor
+from edge_client.daemon import MovingAverage, Sensor, SensorSummary
 from edge_client.recording import iter_percepts, read_header
 from edge_client.settings import Settings
 from edge_client.sources.base import SourceFrame
@@ -234,26 +234,24 @@ class StallingPerception(FakePerception):
         return super().perceive(frame, feedback)
 
 
-def test_after_a_short_stall_the_late_frames_are_caught_up_not_dropped() -> None:
+def run_with_a_stall(catch_up_s: float) -> SensorSummary:
+    """30 frames at 50 Hz whose perception stalls 0.15 s on frame 10: seven frames fall due meanwhile."""
     async def scenario() -> Sensor:
-        # 0.15 s at 50 Hz: seven frames fall due during the stall; catch_up_s leaves slack for a loaded machine.
-        sensor = Sensor(settings(f"http://127.0.0.1:{free_port()}", catch_up_s=2.0), FakeSource(30, 50.0),
+        sensor = Sensor(settings(f"http://127.0.0.1:{free_port()}", catch_up_s=catch_up_s), FakeSource(30, 50.0),
                         StallingPerception(stall_at=10, stall_s=0.15))
         await asyncio.wait_for(sensor.run(), 10.0)
         return sensor
 
-    s = asyncio.run(scenario()).summary
+    return asyncio.run(scenario()).summary
+
+
+def test_after_a_short_stall_the_late_frames_are_caught_up_not_dropped() -> None:
+    s = run_with_a_stall(catch_up_s=2.0)  # slack for a loaded machine
     assert s.frames_dropped == 0 and s.frames_perceived == 30
     assert s.frames_caught_up >= 6
 
 
 def test_catch_up_zero_keeps_newest_wins_after_a_stall() -> None:
-    async def scenario() -> Sensor:
-        sensor = Sensor(settings(f"http://127.0.0.1:{free_port()}", catch_up_s=0.0), FakeSource(30, 50.0),
-                        StallingPerception(stall_at=10, stall_s=0.15))
-        await asyncio.wait_for(sensor.run(), 10.0)
-        return sensor
-
-    s = asyncio.run(scenario()).summary
+    s = run_with_a_stall(catch_up_s=0.0)
     assert s.frames_caught_up == 0 and s.frames_dropped >= 5
     assert s.frames_perceived + s.frames_dropped == 30
