@@ -60,6 +60,14 @@ OBSERVATION_GATE: Final = 3.0
 # ... and only when it is also over this many pixels (the view gate's floor, halved): with exact
 # keypoints the actual scatter is rounding noise, and a multiple of it would gate good observations.
 OBSERVATION_GATE_MIN_PX: Final = 4.0
+# After the first round, the Geman–McClure width is at most this many σ of the previous solve's actual
+# keypoint scatter (√ variance of unit weight, in the claimed-σ units the kernel works in). robust_k's
+# 2 claimed σ are ≈ 9.6 actual σ on Shelf (variance of unit weight ≈ 0.043 after the first round) but
+# 4.6 in the simulated lab (≈ 0.19), whose keypoint noise is closer to Gaussian: any narrowing there
+# costs precision (3 actual σ from the second round: 0.057 -> 0.070 m over 60 s × 2 seeds; 2 σ in the
+# last round only: 0.065 m), so the cap sits above the lab's width and leaves it as it was. Shelf's
+# 2-fold cross-validation (see OBSERVATION_GATE): 2.99 -> 2.94 px at 5 σ (4 σ: 2.93, 3 σ: 2.90).
+KERNEL_MAX_ACTUAL_SIGMA: Final = 5.0
 
 
 def gated_observations(
@@ -117,22 +125,33 @@ def without_views(hyp: Hypothesis, drop: NDArray[np.bool_]) -> Hypothesis | None
                    track_id=hyp.track_id[keep])
 
 
+def kernel_width(robust_k: float, variance_factor: float, max_actual_sigma: float) -> float:
+    """The narrowest Geman–McClure width (whitened units of the claimed keypoint covariances) of a round
+    after one whose variance of unit weight is variance_factor: robust_k, capped at max_actual_sigma σ of
+    the actual scatter (robust_k when the variance factor is unknown)."""
+    if not np.isfinite(variance_factor) or variance_factor <= 0:
+        return robust_k
+    return float(min(robust_k, max_actual_sigma * np.sqrt(variance_factor)))
+
+
 def bundle_adjust(
     hyps: Sequence[Hypothesis], T_est: NDArray[np.float64], ref_index: int, focal_px: NDArray[np.float64],
     robust_k: float, max_iterations: int = 50, rounds: int = 3,
 ) -> BundleResult:
     """Refine all poses T_est (C, 4, 4) against every hypothesis in hyps at once (the reference fixed,
     the reference–farthest-camera distance pinned as in the cycles). `rounds` solves, each followed by
-    dropping the outlier views of the solution and the observations over OBSERVATION_GATE."""
+    dropping the outlier views of the solution and the observations over OBSERVATION_GATE; from the
+    second round the kernel is at most KERNEL_MAX_ACTUAL_SIGMA of the previous round's actual scatter."""
     C = T_est.shape[0]
     P_prior = np.broadcast_to(pose_covariance(PRIOR_SIGMA_M, PRIOR_SIGMA_DEG), (C, 6, 6)).copy()
     current = list(hyps)
     T = T_est
     dropped = gated = 0
     before = float("nan")
+    k = robust_k
     for r in range(rounds):
-        res = solve_cycle(current, T, P_prior, ref_index, focal_px, robust_k, max_iterations,
-                          LANDMARK_PRIOR_SIGMA_M)
+        res = solve_cycle(current, T, P_prior, ref_index, focal_px, k, max_iterations, LANDMARK_PRIOR_SIGMA_M)
+        k = kernel_width(robust_k, res.variance_factor, KERNEL_MAX_ACTUAL_SIGMA)
         if r == 0:
             before = res.reproj_px_before
         T = res.T_world_camera

@@ -7,7 +7,13 @@ import pytest
 from synthetic import perfect_frameset
 
 from edge_client.sim import World
-from server.calibration.bundle import bundle_adjust, gated_observations, outlier_views, without_views
+from server.calibration.bundle import (
+    bundle_adjust,
+    gated_observations,
+    kernel_width,
+    outlier_views,
+    without_views,
+)
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import CalibrationEngine
 from server.calibration.refine import rigid_alignment_errors, umeyama
@@ -46,6 +52,14 @@ def test_outlier_views_are_those_far_above_the_median() -> None:
     px = np.array([[1.0, 2.0, np.nan], [1.5, 40.0, 2.0]])
     assert outlier_views(px, 4.0, 8.0).tolist() == [[False, False, False], [False, True, False]]
     assert not outlier_views(np.array([1.0, 6.0]), 4.0, 8.0).any()  # under the pixel floor
+
+
+def test_the_kernel_width_is_capped_in_units_of_the_actual_scatter() -> None:
+    # Claimed σ 4.5× the actual (variance factor 1/4.5²): 5 actual σ are 5/4.5 claimed σ, under robust_k.
+    assert kernel_width(2.0, 1.0 / 4.5**2, 5.0) == pytest.approx(5.0 / 4.5)
+    # Claimed σ only 2× too wide: 5 actual σ are 2.5 claimed σ, wider than robust_k, which stays.
+    assert kernel_width(2.0, 0.25, 5.0) == 2.0
+    assert kernel_width(2.0, float("nan"), 5.0) == 2.0 and kernel_width(2.0, 0.0, 5.0) == 2.0
 
 
 def test_final_bundle_adjustment_recovers_the_shape_from_exact_keypoints(
