@@ -68,6 +68,13 @@ OBSERVATION_GATE_MIN_PX: Final = 4.0
 # last round only: 0.065 m), so the cap sits above the lab's width and leaves it as it was. Shelf's
 # 2-fold cross-validation (see OBSERVATION_GATE): 2.99 -> 2.94 px at 5 σ (4 σ: 2.93, 3 σ: 2.90).
 KERNEL_MAX_ACTUAL_SIGMA: Final = 5.0
+# The solve's factors take keypoints from this confidence up (the reference parameters' threshold), also
+# where the run's filter admits lower ones: on Shelf it is 0.5 (bench calib SHELF_MIN_CONFIDENCE) so that
+# the reference camera's persons, whose hips OpenPose scores 0.54 in the median, pass and associate; their
+# keypoints under 0.6 then serve the association but not the poses. Shelf CV (see OBSERVATION_GATE): 2.94 ->
+# 2.93 px with the kernel cap (2.99 -> 2.98 without; with 2 actual σ in the last round 2.89 -> 2.85);
+# held-out 451-600: 4.03 -> 3.99 px. The simulated lab filters at 0.6 already, so nothing changes there.
+BUNDLE_MIN_CONFIDENCE: Final = 0.6
 
 
 def gated_observations(
@@ -141,10 +148,11 @@ def bundle_adjust(
     """Refine all poses T_est (C, 4, 4) against every hypothesis in hyps at once (the reference fixed,
     the reference–farthest-camera distance pinned as in the cycles). `rounds` solves, each followed by
     dropping the outlier views of the solution and the observations over OBSERVATION_GATE; from the
-    second round the kernel is at most KERNEL_MAX_ACTUAL_SIGMA of the previous round's actual scatter."""
+    second round the kernel is at most KERNEL_MAX_ACTUAL_SIGMA of the previous round's actual scatter.
+    Keypoints under BUNDLE_MIN_CONFIDENCE have no factor."""
     C = T_est.shape[0]
     P_prior = np.broadcast_to(pose_covariance(PRIOR_SIGMA_M, PRIOR_SIGMA_DEG), (C, 6, 6)).copy()
-    current = list(hyps)
+    current = [without_observations(h, h.conf < BUNDLE_MIN_CONFIDENCE) for h in hyps]
     T = T_est
     dropped = gated = 0
     before = float("nan")

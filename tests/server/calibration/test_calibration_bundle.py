@@ -8,6 +8,7 @@ from synthetic import perfect_frameset
 
 from edge_client.sim import World
 from server.calibration.bundle import (
+    BUNDLE_MIN_CONFIDENCE,
     bundle_adjust,
     gated_observations,
     kernel_width,
@@ -173,3 +174,24 @@ def test_the_final_solve_reassociates_the_archived_frames(
     other = engine.reassociated(T0)
     assert not np.allclose(np.stack([h.centre_world_m for h in under_truth[:20]]),
                            np.stack([h.centre_world_m for h in other[:20]]))
+
+
+def test_keypoints_under_the_bundle_confidence_have_no_factor(
+    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
+) -> None:
+    engine, truth, _ = archive_engine
+    hyps = engine.archive.items()[:100]
+    base = bundle_adjust(hyps, truth, engine.ref_index, engine.focal_px, robust_k=2.0, rounds=1)
+    # The first view's wrist of every hypothesis scored under the threshold and 0.05 units (tens of px)
+    # off: one round (no gate between rounds), so only the confidence keeps them out.
+    wrist = np.zeros((17, 2))
+    wrist[9] = [0.05, 0.0]
+    first = [np.arange(len(h.camera))[:, None] == 0 for h in hyps]
+    low = [replace(m, conf=np.where(f & (np.arange(17) == 9) & (m.conf > 0), BUNDLE_MIN_CONFIDENCE - 0.05, m.conf))
+           for m, f in zip(_first_view_shifted(hyps, set(range(len(hyps))), wrist), first, strict=True)]
+    n_low = sum(int(base.solve.used[i, h.camera[0], 9]) for i, h in enumerate(hyps))
+    assert n_low >= 20
+    res = bundle_adjust(low, truth, engine.ref_index, engine.focal_px, robust_k=2.0, rounds=1)
+    assert base.solve.n_obs.sum() - res.solve.n_obs.sum() >= n_low
+    pos, rot = _seen_errors(res, truth)
+    assert pos < 0.005 and rot < 0.05
