@@ -174,7 +174,9 @@ SHELF_CROWD_GAP_PX = 0.0
 # association) include it, so the whole rig's pose relative to it rested on a handful of views — the
 # final bundle's marginal σ was ≈ 4° for every other camera, and it landed 4–6° off the official
 # calibration while cameras 1–4 agreed with it to 0.3–1.1° among themselves. At 0.5: 188 of 326
-# hypotheses include it. The evaluation keeps the reference's 0.6 (the same observations as before).
+# hypotheses include it. The evaluation keeps the reference's 0.6 (the same observations as before), and
+# so does the bundle adjustment's projection factors (bundle.BUNDLE_MIN_CONFIDENCE): the keypoints
+# between 0.5 and 0.6 serve the association only.
 SHELF_MIN_CONFIDENCE = 0.5
 
 
