@@ -7,7 +7,14 @@ import pytest
 from synthetic import perfect_frameset
 
 from edge_client.sim import World
-from server.calibration.bundle import bundle_adjust, gated_observations, outlier_views, without_views
+from server.calibration.bundle import (
+    BUNDLE_MIN_CONFIDENCE,
+    bundle_adjust,
+    gated_observations,
+    kernel_width,
+    outlier_views,
+    without_views,
+)
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import CalibrationEngine
 from server.calibration.refine import rigid_alignment_errors, umeyama
@@ -46,6 +53,14 @@ def test_outlier_views_are_those_far_above_the_median() -> None:
     px = np.array([[1.0, 2.0, np.nan], [1.5, 40.0, 2.0]])
     assert outlier_views(px, 4.0, 8.0).tolist() == [[False, False, False], [False, True, False]]
     assert not outlier_views(np.array([1.0, 6.0]), 4.0, 8.0).any()  # under the pixel floor
+
+
+def test_the_kernel_width_is_capped_in_units_of_the_actual_scatter() -> None:
+    # Claimed σ 4.5× the actual (variance factor 1/4.5²): 5 actual σ are 5/4.5 claimed σ, under robust_k.
+    assert kernel_width(2.0, 1.0 / 4.5**2, 5.0) == pytest.approx(5.0 / 4.5)
+    # Claimed σ only 2× too wide: 5 actual σ are 2.5 claimed σ, wider than robust_k, which stays.
+    assert kernel_width(2.0, 0.25, 5.0) == 2.0
+    assert kernel_width(2.0, float("nan"), 5.0) == 2.0 and kernel_width(2.0, 0.0, 5.0) == 2.0
 
 
 def test_final_bundle_adjustment_recovers_the_shape_from_exact_keypoints(
@@ -159,3 +174,24 @@ def test_the_final_solve_reassociates_the_archived_frames(
     other = engine.reassociated(T0)
     assert not np.allclose(np.stack([h.centre_world_m for h in under_truth[:20]]),
                            np.stack([h.centre_world_m for h in other[:20]]))
+
+
+def test_keypoints_under_the_bundle_confidence_have_no_factor(
+    archive_engine: tuple[CalibrationEngine, np.ndarray, np.ndarray],
+) -> None:
+    engine, truth, _ = archive_engine
+    hyps = engine.archive.items()[:100]
+    base = bundle_adjust(hyps, truth, engine.ref_index, engine.focal_px, robust_k=2.0, rounds=1)
+    # The first view's wrist of every hypothesis scored under the threshold and 0.05 units (tens of px)
+    # off: one round (no gate between rounds), so only the confidence keeps them out.
+    wrist = np.zeros((17, 2))
+    wrist[9] = [0.05, 0.0]
+    first = [np.arange(len(h.camera))[:, None] == 0 for h in hyps]
+    low = [replace(m, conf=np.where(f & (np.arange(17) == 9) & (m.conf > 0), BUNDLE_MIN_CONFIDENCE - 0.05, m.conf))
+           for m, f in zip(_first_view_shifted(hyps, set(range(len(hyps))), wrist), first, strict=True)]
+    n_low = sum(int(base.solve.used[i, h.camera[0], 9]) for i, h in enumerate(hyps))
+    assert n_low >= 20
+    res = bundle_adjust(low, truth, engine.ref_index, engine.focal_px, robust_k=2.0, rounds=1)
+    assert base.solve.n_obs.sum() - res.solve.n_obs.sum() >= n_low
+    pos, rot = _seen_errors(res, truth)
+    assert pos < 0.005 and rot < 0.05
