@@ -7,11 +7,12 @@ from typing import Final
 
 from server.calibration.refine import INITIAL_SIGMA_DEG, INITIAL_SIGMA_M
 
-# Convergence σ bounds: not in the reference parameters (the paper stops after a fixed 180 s);
-# chosen from the simulated lab, where a camera measured over a few dozen cycles sits well below them
-# and an unmeasured one stays at the initial σ (0.025 m / 1.0°).
-CONVERGED_SIGMA_M: Final = 0.01
-CONVERGED_SIGMA_DEG: Final = 0.2
+# Convergence bounds (engine.solves_agree): not in the reference parameters (the paper stops after a
+# fixed 180 s); the target accuracy (0.03 m / 0.3° mean over the cameras at 0.25 m / 10°).
+CONVERGED_M: Final = 0.03
+CONVERGED_DEG: Final = 0.3
+CONVERGED_SIGMA_M: Final = 0.03
+CONVERGED_SIGMA_DEG: Final = 0.3
 
 
 @dataclass(frozen=True)
@@ -25,9 +26,10 @@ class CalibrationSettings:
     wait, `hypotheses_per_cycle` per graph spaced ≥ `min_spacing_m`;
     `robust_k` the narrowest Geman–McClure width, whitened units.
     Stop: after `duration_s` of capture time (None: until stopped), or on convergence when
-    `auto_stop`: every camera's posterior σ (largest axis) under `converged_sigma_m` /
-    `converged_sigma_deg` and no camera moved more than `converged_m` / `converged_deg` over the
-    last `converged_cycles` cycles (engine._settled).
+    `auto_stop`: two consecutive periodic bundle solves solved every camera, no camera moved more
+    than `converged_m` / `converged_deg` between them and the latter's σ (largest axis, its marginals
+    scaled by its variance of unit weight) is under `converged_sigma_m` / `converged_sigma_deg`
+    (engine.solves_agree). The run's result is then the end solve (CalibrationRun finishes the engine).
     """
 
     max_span_s: float = 0.05
@@ -56,12 +58,10 @@ class CalibrationSettings:
     inflation_ceiling_deg: float = 4.0
     duration_s: float | None = None
     auto_stop: bool = False
-    converged_m: float = 0.01
-    converged_deg: float = 0.1
-    converged_cycles: int = 60
+    converged_m: float = CONVERGED_M
+    converged_deg: float = CONVERGED_DEG
     converged_sigma_m: float = CONVERGED_SIGMA_M
     converged_sigma_deg: float = CONVERGED_SIGMA_DEG
-    min_cycles: int = 30
     # Bundle adjustment (bundle.py) over an archive of the run's hypotheses: `archive_per_cycle` of
     # those that arrived since the previous cycle are kept (well spread, at most `archive_len`); a
     # solve over up to `bundle_hypotheses` of them (≥ `min_spacing_m` apart) every `bundle_every_s` of
@@ -88,5 +88,14 @@ class CalibrationSettings:
     final_bundle_hypotheses: int = 4000
     bundle_min_factors: int = 200
     bundle_every_s: float | None = 60.0
+    # After the first, a periodic solve every `bundle_next_s` (None: every `bundle_every_s`), over the
+    # newest `final_bundle_hypotheses` of the archive (one round) when `bundle_next_whole`: the
+    # convergence test compares consecutive ones. Seed 0, 0.25 m / 10°, 180 s: over a spaced 600 (every
+    # 20 s) consecutive solves stepped 0.10–0.34 m to the end; over the whole archive every 30 s, 1 person
+    # fired at 121 s (0.025 m true error; the end solve then 0.023 m, at 180 s 0.021 m), 2 persons at
+    # 151 s (0.013 m; end solve then 0.014 m, at 180 s 0.011 m). Their cost: 26–68 s of wall time each
+    # (2 bench processes and another's on 2 cores), during which a live run's child takes no framesets.
+    bundle_next_s: float | None = 30.0
+    bundle_next_whole: bool = True
     bundle_at_end: bool = True
     seed: int = 0

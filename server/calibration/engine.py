@@ -9,9 +9,15 @@
 Two estimators share the state. The online one (a GTSAM graph over 50 queued hypotheses every 0.5 s,
 fused by the per-camera SE(3) filter) follows the people live; the bundle adjustment (bundle.py) solves
 one graph over the archive — a few of every cycle's filtered framesets, associated afresh under the
-estimate of the solve — every `bundle_every_s` and at the end, and restarts the filters from its
-result (its marginals scaled by the solve's variance of unit weight). The end solve is the
-run's result (CalibrationRun calls finish() when the run finishes, converges or is stopped).
+estimate of the solve — first after `bundle_every_s`, then every `bundle_next_s` over the whole
+archive, and at the end, and restarts the filters from its result (its marginals scaled by the
+solve's variance of unit weight). The end solve is the run's result (CalibrationRun calls finish()
+when the run finishes, converges or is stopped).
+
+Convergence (`converged_at_s`) is decided on the periodic solves, not on the online estimate: each
+solve moves the cameras in a step, so the online estimate never stays still for long, while two
+solves over the growing archive that agree say the data have stopped changing the answer
+(solves_agree).
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -85,6 +91,34 @@ class BundleStats:
     final: bool
     # The solve's actual / claimed keypoint σ (√ optimise.variance_factor).
     sigma0: float = float("nan")
+    # Cameras it solved (the reference included), and for a periodic solve after the first the largest
+    # camera step from the previous periodic solve's result (m, deg): the convergence test's inputs.
+    solved: int = 0
+    since_previous_m: float = float("nan")
+    since_previous_deg: float = float("nan")
+
+
+def solves_agree(
+    T_previous: NDArray[np.float64], T_current: NDArray[np.float64], solved: NDArray[np.bool_],
+    sigma_m: NDArray[np.float64], sigma_deg: NDArray[np.float64], ref_index: int, settings: CalibrationSettings,
+) -> bool:
+    """The convergence test: two consecutive periodic bundle solves, T_previous and T_current (C, 4, 4),
+    agree — every camera moved less than converged_m / converged_deg between them — every camera was
+    solved by both (solved (C,)) and the current one's σ (sigma_m, sigma_deg (C,), largest axis) is under
+    converged_sigma_m / converged_sigma_deg (the reference, the gauge, exempt).
+
+    `solved` is what keeps a camera nobody has walked past from passing: it does not move between the
+    solves either (a movement test alone fired at 36.9 s at 0.14 m true error that way). The σ bound
+    keeps two solves that agree by chance while the data still leave a camera loose from passing."""
+    s = settings
+    others = np.arange(T_current.shape[0]) != ref_index
+    if not np.all(solved[others]):
+        return False
+    if np.max(sigma_m[others]) > s.converged_sigma_m or np.max(sigma_deg[others]) > s.converged_sigma_deg:
+        return False
+    d = invert(T_previous) @ T_current
+    return bool(np.max(np.linalg.norm(d[:, :3, 3], axis=-1)) < s.converged_m
+                and np.max(angle_deg(d[:, :3, :3])) < s.converged_deg)
 
 
 class CalibrationEngine:
@@ -129,6 +163,8 @@ class CalibrationEngine:
         self._frame_rng = np.random.default_rng([self.settings.seed, 1])  # leaves self.rng's draws as they were
         self.bundles: list[BundleStats] = []
         self._last_bundle_s: float | None = None
+        # The previous periodic solve's poses (C, 4, 4) and the cameras it solved (C,): the convergence test.
+        self._last_solve: tuple[NDArray[np.float64], NDArray[np.bool_]] | None = None
         self.rng = np.random.default_rng(self.settings.seed)
         self.cycles: list[CycleStats] = []
         self.framesets_seen = 0
@@ -142,7 +178,6 @@ class CalibrationEngine:
         self.start_time_s: float | None = None
         self.last_time_s: float | None = None
         self._last_cycle_s: float | None = None
-        self._history: list[NDArray[np.float64]] = []
         self.converged_at_s: float | None = None
 
     # feeding -----------------------------------------------------------------------------------
@@ -168,7 +203,9 @@ class CalibrationEngine:
         if due and len(self.queue) >= self.settings.min_queued:
             self._last_cycle_s = t
             stats = self.cycle(t)
-            every = self.settings.bundle_every_s
+            s = self.settings
+            first = self._last_bundle_s is None or s.bundle_next_s is None
+            every = s.bundle_every_s if first else s.bundle_next_s
             since = self._last_bundle_s if self._last_bundle_s is not None else self.start_time_s
             if every is not None and since is not None and t - since >= every:
                 self.bundle(t)
@@ -222,10 +259,6 @@ class CalibrationEngine:
         )
         self.cycles.append(stats)
         self._archive_arrived(self._arrived)
-        self._history.append(self.T_world_camera.copy())
-        if self.converged_at_s is None and self._settled():
-            start_s = self.start_time_s if self.start_time_s is not None else time_s
-            self.converged_at_s = time_s - start_s
         return stats
 
     def _archive_arrived(self, arrived: list[Hypothesis]) -> None:
@@ -276,15 +309,19 @@ class CalibrationEngine:
             if len(items) < s.min_queued:
                 return None
             hyps = items[-s.final_bundle_hypotheses:] if final else self._spaced(items, s.bundle_hypotheses)
-            return self._commit(*self._solve_bundle(time_s, hyps, self.T_world_camera, final))
+            return self._commit(time_s, *self._solve_bundle(time_s, hyps, self.T_world_camera, final))
         rounds = s.bundle_rounds if final else 1
+        # Every periodic solve after the first takes the whole archive, as the end solve does: those over
+        # a spaced 600 stepped 0.10-0.34 m between solves 20 s apart to the end (their sample's noise,
+        # seed 0), so two of them never agreed, while the end solve over all ended 0.011-0.019 m off.
+        whole = final or (s.bundle_next_whole and self._last_solve is not None)
         stats = None
         for _ in range(rounds):
             items = self.reassociated()
-            hyps = items[-s.final_bundle_hypotheses:] if final else self._spaced(items, s.bundle_hypotheses)
+            hyps = items[-s.final_bundle_hypotheses:] if whole else self._spaced(items, s.bundle_hypotheses)
             if len(hyps) < s.min_queued:
                 break
-            stats = self._commit(*self._solve_bundle(time_s, hyps, self.T_world_camera, final))
+            stats = self._commit(time_s, *self._solve_bundle(time_s, hyps, self.T_world_camera, final))
         return stats
 
     def _spaced(self, items: list[Hypothesis], n: int) -> list[Hypothesis]:
@@ -294,17 +331,32 @@ class CalibrationEngine:
         order = self.rng.permutation(len(items)).astype(np.int64)
         return [items[i] for i in select_spaced(centres, order, n, self.settings.min_spacing_m)]
 
-    def _commit(self, T: NDArray[np.float64], P: NDArray[np.float64], stats: BundleStats) -> BundleStats:
+    def _commit(self, time_s: float, T: NDArray[np.float64], P: NDArray[np.float64], stats: BundleStats,
+                solved: NDArray[np.bool_]) -> BundleStats:
+        """Take a solve's result; a periodic one is also the convergence test's next sample."""
         self.T_world_camera, self.P = T, P
+        stats = replace(stats, solved=int(solved.sum()))
+        previous = self._last_solve
+        if not stats.final:
+            self._last_solve = (T.copy(), solved)
+            if previous is not None:
+                d = invert(previous[0]) @ T
+                stats = replace(stats, since_previous_m=float(np.max(np.linalg.norm(d[:, :3, 3], axis=-1))),
+                                since_previous_deg=float(np.max(angle_deg(d[:, :3, :3]))))
         self.bundles.append(stats)
+        if not stats.final and previous is not None and self.converged_at_s is None:
+            sig_m, sig_deg = self.sigma()
+            if solves_agree(previous[0], T, previous[1] & solved, sig_m, sig_deg, self.ref_index, self.settings):
+                start_s = self.start_time_s if self.start_time_s is not None else time_s
+                self.converged_at_s = time_s - start_s
         return stats
 
     def _solve_bundle(
         self, time_s: float, hyps: list[Hypothesis], T_start: NDArray[np.float64], final: bool,
         P_start: NDArray[np.float64] | None = None,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], BundleStats]:
-        """One bundle solve from T_start: the new poses, covariances (P_start's where not updated) and
-        its stats; nothing committed."""
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], BundleStats, NDArray[np.bool_]]:
+        """One bundle solve from T_start: the new poses, covariances (P_start's where not updated), its
+        stats and the cameras it solved (C,; the reference counts as solved); nothing committed."""
         s = self.settings
         t0 = time.perf_counter()
         bundle = bundle_adjust(hyps, T_start, self.ref_index, self.focal_px, s.robust_k)
@@ -333,7 +385,9 @@ class CalibrationEngine:
             max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), final=final,
             sigma0=float(np.sqrt(res.variance_factor)),
         )
-        return T_new, P_new, stats
+        solved = upd.copy()
+        solved[self.ref_index] = True
+        return T_new, P_new, stats, solved
 
     def finish(self) -> BundleStats | None:
         """The run ends: the final bundle adjustment (settings.bundle_at_end), once."""
@@ -347,25 +401,6 @@ class CalibrationEngine:
         self.ref_index = index
         self.reference_camera = self.camera_ids[index]
         self.P[index] = pose_covariance(1e-6, 1e-6)
-
-    def _settled(self) -> bool:
-        """Converged: every camera's posterior σ is under converged_sigma_m / converged_sigma_deg and
-        no camera moved more than converged_m / converged_deg over the last converged_cycles.
-
-        Movement alone is not enough: a camera nobody has walked in front of yet does not move
-        either (the bench flagged 36.9 s at 0.14 m true error that way); its σ stays at the initial
-        one plus the process noise, so the σ bound waits for every camera to have been measured.
-        """
-        s = self.settings
-        n = s.converged_cycles
-        if len(self._history) < max(s.min_cycles, n + 1):
-            return False
-        sig_m, sig_deg = self.sigma()
-        if np.max(sig_m) > s.converged_sigma_m or np.max(sig_deg) > s.converged_sigma_deg:
-            return False
-        d = invert(self._history[-n - 1]) @ self._history[-1]
-        return bool(np.max(np.linalg.norm(d[:, :3, 3], axis=-1)) < s.converged_m
-                    and np.max(angle_deg(d[:, :3, :3])) < s.converged_deg)
 
     # results -----------------------------------------------------------------------------------
     @property

@@ -6,11 +6,15 @@ person id rides as each percept's track id, only to count mixed hypotheses (asso
 it). Initial guess: the true poses with every camera but the reference (cam_0, fixed) moved by
 `--init-m` in a random direction and rotated by `--init-deg` about a random axis (per seed).
 Errors: after the rigid (no scale) alignment of the estimated camera centres onto the true ones;
-the true error is also taken when the convergence test fires. The issue's full protocol is
-`--duration 180 --seeds 10 --persons 1 2 --large-init`; the default is shorter to fit a shared
-2-core machine. Note the floor the protocol sets: the scale is the one that best matches the
-perturbed guess (refine.match_initial_scale), which alone costs ≈ 0.024 m (0.25 m guesses) and
-≈ 0.048 m (0.50 m guesses) of mean position error over seeds 0–9, with the shape exact.
+the true error is also taken when the convergence test fires (`pos_at_converge_m`, the periodic
+solve's), with the end solve of a copy of the run then (`pos_stopped_m`: what a run with auto_stop
+returns; --no-stop-solve skips it), while the run itself goes on to the end. Runs go seed by seed
+across the cases and each row prints as its run ends. The issue's full protocol is
+`--duration 180 --seeds 10 --persons 1 2 --large-init` (split over processes with --seed-start);
+the default is shorter to fit a shared 2-core machine. Note the floor the protocol sets: the scale
+is the one that best matches the perturbed guess (refine.match_initial_scale), which alone costs
+≈ 0.024 m (0.25 m guesses) and ≈ 0.048 m (0.50 m guesses) of mean position error over seeds 0–9,
+with the shape exact.
 The run ends with the bundle adjustment over the archived hypotheses (engine.finish()): the rows give
 the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's
 wall time (`bundle_s`, not part of `cycle_s`).
@@ -29,6 +33,7 @@ pos_err_m, rot_err_deg, …}, "cases": every case, "seeds": [...]}.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
 from collections.abc import Mapping, Sequence
@@ -67,7 +72,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="frameset rate, Hz")
     parser.add_argument("--trace", default=None,
                         help="write per-cycle [t_s, max σ m, max σ deg, mean pos err m, mean rot err deg, "
-                             "max pos err m] of every run to this JSON file (to validate the convergence test)")
+                             "max pos err m] and per periodic solve [t_s, max step from the previous solve m, "
+                             "deg, max σ m, deg, cameras solved, mean pos err m, mean rot err deg, max pos err m, "
+                             "wall s] of every run to this JSON file (to validate the convergence test)")
+    parser.add_argument("--no-stop-solve", action="store_true",
+                        help="skip the end solve at convergence (pos_stopped_m: what an auto-stopped run returns)")
     parser.add_argument("--shelf", action="store_true", help="also the real Shelf scenario (data/shelf/)")
     parser.add_argument("--shelf-passes", type=int, default=SHELF_PASSES,
                         help="replays of Shelf frames 300-450 (each 6 s of capture time, 12 cycles)")
@@ -109,7 +118,10 @@ def sim_frameset(world: World, perception: TopDownPerception, camera_ids: Sequen
 
 
 def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg: float, rate_hz: float,
-             data_dir: Path | None, reference: str = "first") -> dict[str, float]:
+             data_dir: Path | None, reference: str = "first", stop_solve: bool = True) -> dict[str, float]:
+    """One simulated run (auto_stop off: it runs the whole duration, and the convergence test's time
+    and the true error then are recorded; with stop_solve, also the end solve of a copy of the engine
+    at convergence, what an auto-stopped run would return)."""
     from edge_client.perception.topdown import TopDownPerception
     from edge_client.sim import World
     from server.calibration.config import CalibrationSettings
@@ -129,17 +141,32 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
     t0 = time.perf_counter()
     e = run.engine
     at_converge: tuple[float, float] = (float("nan"), float("nan"))
+    stopped: tuple[float, float] = (float("nan"), float("nan"))
     trace: list[list[float]] = []
+    solves: list[list[float]] = []
     for f in range(int(duration_s * rate_hz)):
+        n_bundles = len(e.bundles)
         stats = run.process(sim_frameset(world, perception, ids, f, rate_hz))
         if stats is not None:  # the convergence test's inputs beside the true error, per cycle
             sig_m, sig_deg = e.sigma()
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)
             trace.append([stats.time_s, float(sig_m.max()), float(sig_deg.max()), float(pc.mean()),
                           float(rc.mean()), float(pc.max())])
+        if len(e.bundles) > n_bundles:  # a periodic solve: what the convergence test compared
+            b = e.bundles[-1]
+            sig_m, sig_deg = e.sigma()
+            pc, rc = rigid_alignment_errors(e.T_world_camera, truth)
+            solves.append([b.time_s, b.since_previous_m, b.since_previous_deg, float(sig_m.max()),
+                           float(sig_deg.max()), float(b.solved), float(pc.mean()), float(rc.mean()),
+                           float(pc.max()), b.wall_s])
         if e.converged_at_s is not None and not np.isfinite(at_converge[0]):
             pc, rc = rigid_alignment_errors(e.T_world_camera, truth)  # validates the convergence test
             at_converge = (float(pc.mean()), float(rc.mean()))
+            if stop_solve:  # what a run with auto_stop returns: the end solve at convergence
+                stopped_engine = copy.deepcopy(e)
+                stopped_engine.finish()
+                ps, rs = rigid_alignment_errors(stopped_engine.T_world_camera, truth)
+                stopped = (float(ps.mean()), float(rs.mean()))
     pos_online, rot_online = rigid_alignment_errors(e.T_world_camera, truth)
     run.finish()  # the final bundle adjustment
     pos, rot = rigid_alignment_errors(e.T_world_camera, truth)
@@ -154,11 +181,12 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "init_pos_m": float(p0.mean()), "init_rot_deg": float(r0.mean()),
             "converge_s": float(e.converged_at_s) if e.converged_at_s is not None else float("nan"),
             "pos_at_converge_m": at_converge[0], "rot_at_converge_deg": at_converge[1],
+            "pos_stopped_m": stopped[0], "rot_stopped_deg": stopped[1],
             "mixed_rate": e.mixed_total / max(e.queue.added_total, 1),
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
             "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0,
             "sigma_max_m": float(e.sigma()[0].max()), "sigma_max_deg": float(e.sigma()[1].max()),
-            "trace": trace}  # type: ignore[dict-item]
+            "trace": trace, "solves": solves}  # type: ignore[dict-item]
 
 
 SHELF_CALIB_FRAMES = (300, 450)  # the issue: calibrate on these (inclusive) ...
@@ -323,18 +351,23 @@ def main(args: argparse.Namespace) -> int:
                          f"({r['reproj_px_initial']:.2f} initial), pos {r['pos_err_m']:.3f} m / rot "
                          f"{r['rot_err_deg']:.2f}° vs official (from {r['init_pos_m']:.3f} / {r['init_rot_deg']:.2f})"))
     for n, pm, rd in ([] if args.no_sim else cases):
-        rs = results[(n, pm, rd)] = []
-        for seed in seeds:
-            r = run_case(n, seed, args.duration, pm, rd, args.rate, data, args.reference)
+        results[(n, pm, rd)] = []
+    # Seed by seed across the cases, each row printed as it ends: a protocol cut short by a deadline
+    # still has every case's first seeds.
+    for seed in ([] if args.no_sim else seeds):
+        for (n, pm, rd), rs in results.items():
+            r = run_case(n, seed, args.duration, pm, rd, args.rate, data, args.reference, not args.no_stop_solve)
             rs.append(r)
             rows.append((f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
                          f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}° "
                          f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
                          f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
                          f"actual/claimed {r['sigma0']:.2f}), "
-                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m, "
-                         f"mixed {100 * r['mixed_rate']:.1f} %, final max σ {r['sigma_max_m']:.3f} m / "
-                         f"{r['sigma_max_deg']:.2f}°"))
+                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m (stopped there: "
+                         f"{r['pos_stopped_m']:.3f} m / {r['rot_stopped_deg']:.2f}°), "
+                         f"mixed {100 * r['mixed_rate']:.1f} %, cycle {r['cycle_s']:.3f} s, final max σ "
+                         f"{r['sigma_max_m']:.3f} m / {r['sigma_max_deg']:.2f}°"))
+            print(*rows[-1], flush=True)
     for (n, pm, rd), rs in results.items():
         rows.append((f"{n} person(s), init {pm:.2f} m / {rd:.0f}°",
                      f"pos {_fmt(_mean(rs, 'pos_err_m'), '.3f')} ± {_fmt(_std(rs, 'pos_err_m'), '.3f')} m "
@@ -343,15 +376,16 @@ def main(args: argparse.Namespace) -> int:
                      f"(from {_fmt(_mean(rs, 'init_rot_deg'), '.2f')}), "
                      f"converged {_fmt(_mean(rs, 'converge_s'), '.1f')} s "
                      f"({sum(np.isfinite(r['converge_s']) for r in rs)}/{len(rs)}, at "
-                     f"{_fmt(_mean(rs, 'pos_at_converge_m'), '.3f')} m), "
+                     f"{_fmt(_mean(rs, 'pos_at_converge_m'), '.3f')} m, stopped there "
+                     f"{_fmt(_mean(rs, 'pos_stopped_m'), '.3f')} m), "
                      f"mixed {_fmt(_mean(rs, 'mixed_rate'), '.3f')}, "
                      f"cycle {_fmt(_mean(rs, 'cycle_s'), '.3f')} s, "
                      f"{_fmt(_mean(rs, 'cycles'), '.0f')} cycles, "
                      f"{_fmt(_mean(rs, 'unconstrained'), '.1f')} unconstrained"))
     if args.trace:
-        Path(args.trace).write_text(json.dumps({f"{n}p_{pm:.2f}m_{rd:.0f}deg_seed{seeds[i]}": r["trace"]
-                                                for (n, pm, rd), rs in results.items()
-                                                for i, r in enumerate(rs)}))
+        Path(args.trace).write_text(json.dumps({
+            f"{n}p_{pm:.2f}m_{rd:.0f}deg_seed{seeds[i]}": {"cycles": r["trace"], "solves": r["solves"]}
+            for (n, pm, rd), rs in results.items() for i, r in enumerate(rs)}))
     print_table(rows, f"calibration, simulated 20-camera lab, {args.duration:.0f} s × seeds {list(seeds)}, "
                       f"reference {args.reference} "
                       "(paper: 0.052 m / 0.44° at 0.25 m / 10°, 2 persons)")
@@ -359,11 +393,15 @@ def main(args: argparse.Namespace) -> int:
     large = results.get((2, 0.50, 20.0))
     print_summary({
         "sim": _stats(main_rs, ("pos_err_m", "rot_err_deg", "converge_s", "cycle_s", "pos_at_converge_m",
-                                "mixed_rate", "pos_online_m", "rot_online_deg", "bundle_s", "sigma0")),
-        "sim_large_init": _stats(large, ("pos_err_m", "rot_err_deg", "mixed_rate", "pos_online_m",
+                                "pos_stopped_m", "rot_stopped_deg", "mixed_rate", "pos_online_m",
+                                "rot_online_deg", "bundle_s", "sigma0")),
+        "sim_large_init": _stats(large, ("pos_err_m", "rot_err_deg", "converge_s", "pos_at_converge_m",
+                                         "pos_stopped_m", "mixed_rate", "pos_online_m",
                                          "rot_online_deg")) if large else None,
         "cases": {f"{n}p_{pm:.2f}m_{rd:.0f}deg": _stats(rs, ("pos_err_m", "rot_err_deg", "converge_s",
-                                                              "pos_at_converge_m", "mixed_rate"))
+                                                              "pos_at_converge_m", "rot_at_converge_deg",
+                                                              "pos_stopped_m", "rot_stopped_deg",
+                                                              "cycle_s", "bundle_s", "mixed_rate"))
                   for (n, pm, rd), rs in results.items()},
         "shelf": _stats(shelf, ("reproj_px_official", "reproj_px_ours", "reproj_px_initial", "pos_err_m",
                                 "rot_err_deg")) if shelf else None,

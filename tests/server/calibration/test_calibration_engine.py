@@ -1,12 +1,14 @@
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import pytest
 from synthetic import perfect_frameset
 
 from edge_client.sim import World
 from server.calibration.config import CalibrationSettings
-from server.calibration.engine import CalibrationEngine
+from server.calibration.engine import CalibrationEngine, solves_agree
 from server.calibration.refine import rigid_alignment_errors
 from smartedge.bench.calib import perturb
 
@@ -58,32 +60,69 @@ def test_cameras_without_people_are_reported_not_calibrated(world: World) -> Non
     assert all(bad[c].startswith("no person seen") for c in ids[3:])
 
 
-def test_convergence_time_counts_from_the_first_frameset_at_time_zero(world: World) -> None:
-    ids = sorted(world.cameras)
-    settings = CalibrationSettings(min_queued=10, hypotheses_per_cycle=10, min_cycles=3, converged_cycles=2,
-                                   converged_m=1.0, converged_deg=90.0, converged_sigma_m=1.0,
-                                   converged_sigma_deg=90.0)
-    engine = CalibrationEngine({c: world.cameras[c].model for c in ids},
-                               {c: world.cameras[c].T_world_camera for c in ids}, settings)
-    for f in range(int(12 * RATE_HZ)):
-        engine.add_frameset(perfect_frameset(world, ids, f, RATE_HZ))  # frame 0 is at t = 0 s
+def _still_rig(moved_m: float = 0.0, moved_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Four camera poses and the same with camera 2 moved moved_m along x and turned moved_deg about z."""
+    T = np.broadcast_to(np.eye(4), (4, 4, 4)).copy()
+    T[:, :3, 3] = [[0, 0, 0], [2, 0, 0], [0, 2, 0], [2, 2, 0]]
+    T2 = T.copy()
+    a = np.radians(moved_deg)
+    T2[2, :3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    T2[2, 0, 3] += moved_m
+    return T, T2
+
+
+def test_two_solves_agree_only_when_every_camera_is_solved_still_and_sure() -> None:
+    s = CalibrationSettings()  # 0.03 m / 0.3° between the solves, σ under 0.03 m / 0.3°
+    solved = np.ones(4, dtype=bool)
+    sig_m, sig_deg = np.array([1e-6, 0.01, 0.02, 0.01]), np.array([1e-6, 0.1, 0.2, 0.1])
+    T, T2 = _still_rig(0.02, 0.2)
+    assert solves_agree(T, T2, solved, sig_m, sig_deg, 0, s)
+    # A camera nobody walked past is not in the solves: it does not move, but it is not settled.
+    assert not solves_agree(T, T, np.array([True, True, True, False]), sig_m, sig_deg, 0, s)
+    assert solves_agree(T, T, np.array([False, True, True, True]), sig_m, sig_deg, 0, s)  # the gauge
+    assert not solves_agree(*_still_rig(0.04, 0.0), solved, sig_m, sig_deg, 0, s)
+    assert not solves_agree(*_still_rig(0.0, 0.4), solved, sig_m, sig_deg, 0, s)
+    assert not solves_agree(T, T2, solved, sig_m + [0, 0.03, 0, 0], sig_deg, 0, s)  # still, but loose
+    assert not solves_agree(T, T2, solved, sig_m, sig_deg + [0, 0, 0, 0.3], 0, s)
+    assert solves_agree(T, T2, solved, sig_m + [1.0, 0, 0, 0], sig_deg, 0, s)  # the reference's σ: none
+
+
+# The test rig: the cameras of the 2-person lab (seed 3) that see people in its first 12 s (cam_11 the
+# reference); the 6 of the 20 that see nobody then are the unmeasured ones.
+SEEN = ("cam_11", "cam_12", "cam_13", "cam_15", "cam_19", "cam_3", "cam_5", "cam_8", "cam_9")
+QUICK = dict(min_queued=10, hypotheses_per_cycle=10, bundle_every_s=4.0, bundle_next_s=2.0, bundle_min_factors=50)
+
+
+def _fed_engine(world: World, cameras: Sequence[str], streaming: Sequence[str], seconds: float,
+                **settings: float) -> CalibrationEngine:
+    """An engine over `cameras` from a 0.05 m / 2° guess, fed exact keypoints of the `streaming` ones."""
+    T = {c: world.cameras[c].T_world_camera for c in cameras}
+    T0 = perturb(T, "cam_11", 0.05, 2.0, np.random.default_rng(0))
+    engine = CalibrationEngine({c: world.cameras[c].model for c in cameras}, T0,
+                               CalibrationSettings(**{**QUICK, **settings}), "cam_11")
+    for f in range(int(seconds * RATE_HZ)):
+        engine.add_frameset(perfect_frameset(world, streaming, f, RATE_HZ))
         if engine.converged_at_s is not None:
             break
+    return engine
+
+
+def test_a_settled_run_converges_at_a_periodic_solve_counted_from_time_zero(world: World) -> None:
+    engine = _fed_engine(world, SEEN, SEEN, 12.0)
     assert engine.converged_at_s is not None
-    assert engine.converged_at_s == pytest.approx(engine.cycles[-1].time_s) and engine.converged_at_s > 0
+    periodic = [b for b in engine.bundles if not b.final]
+    assert len(periodic) >= 2 and periodic[-1].solved == len(SEEN)
+    assert engine.converged_at_s == pytest.approx(periodic[-1].time_s) and engine.converged_at_s > 0
+    assert periodic[-1].since_previous_m < 0.03 and periodic[-1].since_previous_deg < 0.3
 
 
 def test_convergence_waits_for_every_camera_to_be_measured(world: World) -> None:
-    """A camera nobody walked past does not move either: the movement window alone would call the
-    run converged; the σ bound keeps it open while that camera's σ is still the initial one."""
+    """The same data with six more cameras that see nobody (bounds as wide as a room): those do not
+    move between the solves either, but no solve has solved them."""
     ids = sorted(world.cameras)
-    T = {c: world.cameras[c].T_world_camera for c in ids}
-    settings = CalibrationSettings(min_cycles=2, converged_cycles=2)
-    engine = CalibrationEngine({c: world.cameras[c].model for c in ids}, T, settings, ids[0])
-    truth = np.stack([T[c] for c in engine.camera_ids])
-    engine._history = [truth.copy() for _ in range(3)]  # three cycles, nothing moved
-    assert not engine._settled()  # every σ at the initial 0.025 m / 1°
-    engine.P[:] = np.diag([np.radians(0.05) ** 2] * 3 + [0.003**2] * 3)
-    assert engine._settled()
-    engine.P[3] = np.diag([np.radians(0.5) ** 2] * 3 + [0.003**2] * 3)  # one camera still uncertain
-    assert not engine._settled()
+    engine = _fed_engine(world, ids, ids, 12.0, converged_m=10.0, converged_deg=90.0, converged_sigma_m=10.0,
+                         converged_sigma_deg=90.0)
+    periodic = [b for b in engine.bundles if not b.final]
+    assert len(periodic) >= 3
+    assert all(b.solved <= len(ids) - 6 for b in periodic)
+    assert engine.converged_at_s is None
