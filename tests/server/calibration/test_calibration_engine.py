@@ -10,6 +10,7 @@ from edge_client.sim import World
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import CalibrationEngine, solves_agree
 from server.calibration.refine import rigid_alignment_errors
+from server.calibration.run import CalibrationRun
 from smartedge.bench.calib import perturb
 
 RATE_HZ = 5.0
@@ -126,3 +127,19 @@ def test_convergence_waits_for_every_camera_to_be_measured(world: World) -> None
     assert len(periodic) >= 3
     assert all(b.solved <= len(ids) - 6 for b in periodic)
     assert engine.converged_at_s is None
+
+
+def test_an_auto_stopped_run_ends_converged_with_the_end_solve(world: World) -> None:
+    T = {c: world.cameras[c].T_world_camera for c in SEEN}
+    T0 = perturb(T, "cam_11", 0.05, 2.0, np.random.default_rng(0))
+    run = CalibrationRun(1, {c: world.cameras[c].model for c in SEEN}, T0,
+                         CalibrationSettings(**QUICK, auto_stop=True), "cam_11")
+    frames = int(12 * RATE_HZ)
+    for f in range(frames):
+        run.process(perfect_frameset(world, SEEN, f, RATE_HZ))
+    state = run.state()
+    assert state.status == "converged" and state.converged
+    assert state.converged_after_s == run.engine.converged_at_s
+    assert run.engine.bundles[-1].final  # the result is the end solve over the archive
+    assert run.engine.bundles[-1].time_s < (frames - 1) / RATE_HZ  # and nothing was taken after it
+    assert state.framesets_seen < frames
