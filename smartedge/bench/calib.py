@@ -366,8 +366,14 @@ def main(args: argparse.Namespace) -> int:
                          f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m (stopped there: "
                          f"{r['pos_stopped_m']:.3f} m / {r['rot_stopped_deg']:.2f}°), "
                          f"mixed {100 * r['mixed_rate']:.1f} %, cycle {r['cycle_s']:.3f} s, final max σ "
-                         f"{r['sigma_max_m']:.3f} m / {r['sigma_max_deg']:.2f}°"))
+                         f"{r['sigma_max_m']:.3f} m / {r['sigma_max_deg']:.2f}°; solves (t: step from the previous, "
+                         f"σ) " + ", ".join(f"{v[0]:.0f} s: {v[1]:.3f} m {v[2]:.2f}° σ {v[3]:.3f} m {v[4]:.2f}°"
+                                            for v in r["solves"][1:])))
             print(*rows[-1], flush=True)
+            if args.trace:  # rewritten after every run, like the rows
+                Path(args.trace).write_text(json.dumps({
+                    f"{n}p_{pm:.2f}m_{rd:.0f}deg_seed{seeds[i]}": {"cycles": r["trace"], "solves": r["solves"]}
+                    for (n, pm, rd), rs in results.items() for i, r in enumerate(rs)}))
     for (n, pm, rd), rs in results.items():
         rows.append((f"{n} person(s), init {pm:.2f} m / {rd:.0f}°",
                      f"pos {_fmt(_mean(rs, 'pos_err_m'), '.3f')} ± {_fmt(_std(rs, 'pos_err_m'), '.3f')} m "
@@ -382,10 +388,6 @@ def main(args: argparse.Namespace) -> int:
                      f"cycle {_fmt(_mean(rs, 'cycle_s'), '.3f')} s, "
                      f"{_fmt(_mean(rs, 'cycles'), '.0f')} cycles, "
                      f"{_fmt(_mean(rs, 'unconstrained'), '.1f')} unconstrained"))
-    if args.trace:
-        Path(args.trace).write_text(json.dumps({
-            f"{n}p_{pm:.2f}m_{rd:.0f}deg_seed{seeds[i]}": {"cycles": r["trace"], "solves": r["solves"]}
-            for (n, pm, rd), rs in results.items() for i, r in enumerate(rs)}))
     print_table(rows, f"calibration, simulated 20-camera lab, {args.duration:.0f} s × seeds {list(seeds)}, "
                       f"reference {args.reference} "
                       "(paper: 0.052 m / 0.44° at 0.25 m / 10°, 2 persons)")
