@@ -385,7 +385,9 @@ class CalibrationEngine:
             max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), final=final,
             sigma0=float(np.sqrt(res.variance_factor)),
         )
-        solved = upd.copy()
+        # Solved: a pose and an honest σ from this solve (without marginals, the filters' σ stands, and
+        # the queue's reuse of hypotheses makes that one overconfident).
+        solved = upd & res.marginals_ok
         solved[self.ref_index] = True
         return T_new, P_new, stats, solved
 
