@@ -9,10 +9,10 @@
 Two estimators share the state. The online one (a GTSAM graph over 50 queued hypotheses every 0.5 s,
 fused by the per-camera SE(3) filter) follows the people live; the bundle adjustment (bundle.py) solves
 one graph over the archive — a few of every cycle's filtered framesets, associated afresh under the
-estimate of the solve — first after `bundle_every_s`, then every `bundle_next_s` over the whole
-archive, and at the end, and restarts the filters from its result (its marginals scaled by the
-solve's variance of unit weight). The end solve is the run's result (CalibrationRun calls finish()
-when the run finishes, converges or is stopped).
+estimate of the solve — first after `bundle_every_s`, then every `bundle_next_s` (of watched time:
+watched_step_s) over the whole archive, and at the end, and restarts the filters from its result
+(its marginals scaled by the solve's variance of unit weight). The end solve is the run's result
+(CalibrationRun calls finish() when the run finishes, converges or is stopped).
 
 Convergence (`converged_at_s`) is decided on the periodic solves, not on the online estimate: each
 solve moves the cameras in a step, so the online estimate never stays still for long, while two
@@ -56,6 +56,10 @@ from server.calibration.refine import (
 )
 from server.fusion.types import Frameset
 
+# A gap between two consecutive framesets longer than this (s of capture time) is time the run did
+# not watch (its child was solving, or the stream paused): it does not count towards a periodic solve.
+MAX_FRAMESET_GAP_S = 1.0
+
 
 @dataclass(frozen=True)
 class CycleStats:
@@ -96,6 +100,18 @@ class BundleStats:
     solved: int = 0
     since_previous_m: float = float("nan")
     since_previous_deg: float = float("nan")
+
+
+def watched_step_s(dt_s: float) -> float:
+    """How much of the capture time between two consecutive framesets (dt_s) counts towards the next
+    periodic solve: all of it up to MAX_FRAMESET_GAP_S, none of a longer gap.
+
+    A live run's child takes no framesets while it solves (the parent keeps only the newest), and a
+    solve over the whole archive takes tens of seconds: counted in capture time, the next solve would
+    be due at once, over the same data, and two solves over the same data agree by construction — the
+    convergence test would pass on no new evidence. Counted in watched time, every periodic solve
+    follows `bundle_next_s` of new framesets, live as in the benchmark's replay (no gaps there)."""
+    return dt_s if 0.0 < dt_s <= MAX_FRAMESET_GAP_S else 0.0
 
 
 def solves_agree(
@@ -163,6 +179,10 @@ class CalibrationEngine:
         self._frame_rng = np.random.default_rng([self.settings.seed, 1])  # leaves self.rng's draws as they were
         self.bundles: list[BundleStats] = []
         self._last_bundle_s: float | None = None
+        # Capture time during which framesets came (watched_step_s), and its value at the last solve:
+        # the periodic solves' clock.
+        self.watched_s = 0.0
+        self._last_bundle_watched_s = 0.0
         # The previous periodic solve's poses (C, 4, 4) and the cameras it solved (C,): the convergence test.
         self._last_solve: tuple[NDArray[np.float64], NDArray[np.bool_]] | None = None
         self.rng = np.random.default_rng(self.settings.seed)
@@ -187,6 +207,8 @@ class CalibrationEngine:
         t = frameset.capture_time_s
         if self.start_time_s is None:
             self.start_time_s = t
+        if self.last_time_s is not None:
+            self.watched_s += watched_step_s(t - self.last_time_s)
         self.last_time_s = t
         det = filter_frameset(frameset, self.cameras, self.index, self.settings)
         if det is not None:
@@ -206,8 +228,7 @@ class CalibrationEngine:
             s = self.settings
             first = self._last_bundle_s is None or s.bundle_next_s is None
             every = s.bundle_every_s if first else s.bundle_next_s
-            since = self._last_bundle_s if self._last_bundle_s is not None else self.start_time_s
-            if every is not None and since is not None and t - since >= every:
+            if every is not None and self.watched_s - self._last_bundle_watched_s >= every:
                 self.bundle(t)
             return stats
         return None
@@ -302,6 +323,7 @@ class CalibrationEngine:
         dropped: it refused the end solve that took seed 0 from 0.057 to 0.010 m."""
         s = self.settings
         self._last_bundle_s = time_s
+        self._last_bundle_watched_s = self.watched_s
         if not self.cycles:
             return None
         if not self.frame_archive:  # the sampled hypotheses, associated when they arrived
