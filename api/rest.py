@@ -172,9 +172,10 @@ class CalibrationRunCreate(_Body):
     duration_s: Annotated[float | None, Field(gt=0, le=86400)] = Field(
         default=None, description="stop after this much capture time, s; null: until stopped or converged")
     auto_stop: bool = Field(
-        default=False, description="stop by itself once every camera's posterior σ is under 1 cm / 0.2° and no "
-                                   "camera moved > 1 cm / 0.1° over 60 cycles (30 s); off by default: in "
-                                   "180 s simulated runs it never fired, the estimate was still improving")
+        default=False, description="stop by itself once two consecutive periodic bundle solves (every 20 s of "
+                                   "watched time after the first at 60 s) solved every camera, agree within "
+                                   "3 cm / 0.3° and the latter's σ is under 3 cm / 0.3°; the result is then the "
+                                   "end solve. In 180 s simulated runs (2 persons) it fired in 5 of 7 at 121-162 s")
     reference_camera: SensorId | None = Field(
         default=None, description="camera kept fixed (the gauge); default: at the first cycle, the camera in most "
                     "person hypotheses")
