@@ -175,7 +175,9 @@ class CalibrationRunCreate(_Body):
         default=False, description="stop by itself once two consecutive periodic bundle solves (every 20 s of "
                                    "watched time after the first at 60 s) solved every camera, agree within "
                                    "3 cm / 0.3° and the latter's σ is under 3 cm / 0.3°; the result is then the "
-                                   "end solve. In 180 s simulated runs (2 persons) it fired in 5 of 7 at 121-162 s")
+                                   "end solve. In 180 s simulated replays (2 persons) it fired in 5 of 7 at 121-162 s; "
+                                   "live, each solve pauses the run for tens of seconds, which count toward "
+                                   "duration_s (give e.g. 300 s)")
     reference_camera: SensorId | None = Field(
         default=None, description="camera kept fixed (the gauge); default: at the first cycle, the camera in most "
                     "person hypotheses")

@@ -13,7 +13,7 @@ little CPU yet has no room; the median, so that the stall itself does not count 
 
 from __future__ import annotations
 
-ROOM_FRACTION = 0.5  # perception's CPU time per frame under this fraction of a period: it has room
+ROOM_FRACTION = 0.5  # perception's median wall time per frame under this fraction of a period: it has room
 
 
 def drop_late_frame(lag_s: float, period_s: float, perceive_s: float, catch_up_s: float) -> bool:

@@ -30,7 +30,8 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=120.0, help="seconds of capture time (default 120)")
     parser.add_argument("--auto-stop", action="store_true",
                         help="stop early once two consecutive bundle solves agree (first checked at 80 s of "
-                             "watched time, then every 20 s; give a --duration beyond that, e.g. 180)")
+                             "watched time, then every 20 s; each solve pauses the run for tens of seconds, "
+                             "which count toward --duration: give e.g. 300)")
     parser.add_argument("--height-min", type=float, default=1.70, help="expected person height, lower end, m")
     parser.add_argument("--height-max", type=float, default=2.00, help="upper end, m")
     parser.add_argument("--reference", default=None, help="camera kept fixed (default: the one seeing most people)")

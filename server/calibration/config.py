@@ -94,9 +94,11 @@ class CalibrationSettings:
     # 20 s) consecutive solves stepped 0.10–0.34 m to the end; over the whole archive every 30 s, 1 person
     # fired at 121 s (0.025 m true error; the end solve then 0.023 m, at 180 s 0.021 m), 2 persons at
     # 151 s (0.013 m; end solve then 0.014 m, at 180 s 0.011 m), but 0.50 m / 20° not at all (its last
-    # check, at 151 s, against 121 s) although it ended 0.013 m off. Every 20 s (checks at 100, 120, 140,
-    # 160 s) it fired at 121 s at 0.013 m (step 0.025 m / 0.22°, σ 0.016 m / 0.12°). Their cost: 26–87 s
-    # of wall time each (3–4 processes on 2 cores), during which a live run's child takes no framesets.
+    # check, at 151 s, against 121 s) although it ended 0.013 m off. Every 20 s (checks at 80 — spaced
+    # against whole —, 100, 120, 140, 160 s) it fired at 121 s at 0.013 m (step 0.025 m / 0.22°,
+    # σ 0.016 m / 0.12°). Their cost: 26–87 s
+    # of wall time each (3–4 processes on 2 cores), during which a live run's child takes no framesets
+    # (the solves follow watched time, engine.watched_step_s; that pause still counts toward duration_s).
     bundle_next_s: float | None = 20.0
     bundle_next_whole: bool = True
     bundle_at_end: bool = True

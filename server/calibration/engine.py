@@ -56,9 +56,10 @@ from server.calibration.refine import (
 )
 from server.fusion.types import Frameset
 
-# A gap between two consecutive framesets longer than this (s of capture time) is time the run did
-# not watch (its child was solving, or the stream paused): it does not count towards a periodic solve.
-MAX_FRAMESET_GAP_S = 1.0
+# A gap between two consecutive framesets counts towards a periodic solve up to this much capture
+# time (s): a live child's usual gaps (an online cycle, 0.4-0.7 s idle, more when loaded) count
+# whole; a solve of tens of seconds, or a pause in the stream, counts only this much.
+MAX_FRAMESET_GAP_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -104,14 +105,15 @@ class BundleStats:
 
 def watched_step_s(dt_s: float) -> float:
     """How much of the capture time between two consecutive framesets (dt_s) counts towards the next
-    periodic solve: all of it up to MAX_FRAMESET_GAP_S, none of a longer gap.
+    periodic solve: all of it up to MAX_FRAMESET_GAP_S, no more.
 
     A live run's child takes no framesets while it solves (the parent keeps only the newest), and a
     solve over the whole archive takes tens of seconds: counted in capture time, the next solve would
     be due at once, over the same data, and two solves over the same data agree by construction — the
-    convergence test would pass on no new evidence. Counted in watched time, every periodic solve
-    follows `bundle_next_s` of new framesets, live as in the benchmark's replay (no gaps there)."""
-    return dt_s if 0.0 < dt_s <= MAX_FRAMESET_GAP_S else 0.0
+    convergence test would pass on no new evidence. Counted in watched time, a periodic solve follows
+    at least `bundle_next_s` − MAX_FRAMESET_GAP_S of new framesets, live as in the benchmark's replay
+    (no gaps there)."""
+    return min(max(dt_s, 0.0), MAX_FRAMESET_GAP_S)
 
 
 def solves_agree(

@@ -145,26 +145,27 @@ def test_an_auto_stopped_run_ends_converged_with_the_end_solve(world: World) -> 
     assert state.framesets_seen < frames
 
 
-def test_watched_time_leaves_out_gaps_in_the_stream() -> None:
-    assert watched_step_s(0.2) == 0.2 and watched_step_s(MAX_FRAMESET_GAP_S) == MAX_FRAMESET_GAP_S
-    assert watched_step_s(MAX_FRAMESET_GAP_S + 0.1) == 0.0 and watched_step_s(0.0) == 0.0
+def test_watched_time_caps_gaps_in_the_stream() -> None:
+    assert watched_step_s(0.2) == 0.2 and watched_step_s(1.2) == 1.2  # a live child's gaps (its cycles)
+    assert watched_step_s(30.0) == MAX_FRAMESET_GAP_S  # a solve or a pause
     assert watched_step_s(-0.2) == 0.0
 
 
 def test_a_gap_in_the_stream_does_not_bring_the_next_periodic_solve_forward(world: World) -> None:
     """A live run's child takes no framesets while it solves: 10 s missing after 5 s of frames. The next
-    periodic solve still follows bundle_next_s (2 s) of framesets, not the first cycle after the gap
-    (which would solve over the same archive and agree with the last solve by construction)."""
+    periodic solve still follows bundle_next_s of watched time (the gap counting MAX_FRAMESET_GAP_S), not
+    the first cycle after the gap (which would solve over the same archive and agree with the last solve
+    by construction)."""
     T = {c: world.cameras[c].T_world_camera for c in SEEN}
     T0 = perturb(T, "cam_11", 0.05, 2.0, np.random.default_rng(0))
-    engine = CalibrationEngine({c: world.cameras[c].model for c in SEEN}, T0,
-                               CalibrationSettings(**QUICK), "cam_11")
-    before, after = range(int(5 * RATE_HZ)), range(int(15 * RATE_HZ), int(19 * RATE_HZ))
+    settings = CalibrationSettings(**{**QUICK, "bundle_next_s": 3 * MAX_FRAMESET_GAP_S})
+    engine = CalibrationEngine({c: world.cameras[c].model for c in SEEN}, T0, settings, "cam_11")
+    before, after = range(int(5 * RATE_HZ)), range(int(15 * RATE_HZ), int(25 * RATE_HZ))
     for f in [*before, *after]:
         engine.add_frameset(perfect_frameset(world, SEEN, f, RATE_HZ))
     times = [b.time_s for b in engine.bundles if not b.final]
     last_before_s, first_after_s = (before[-1] - before[0]) / RATE_HZ, after[0] / RATE_HZ
     assert len(times) >= 2 and times[0] <= last_before_s < first_after_s < times[1]
-    watched_between_s = (last_before_s - times[0]) + (times[1] - first_after_s)
-    assert watched_between_s >= QUICK["bundle_next_s"] - 1e-9
-    assert times[1] > first_after_s + CalibrationSettings().cycle_period_s
+    framesets_between_s = (last_before_s - times[0]) + (times[1] - first_after_s)
+    assert framesets_between_s >= settings.bundle_next_s - MAX_FRAMESET_GAP_S - 1e-9
+    assert times[1] > first_after_s + settings.cycle_period_s
