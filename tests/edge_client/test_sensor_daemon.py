@@ -222,14 +222,17 @@ def test_a_recording_replays_into_the_same_percepts(tmp_path: Path) -> None:
 
 
 class StallingPerception(FakePerception):
-    """Instant, except that frame `stall_at` blocks for `stall_s` (the machine stalled the sensor)."""
+    """Instant, except that the first frame perceived from `stall_at` on blocks for `stall_s` (the
+    machine stalled the sensor); from it on, not at it: a loaded machine may drop frame `stall_at`."""
 
     def __init__(self, stall_at: int, stall_s: float) -> None:
         super().__init__()
         self.stall_at, self.stall_s = stall_at, stall_s
+        self.stalled = False
 
     def perceive(self, frame: SourceFrame, feedback: Feedback | None) -> list[PersonPercept]:
-        if frame.frame_index == self.stall_at:
+        if frame.frame_index >= self.stall_at and not self.stalled:
+            self.stalled = True
             time.sleep(self.stall_s)
         return super().perceive(frame, feedback)
 
