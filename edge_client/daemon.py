@@ -258,11 +258,11 @@ class Sensor:
                 self.summary.frames_captured += 1
                 # Its successor is due already: newest wins, unless catching up is cheap (pacing).
                 lag_s = self._clock() - frame.capture_time_s
-                perceive_s = statistics.median(perceive_wall_s) if perceive_wall_s else 0.0
-                if drop_late_frame(lag_s, period_s, perceive_s, self.settings.catch_up_s):
-                    self.summary.frames_dropped += 1
-                    continue
-                if lag_s >= period_s:
+                if lag_s >= period_s:  # only then does perception's recent time matter
+                    perceive_s = statistics.median(perceive_wall_s) if perceive_wall_s else 0.0
+                    if drop_late_frame(lag_s, period_s, perceive_s, self.settings.catch_up_s):
+                        self.summary.frames_dropped += 1
+                        continue
                     self.summary.frames_caught_up += 1
                 if self.clouds is not None:  # else no wake-up of the loop before perceiving
                     self._call_on_loop(self._maybe_start_cloud, frame)

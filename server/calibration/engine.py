@@ -116,6 +116,12 @@ def watched_step_s(dt_s: float) -> float:
     return min(max(dt_s, 0.0), MAX_FRAMESET_GAP_S)
 
 
+def largest_step(T_from: NDArray[np.float64], T_to: NDArray[np.float64]) -> tuple[float, float]:
+    """The largest camera motion from the rig T_from to T_to (C, 4, 4): (m of the centres, deg)."""
+    d = invert(T_from) @ T_to
+    return float(np.max(np.linalg.norm(d[:, :3, 3], axis=-1))), float(np.max(angle_deg(d[:, :3, :3])))
+
+
 def solves_agree(
     T_previous: NDArray[np.float64], T_current: NDArray[np.float64], solved: NDArray[np.bool_],
     sigma_m: NDArray[np.float64], sigma_deg: NDArray[np.float64], ref_index: int, settings: CalibrationSettings,
@@ -134,9 +140,8 @@ def solves_agree(
         return False
     if np.max(sigma_m[others]) > s.converged_sigma_m or np.max(sigma_deg[others]) > s.converged_sigma_deg:
         return False
-    d = invert(T_previous) @ T_current
-    return bool(np.max(np.linalg.norm(d[:, :3, 3], axis=-1)) < s.converged_m
-                and np.max(angle_deg(d[:, :3, :3])) < s.converged_deg)
+    step_m, step_deg = largest_step(T_previous, T_current)
+    return step_m < s.converged_m and step_deg < s.converged_deg
 
 
 class CalibrationEngine:
@@ -269,7 +274,7 @@ class CalibrationEngine:
                 P_new[upd] *= alpha[:, None, None]
                 self.inflations += int(np.sum(alpha > 1.0))
         T_new, scale = match_initial_scale(T_new, self.T_initial, self.ref_index)
-        step = invert(self.T_world_camera) @ T_new
+        step_m, step_deg = largest_step(self.T_world_camera, T_new)
         self.T_world_camera, self.P = T_new, P_new
         self.hypotheses_used += len(hyps)
         self.observations += res.n_obs
@@ -277,8 +282,7 @@ class CalibrationEngine:
         stats = CycleStats(
             index=len(self.cycles), time_s=time_s, wall_s=time.perf_counter() - t0, hypotheses=len(hyps),
             landmarks=res.n_landmarks, reproj_px_before=res.reproj_px_before,
-            reproj_px_after=res.reproj_px_after, max_step_m=float(np.max(np.linalg.norm(step[:, :3, 3], axis=-1))),
-            max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), scale=scale,
+            reproj_px_after=res.reproj_px_after, max_step_m=step_m, max_step_deg=step_deg, scale=scale,
         )
         self.cycles.append(stats)
         self._archive_arrived(self._arrived)
@@ -364,9 +368,8 @@ class CalibrationEngine:
         if not stats.final:
             self._last_solve = (T.copy(), solved)
             if previous is not None:
-                d = invert(previous[0]) @ T
-                stats = replace(stats, since_previous_m=float(np.max(np.linalg.norm(d[:, :3, 3], axis=-1))),
-                                since_previous_deg=float(np.max(angle_deg(d[:, :3, :3]))))
+                step_m, step_deg = largest_step(previous[0], T)
+                stats = replace(stats, since_previous_m=step_m, since_previous_deg=step_deg)
         self.bundles.append(stats)
         if not stats.final and previous is not None and self.converged_at_s is None:
             sig_m, sig_deg = self.sigma()
@@ -400,13 +403,12 @@ class CalibrationEngine:
             vf = res.variance_factor if s.honest_covariance and np.isfinite(res.variance_factor) else 1.0
             P_new[upd] = vf * res.cov[upd]
         T_new, _ = match_initial_scale(T_new, self.T_initial, self.ref_index)
-        step = invert(self.T_world_camera) @ T_new
+        step_m, step_deg = largest_step(self.T_world_camera, T_new)
         stats = BundleStats(
             time_s=time_s, wall_s=time.perf_counter() - t0, hypotheses=bundle.hypotheses,
             views_dropped=bundle.views_dropped, reproj_px_before=bundle.reproj_px_before,
             reproj_px_after=res.reproj_px_after,
-            max_step_m=float(np.max(np.linalg.norm(step[:, :3, 3], axis=-1))),
-            max_step_deg=float(np.max(angle_deg(step[:, :3, :3]))), final=final,
+            max_step_m=step_m, max_step_deg=step_deg, final=final,
             sigma0=float(np.sqrt(res.variance_factor)),
         )
         # Solved: a pose and an honest σ from this solve (without marginals, the filters' σ stands, and
