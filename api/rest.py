@@ -194,6 +194,8 @@ class CameraCalibrationState(_Body):
     sigma_position_m: float = Field(description="σ of the largest position axis, m")
     sigma_rotation_deg: float = Field(description="σ of the largest rotation axis, degrees")
     observations: int = Field(description="keypoint observations in optimised graphs, all cycles")
+    resections: int = Field(default=0, description="times the run placed this camera by resection: its guess was too "
+                                                   "far off for its detections to join any person hypothesis")
     constrained: bool
     reason: str | None = Field(default=None, description="why the camera is not constrained")
 

@@ -102,4 +102,16 @@ class CalibrationSettings:
     bundle_next_s: float | None = 20.0
     bundle_next_whole: bool = True
     bundle_at_end: bool = True
+    # Resection (resect.py) before every periodic solve after the first and before the end solve: each
+    # camera but the reference is placed by PnP against the persons the cameras the previous periodic
+    # solve solved triangulate without it, and takes that pose when it brings at least
+    # `resect_min_inliers` of its archived detections, and `resect_factor` × as many as its current
+    # pose, within `resect_gate_px` (median joint reprojection) of a person, and lies within
+    # `resect_max_from_initial_m` / `_deg` of its initial guess (False: never).
+    resect: bool = True
+    resect_gate_px: float = 12.0
+    resect_min_inliers: int = 30
+    resect_factor: float = 1.5
+    resect_max_from_initial_m: float = 2.0
+    resect_max_from_initial_deg: float = 60.0
     seed: int = 0

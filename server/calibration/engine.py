@@ -44,7 +44,7 @@ from server.calibration.hypotheses import (
     select_spaced,
 )
 from server.calibration.lie import angle_deg, invert, se3_log
-from server.calibration.optimise import solve_cycle
+from server.calibration.optimise import solve_cycle, stack_observations
 from server.calibration.refine import (
     PROCESS_SIGMA_DEG,
     PROCESS_SIGMA_M,
@@ -53,6 +53,15 @@ from server.calibration.refine import (
     information_update,
     match_initial_scale,
     pose_covariance,
+)
+from server.calibration.resect import (
+    candidate_pairs,
+    inlier_detections,
+    more_inliers,
+    pair_errors,
+    persons_without,
+    plausible,
+    resect,
 )
 from server.fusion.types import Frameset
 
@@ -101,6 +110,21 @@ class BundleStats:
     solved: int = 0
     since_previous_m: float = float("nan")
     since_previous_deg: float = float("nan")
+    # Cameras resected just before this solve (resect.py).
+    resected: int = 0
+
+
+@dataclass(frozen=True)
+class ResectionStats:
+    """One camera moved by resection before a solve at capture time time_s: the archived detections
+    its old and its new pose explain, and how far it moved (m, deg)."""
+
+    time_s: float
+    camera_id: str
+    inliers_before: int
+    inliers_after: int
+    moved_m: float
+    moved_deg: float
 
 
 def watched_step_s(dt_s: float) -> float:
@@ -185,6 +209,8 @@ class CalibrationEngine:
         self._arrived_frames: list[CalibrationDetections] = []
         self._frame_rng = np.random.default_rng([self.settings.seed, 1])  # leaves self.rng's draws as they were
         self.bundles: list[BundleStats] = []
+        self.resections: list[ResectionStats] = []
+        self._resect_rng = np.random.default_rng([self.settings.seed, 2])  # leaves self.rng's draws as they were
         self._last_bundle_s: float | None = None
         # Capture time during which framesets came (watched_step_s), and its value at the last solve:
         # the periodic solves' clock.
@@ -343,6 +369,7 @@ class CalibrationEngine:
         # a spaced 600 stepped 0.10-0.34 m between solves 20 s apart to the end (their sample's noise,
         # seed 0), so two of them never agreed, while the end solve over all ended 0.011-0.019 m off.
         whole = final or (s.bundle_next_whole and self._last_solve is not None)
+        resected = self.resect_cameras(time_s) if s.resect and self._last_solve is not None else []
         stats = None
         for _ in range(rounds):
             items = self.reassociated()
@@ -350,7 +377,59 @@ class CalibrationEngine:
             if len(hyps) < s.min_queued:
                 break
             stats = self._commit(time_s, *self._solve_bundle(time_s, hyps, self.T_world_camera, final))
+        if stats is not None and resected:
+            stats = replace(stats, resected=len(resected))
+            self.bundles[-1] = stats
         return stats
+
+    def resect_cameras(self, time_s: float) -> list[ResectionStats]:
+        """Resection (resect.py) of every camera but the reference against the archived frames'
+        persons, triangulated under the current estimate by the cameras the previous periodic solve
+        solved; a camera takes its resected pose where it explains clearly more of its detections
+        (resect.more_inliers), and restarts its filter from the initial σ."""
+        s = self.settings
+        if self._last_solve is None or not self.frame_archive:
+            return []
+        trusted = self._last_solve[1].copy()
+        trusted[self.ref_index] = True
+        if trusted.sum() < 2:
+            return []
+        T = self.T_world_camera
+        frames = list(self.frame_archive)
+        hyps: list[Hypothesis] = []
+        person_frame: list[int] = []
+        for f, det in enumerate(frames):
+            found = make_hypotheses(det, associate(det, T, s), T)
+            hyps.extend(found)
+            person_frame.extend([f] * len(found))
+        if not hyps:
+            return []
+        obs = stack_observations(hyps, len(self.camera_ids))
+        frame_of = np.asarray(person_frame, dtype=np.int64)
+        out = []
+        T_new = T.copy()
+        for c in range(len(self.camera_ids)):
+            if c == self.ref_index:
+                continue
+            xyz = persons_without(obs.xn, obs.conf, T, trusted, c, self.focal_px, s.resect_gate_px)
+            pairs = candidate_pairs(xyz, frame_of, frames, c)
+            if pairs.n == 0:
+                continue
+            gate_n = s.resect_gate_px / self.focal_px[c]
+            current = inlier_detections(pair_errors(T[c], pairs), pairs.detection, gate_n)
+            res = resect(pairs, gate_n, self._resect_rng)
+            if res is None or not more_inliers(res.inliers, current, s.resect_min_inliers, s.resect_factor):
+                continue
+            if not plausible(res.T_world_camera, self.T_initial[c], s.resect_max_from_initial_m,
+                             s.resect_max_from_initial_deg):
+                continue
+            step_m, step_deg = largest_step(T[c:c + 1], res.T_world_camera[None])
+            T_new[c] = res.T_world_camera
+            self.P[c] = pose_covariance(s.initial_sigma_m, s.initial_sigma_deg)
+            out.append(ResectionStats(time_s, self.camera_ids[c], current, res.inliers, step_m, step_deg))
+        self.T_world_camera = T_new
+        self.resections.extend(out)
+        return out
 
     def _spaced(self, items: list[Hypothesis], n: int) -> list[Hypothesis]:
         if not items:

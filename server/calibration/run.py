@@ -20,6 +20,7 @@ import logging
 import os
 import queue
 import threading
+from collections import Counter
 from collections.abc import Callable, Mapping
 from typing import Any, Final
 
@@ -270,11 +271,13 @@ class CalibrationRun:
             e = self.engine
             bad = e.unconstrained()
             sig_m, sig_deg = e.sigma()
+            resected = Counter(r.camera_id for r in e.resections)
             cams = [
                 CameraCalibrationState(
                     sensor_id=sid, extrinsics=Extrinsics.from_matrix(e.T_world_camera[i]),
                     sigma_position_m=float(sig_m[i]), sigma_rotation_deg=float(sig_deg[i]),
-                    observations=int(e.observations[i]), constrained=sid not in bad, reason=bad.get(sid),
+                    observations=int(e.observations[i]), resections=resected[sid], constrained=sid not in bad,
+                    reason=bad.get(sid),
                 )
                 for i, sid in enumerate(e.camera_ids)
             ]

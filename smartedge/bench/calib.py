@@ -185,6 +185,7 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "mixed_rate": e.mixed_total / max(e.queue.added_total, 1),
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
             "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0,
+            "resections": float(len(e.resections)),
             "sigma_max_m": float(e.sigma()[0].max()), "sigma_max_deg": float(e.sigma()[1].max()),
             "trace": trace, "solves": solves}  # type: ignore[dict-item]
 
@@ -367,7 +368,8 @@ def main(args: argparse.Namespace) -> int:
                          f"actual/claimed {r['sigma0']:.2f}), "
                          f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m (stopped there: "
                          f"{r['pos_stopped_m']:.3f} m / {r['rot_stopped_deg']:.2f}°), "
-                         f"mixed {100 * r['mixed_rate']:.1f} %, cycle {r['cycle_s']:.3f} s, final max σ "
+                         f"mixed {100 * r['mixed_rate']:.1f} %, {r['resections']:.0f} resections, "
+                         f"cycle {r['cycle_s']:.3f} s, final max σ "
                          f"{r['sigma_max_m']:.3f} m / {r['sigma_max_deg']:.2f}°; solves (t: step from the previous, "
                          f"σ) " + ", ".join(f"{v[0]:.0f} s: {v[1]:.3f} m {v[2]:.2f}° σ {v[3]:.3f} m {v[4]:.2f}°"
                                             for v in r["solves"][1:])))
