@@ -110,8 +110,9 @@ class BundleStats:
     solved: int = 0
     since_previous_m: float = float("nan")
     since_previous_deg: float = float("nan")
-    # Cameras resected just before this solve (resect.py).
+    # Cameras resected just before this solve (resect.py), and the resection's wall seconds (not in wall_s).
     resected: int = 0
+    resect_wall_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -369,7 +370,9 @@ class CalibrationEngine:
         # a spaced 600 stepped 0.10-0.34 m between solves 20 s apart to the end (their sample's noise,
         # seed 0), so two of them never agreed, while the end solve over all ended 0.011-0.019 m off.
         whole = final or (s.bundle_next_whole and self._last_solve is not None)
+        t_resect = time.perf_counter()
         resected = self.resect_cameras(time_s) if s.resect and self._last_solve is not None else []
+        resect_wall_s = time.perf_counter() - t_resect
         stats = None
         for _ in range(rounds):
             items = self.reassociated()
@@ -377,8 +380,8 @@ class CalibrationEngine:
             if len(hyps) < s.min_queued:
                 break
             stats = self._commit(time_s, *self._solve_bundle(time_s, hyps, self.T_world_camera, final))
-        if stats is not None and resected:
-            stats = replace(stats, resected=len(resected))
+        if stats is not None and (resected or resect_wall_s > 1e-3):
+            stats = replace(stats, resected=len(resected), resect_wall_s=resect_wall_s)
             self.bundles[-1] = stats
         return stats
 

@@ -186,6 +186,7 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
             "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0,
             "resections": float(len(e.resections)),
+            "resect_s": float(np.mean([b.resect_wall_s for b in e.bundles])) if e.bundles else float("nan"),
             "sigma_max_m": float(e.sigma()[0].max()), "sigma_max_deg": float(e.sigma()[1].max()),
             "trace": trace, "solves": solves}  # type: ignore[dict-item]
 
@@ -368,7 +369,8 @@ def main(args: argparse.Namespace) -> int:
                          f"actual/claimed {r['sigma0']:.2f}), "
                          f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m (stopped there: "
                          f"{r['pos_stopped_m']:.3f} m / {r['rot_stopped_deg']:.2f}°), "
-                         f"mixed {100 * r['mixed_rate']:.1f} %, {r['resections']:.0f} resections, "
+                         f"mixed {100 * r['mixed_rate']:.1f} %, {r['resections']:.0f} resections "
+                         f"({r['resect_s']:.1f} s per solve), "
                          f"cycle {r['cycle_s']:.3f} s, final max σ "
                          f"{r['sigma_max_m']:.3f} m / {r['sigma_max_deg']:.2f}°; solves (t: step from the previous, "
                          f"σ) " + ", ".join(f"{v[0]:.0f} s: {v[1]:.3f} m {v[2]:.2f}° σ {v[3]:.3f} m {v[4]:.2f}°"
@@ -407,7 +409,8 @@ def main(args: argparse.Namespace) -> int:
         "cases": {f"{n}p_{pm:.2f}m_{rd:.0f}deg": _stats(rs, ("pos_err_m", "rot_err_deg", "converge_s",
                                                               "pos_at_converge_m", "rot_at_converge_deg",
                                                               "pos_stopped_m", "rot_stopped_deg",
-                                                              "cycle_s", "bundle_s", "mixed_rate"))
+                                                              "cycle_s", "bundle_s", "mixed_rate",
+                                                              "resections", "resect_s"))
                   for (n, pm, rd), rs in results.items()},
         "shelf": _stats(shelf, ("reproj_px_official", "reproj_px_ours", "reproj_px_initial", "pos_err_m",
                                 "rot_err_deg")) if shelf else None,
