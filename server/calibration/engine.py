@@ -44,7 +44,7 @@ from server.calibration.hypotheses import (
     select_spaced,
 )
 from server.calibration.lie import angle_deg, invert, se3_log
-from server.calibration.optimise import solve_cycle, stack_observations
+from server.calibration.optimise import solve_cycle
 from server.calibration.refine import (
     PROCESS_SIGMA_DEG,
     PROCESS_SIGMA_M,
@@ -54,15 +54,7 @@ from server.calibration.refine import (
     match_initial_scale,
     pose_covariance,
 )
-from server.calibration.resect import (
-    candidate_pairs,
-    inlier_detections,
-    more_inliers,
-    pair_errors,
-    persons_without,
-    plausible,
-    resect,
-)
+from server.calibration.resect import resect_rig
 from server.fusion.types import Frameset
 
 # A gap between two consecutive framesets counts towards a periodic solve up to this much capture
@@ -332,11 +324,20 @@ class CalibrationEngine:
     def reassociated(self, T_world_camera: NDArray[np.float64] | None = None) -> list[Hypothesis]:
         """The archived frames' hypotheses, associated afresh under T_world_camera (C, 4, 4; default:
         the current estimate)."""
+        return self.reassociated_frames(T_world_camera)[0]
+
+    def reassociated_frames(
+        self, T_world_camera: NDArray[np.float64] | None = None,
+    ) -> tuple[list[Hypothesis], NDArray[np.int64]]:
+        """reassociated(), with the index into frame_archive of each hypothesis' frame (H,)."""
         T = self.T_world_camera if T_world_camera is None else T_world_camera
-        out = []
-        for det in self.frame_archive:
-            out.extend(make_hypotheses(det, associate(det, T, self.settings), T))
-        return out
+        out: list[Hypothesis] = []
+        frame: list[int] = []
+        for f, det in enumerate(self.frame_archive):
+            found = make_hypotheses(det, associate(det, T, self.settings), T)
+            out.extend(found)
+            frame.extend([f] * len(found))
+        return out, np.asarray(frame, dtype=np.int64)
 
     # bundle adjustment -------------------------------------------------------------------------
     def bundle(self, time_s: float, final: bool = False) -> BundleStats | None:
@@ -371,11 +372,17 @@ class CalibrationEngine:
         # seed 0), so two of them never agreed, while the end solve over all ended 0.011-0.019 m off.
         whole = final or (s.bundle_next_whole and self._last_solve is not None)
         t_resect = time.perf_counter()
-        resected = self.resect_cameras(time_s) if s.resect and self._last_solve is not None else []
+        associated: list[Hypothesis] | None = None  # the first round's, when resection leaves the poses
+        resected: list[ResectionStats] = []
+        if s.resect and self._last_solve is not None:
+            associated, frame_of = self.reassociated_frames()
+            resected = self.resect_cameras(time_s, associated, frame_of)
+            if resected:
+                associated = None
         resect_wall_s = time.perf_counter() - t_resect
         stats = None
-        for _ in range(rounds):
-            items = self.reassociated()
+        for r in range(rounds):
+            items = associated if r == 0 and associated is not None else self.reassociated()
             hyps = items[-s.final_bundle_hypotheses:] if whole else self._spaced(items, s.bundle_hypotheses)
             if len(hyps) < s.min_queued:
                 break
@@ -385,51 +392,27 @@ class CalibrationEngine:
             self.bundles[-1] = stats
         return stats
 
-    def resect_cameras(self, time_s: float) -> list[ResectionStats]:
-        """Resection (resect.py) of every camera but the reference against the archived frames'
-        persons, triangulated under the current estimate by the cameras the previous periodic solve
-        solved; a camera takes its resected pose where it explains clearly more of its detections
-        (resect.more_inliers), and restarts its filter from the initial σ."""
+    def resect_cameras(
+        self, time_s: float, hyps: list[Hypothesis], frame_of: NDArray[np.int64],
+    ) -> list[ResectionStats]:
+        """Resection (resect.resect_rig) of every camera but the reference against the archived frames'
+        persons (hyps, associated under the current estimate, frame_of (H,) their frames), triangulated by
+        the cameras the previous periodic solve solved; a camera moved so restarts its filter from the
+        initial σ."""
         s = self.settings
-        if self._last_solve is None or not self.frame_archive:
+        if self._last_solve is None or not hyps:
             return []
         trusted = self._last_solve[1].copy()
         trusted[self.ref_index] = True
-        if trusted.sum() < 2:
-            return []
-        T = self.T_world_camera
-        frames = list(self.frame_archive)
-        hyps: list[Hypothesis] = []
-        person_frame: list[int] = []
-        for f, det in enumerate(frames):
-            found = make_hypotheses(det, associate(det, T, s), T)
-            hyps.extend(found)
-            person_frame.extend([f] * len(found))
-        if not hyps:
-            return []
-        obs = stack_observations(hyps, len(self.camera_ids))
-        frame_of = np.asarray(person_frame, dtype=np.int64)
+        found = resect_rig(list(self.frame_archive), hyps, frame_of, self.T_world_camera, self.T_initial, trusted,
+                           self.ref_index, self.focal_px, s, self._resect_rng)
         out = []
-        T_new = T.copy()
-        for c in range(len(self.camera_ids)):
-            if c == self.ref_index:
-                continue
-            xyz = persons_without(obs.xn, obs.conf, T, trusted, c, self.focal_px, s.resect_gate_px)
-            pairs = candidate_pairs(xyz, frame_of, frames, c)
-            if pairs.n == 0:
-                continue
-            gate_n = s.resect_gate_px / self.focal_px[c]
-            current = inlier_detections(pair_errors(T[c], pairs), pairs.detection, gate_n)
-            res = resect(pairs, gate_n, self._resect_rng)
-            if res is None or not more_inliers(res.inliers, current, s.resect_min_inliers, s.resect_factor):
-                continue
-            if not plausible(res.T_world_camera, self.T_initial[c], s.resect_max_from_initial_m,
-                             s.resect_max_from_initial_deg):
-                continue
-            step_m, step_deg = largest_step(T[c:c + 1], res.T_world_camera[None])
+        T_new = self.T_world_camera.copy()
+        for c, before, res in found:
+            step_m, step_deg = largest_step(T_new[c:c + 1], res.T_world_camera[None])
+            out.append(ResectionStats(time_s, self.camera_ids[c], before, res.inliers, step_m, step_deg))
             T_new[c] = res.T_world_camera
             self.P[c] = pose_covariance(s.initial_sigma_m, s.initial_sigma_deg)
-            out.append(ResectionStats(time_s, self.camera_ids[c], current, res.inliers, step_m, step_deg))
         self.T_world_camera = T_new
         self.resections.extend(out)
         return out

@@ -20,7 +20,7 @@ current one does (more_inliers), so a camera the solves placed well is left as i
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -28,17 +28,31 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from server.calibration.config import CalibrationSettings
 from server.calibration.filter import CalibrationDetections
+from server.calibration.hypotheses import Hypothesis
 from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
 from server.calibration.lie import invert
+from server.calibration.optimise import stack_observations
 
-# A pair needs this many joints seen in both (3D person and detection) to count.
+# A pair needs this many joints seen in both (3D person and detection) to count: a third of the 17,
+# enough that the median over them is not one limb's.
 MIN_PAIR_JOINTS: Final = 6
-# RANSAC: samples of SAMPLE_PAIRS pairs (from different frames); scoring uses at most SCORE_PAIRS
-# pairs drawn once, the refinement and the final count all of them.
+# Joints nearer than this (m, along the optical axis) are behind the camera for the resection.
+MIN_DEPTH_M: Final = 0.05
+# RANSAC: samples of SAMPLE_PAIRS pairs from as many frames (one skeleton alone is nearly planar; three
+# persons at three places fix the pose well); SAMPLES of them draw an all-right sample with
+# probability 1 − (1 − H⁻³)^SAMPLES: > 99.99 % up to H = 3 persons per frame, 26 % with 10 (there the
+# frame weighting, the refinement's growth and the next solve's new try carry it); scoring on at most SCORE_DETECTIONS
+# detections keeps a sample's cost bounded in a crowded archive (the refinement counts all).
 SAMPLE_PAIRS: Final = 3
 SAMPLES: Final = 300
-SCORE_PAIRS: Final = 800
+SCORE_DETECTIONS: Final = 400
+# The refinement: at most REFINE_PASSES rounds of LM over the inliers' joints within REFINE_JOINT_GATE
+# × the pair gate (a review's probe: with 10 persons in view, two rounds left 0.67 m errors that ten
+# rounds took to 0.000 m in 4 of 5 seeds).
+REFINE_PASSES: Final = 10
+REFINE_JOINT_GATE: Final = 2.0
 
 
 @dataclass(frozen=True)
@@ -67,16 +81,22 @@ class Resection:
     inliers: int
 
 
+def joint_errors(T_world_camera: NDArray[np.float64], pairs: Pairs) -> NDArray[np.float64]:
+    """Reprojection error (N, 17) of every pair's joints (normalised units) under the camera pose
+    T_world_camera (4, 4); NaN where a joint is not valid or not in front of the camera."""
+    T_camera_world = invert(T_world_camera[None])[0]
+    xyz_camera_m = pairs.xyz_world_m @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]  # (N, 17, 3)
+    front = pairs.valid & (xyz_camera_m[..., 2] > MIN_DEPTH_M)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(xyz_camera_m[..., :2] / xyz_camera_m[..., 2:3] - pairs.xn, axis=-1)
+    return np.where(front, err, np.nan)
+
+
 def pair_errors(T_world_camera: NDArray[np.float64], pairs: Pairs) -> NDArray[np.float64]:
     """Median joint reprojection error (N,) of each pair (normalised units) under the camera pose
     T_world_camera (4, 4); inf where fewer than MIN_PAIR_JOINTS joints are valid and in front."""
-    T_cw = invert(T_world_camera[None])[0]
-    pc = pairs.xyz_world_m @ T_cw[:3, :3].T + T_cw[:3, 3]  # (N, 17, 3)
-    front = pairs.valid & (pc[..., 2] > 0.05)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.linalg.norm(pc[..., :2] / pc[..., 2:3] - pairs.xn, axis=-1)
-    err = np.where(front, err, np.nan)
-    enough = front.sum(axis=1) >= MIN_PAIR_JOINTS
+    err = joint_errors(T_world_camera, pairs)
+    enough = np.isfinite(err).sum(axis=1) >= MIN_PAIR_JOINTS
     med = np.full(pairs.n, np.inf)
     if np.any(enough):
         med[enough] = np.nanmedian(err[enough], axis=1)
@@ -102,42 +122,63 @@ def best_pairs(errors: NDArray[np.float64], detection: NDArray[np.int64], gate_n
 def solve_pnp(
     xyz_world_m: NDArray[np.float64], xn: NDArray[np.float64], T_guess: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64] | None:
-    """T_world_camera (4, 4) from M ≥ 4 points (M, 3) and their normalised images (M, 2): SQPnP, or
-    Levenberg–Marquardt from T_guess when one is given; None when OpenCV finds nothing."""
+    """T_world_camera (4, 4) from M points (M, 3) and their normalised images (M, 2): SQPnP, or
+    Levenberg–Marquardt from T_guess when one is given; None when OpenCV finds nothing or refuses
+    the points (fewer than 4, coincident or collinear ones raise in SQPnP)."""
+    if xyz_world_m.shape[0] < 4 or not (np.all(np.isfinite(xyz_world_m)) and np.all(np.isfinite(xn))):
+        return None
     obj = np.ascontiguousarray(xyz_world_m, dtype=np.float64)
     img = np.ascontiguousarray(xn, dtype=np.float64)
     K = np.eye(3)
-    if T_guess is None:
-        ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
-        if not ok:
-            return None
-    else:
-        T_cw = invert(T_guess[None])[0]
-        rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, T_cw[:3, 3].reshape(3, 1).copy())
-    R, _ = cv2.Rodrigues(rvec)
-    T_cw = np.eye(4)
-    T_cw[:3, :3], T_cw[:3, 3] = R, np.ravel(tvec)
-    if not np.all(np.isfinite(T_cw)):
+    try:
+        if T_guess is None:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok:
+                return None
+        else:
+            T_camera_world = invert(T_guess[None])[0]
+            rvec, _ = cv2.Rodrigues(T_camera_world[:3, :3])
+            rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, T_camera_world[:3, 3].reshape(3, 1).copy())
+        R, _ = cv2.Rodrigues(rvec)
+    except cv2.error:
         return None
-    return invert(T_cw[None])[0]
+    T_camera_world = np.eye(4)
+    T_camera_world[:3, :3], T_camera_world[:3, 3] = R, np.ravel(tvec)
+    if not np.all(np.isfinite(T_camera_world)):
+        return None
+    return invert(T_camera_world[None])[0]
 
 
-def resect(pairs: Pairs, gate_n: float, rng: np.random.Generator, samples: int = SAMPLES) -> Resection | None:
+def resect(
+    pairs: Pairs, gate_n: float, rng: np.random.Generator, samples: int = SAMPLES,
+    accept: Callable[[NDArray[np.float64]], bool] | None = None,
+) -> Resection | None:
     """The camera pose that brings the most of its detections within gate_n of a person (RANSAC over
-    pairs, see the module docstring); None without enough pairs in enough frames."""
+    pairs, see the module docstring), among the poses `accept` allows (default: any); None without
+    enough pairs in enough frames, or without an accepted pose.
+
+    A sample's pairs are drawn with weight 1 / (pairs of their frame): every frame alike, and within
+    a frame of H persons the right pair of a detection is one of H. Poses are scored on at most
+    SCORE_DETECTIONS detections (with all their pairs); the best is refined over its inliers until
+    their count stops growing (at most REFINE_PASSES), on the joints within REFINE_JOINT_GATE × gate_n
+    only, so that one limb given to the wrong person does not pull the pose."""
     usable = np.flatnonzero(pairs.valid.sum(axis=1) >= MIN_PAIR_JOINTS)
     if usable.size < SAMPLE_PAIRS or np.unique(pairs.frame[usable]).size < SAMPLE_PAIRS:
         return None
-    score = usable if usable.size <= SCORE_PAIRS else rng.choice(usable, SCORE_PAIRS, replace=False)
-    score_pairs = _subset(pairs, score)
+    _, inverse, per_frame = np.unique(pairs.frame[usable], return_inverse=True, return_counts=True)
+    weight = 1.0 / per_frame[inverse]
+    weight /= weight.sum()
+    detections = np.unique(pairs.detection[usable])
+    if detections.size > SCORE_DETECTIONS:
+        detections = rng.choice(detections, SCORE_DETECTIONS, replace=False)
+    score_pairs = _subset(pairs, usable[np.isin(pairs.detection[usable], detections)])
     best_T, best = None, -1
     for _ in range(samples):
-        pick = rng.choice(usable, SAMPLE_PAIRS, replace=False)
+        pick = rng.choice(usable, SAMPLE_PAIRS, replace=False, p=weight)
         if np.unique(pairs.frame[pick]).size < SAMPLE_PAIRS:
             continue
         T = solve_pnp(*_points(pairs, pick))
-        if T is None:
+        if T is None or (accept is not None and not accept(T)):
             continue
         n = inlier_detections(pair_errors(T, score_pairs), score_pairs.detection, gate_n)
         if n > best:
@@ -145,15 +186,19 @@ def resect(pairs: Pairs, gate_n: float, rng: np.random.Generator, samples: int =
     if best_T is None:
         return None
     T = best_T
-    for _ in range(2):  # refine over the inliers (a detection's best pair only), recount
+    count = inlier_detections(pair_errors(T, pairs), pairs.detection, gate_n)
+    for _ in range(REFINE_PASSES):
         inl = best_pairs(pair_errors(T, pairs), pairs.detection, gate_n)
-        if inl.size < SAMPLE_PAIRS:
+        refined = solve_pnp(*_points(pairs, inl, T, REFINE_JOINT_GATE * gate_n), T_guess=T)
+        if refined is None or (accept is not None and not accept(refined)):
             break
-        refined = solve_pnp(*_points(pairs, inl), T_guess=T)
-        if refined is None:
+        n = inlier_detections(pair_errors(refined, pairs), pairs.detection, gate_n)
+        if n < count:
             break
-        T = refined
-    return Resection(T, inlier_detections(pair_errors(T, pairs), pairs.detection, gate_n))
+        T, grew, count = refined, n > count, n
+        if not grew:
+            break
+    return Resection(T, count)
 
 
 def more_inliers(found: int, current: int, min_inliers: int, factor: float) -> bool:
@@ -176,9 +221,18 @@ def _subset(pairs: Pairs, idx: NDArray[np.int64]) -> Pairs:
     return Pairs(pairs.xyz_world_m[idx], pairs.xn[idx], pairs.valid[idx], pairs.detection[idx], pairs.frame[idx])
 
 
-def _points(pairs: Pairs, idx: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    v = pairs.valid[idx]
-    return pairs.xyz_world_m[idx][v], pairs.xn[idx][v]
+def _points(
+    pairs: Pairs, idx: NDArray[np.int64], T_world_camera: NDArray[np.float64] | None = None,
+    joint_gate_n: float = np.inf,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The valid joints of the pairs idx as PnP points (M, 3) and images (M, 2); with a pose, only
+    those in front of it within joint_gate_n."""
+    sub = _subset(pairs, idx)
+    v = sub.valid
+    if T_world_camera is not None:
+        with np.errstate(invalid="ignore"):
+            v = v & (joint_errors(T_world_camera, sub) < joint_gate_n)
+    return sub.xyz_world_m[v], sub.xn[v]
 
 
 def persons_without(
@@ -227,3 +281,38 @@ def candidate_pairs(
                      np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
     return Pairs(np.concatenate(X), np.concatenate(x), np.concatenate(v), np.concatenate(d).astype(np.int64),
                  np.concatenate(fr).astype(np.int64))
+
+
+def resect_rig(
+    frames: Sequence[CalibrationDetections], hyps: Sequence[Hypothesis], person_frame: NDArray[np.int64],
+    T_world_camera: NDArray[np.float64], T_initial: NDArray[np.float64], trusted: NDArray[np.bool_],
+    ref_index: int, focal_px: NDArray[np.float64], settings: CalibrationSettings, rng: np.random.Generator,
+) -> list[tuple[int, int, Resection]]:
+    """Every camera but the reference (ref_index) resected against the persons of hyps (person_frame
+    (H,) their index into frames) triangulated under T_world_camera (C, 4, 4) by the trusted cameras
+    (C,) other than it: (camera, detections its current pose explains, the resection) for those whose
+    resection explains clearly more (more_inliers) and lies near their guess T_initial (C, 4, 4;
+    plausible). Nothing when fewer than 2 cameras are trusted."""
+    s = settings
+    if trusted.sum() < 2 or not hyps:
+        return []
+    obs = stack_observations(hyps, T_world_camera.shape[0])
+    out = []
+    for c in range(T_world_camera.shape[0]):
+        if c == ref_index:
+            continue
+        xyz = persons_without(obs.xn, obs.conf, T_world_camera, trusted, c, focal_px, s.resect_gate_px)
+        pairs = candidate_pairs(xyz, person_frame, frames, c)
+        if pairs.n == 0:
+            continue
+        gate_n = s.resect_gate_px / focal_px[c]
+        current = inlier_detections(pair_errors(T_world_camera[c], pairs), pairs.detection, gate_n)
+        T0 = T_initial[c]
+
+        def near_guess(T: NDArray[np.float64], T0: NDArray[np.float64] = T0) -> bool:
+            return plausible(T, T0, s.resect_max_from_initial_m, s.resect_max_from_initial_deg)
+
+        res = resect(pairs, gate_n, rng, accept=near_guess)
+        if res is not None and more_inliers(res.inliers, current, s.resect_min_inliers, s.resect_factor):
+            out.append((c, current, res))
+    return out

@@ -186,7 +186,8 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
             "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0,
             "resections": float(len(e.resections)),
-            "resect_s": float(np.mean([b.resect_wall_s for b in e.bundles])) if e.bundles else float("nan"),
+            # over the solves that resected first (every periodic one after the first, the end solve)
+            "resect_s": float(np.mean([b.resect_wall_s for b in e.bundles[1:]])) if e.bundles[1:] else float("nan"),
             "sigma_max_m": float(e.sigma()[0].max()), "sigma_max_deg": float(e.sigma()[1].max()),
             "trace": trace, "solves": solves}  # type: ignore[dict-item]
 

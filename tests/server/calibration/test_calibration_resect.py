@@ -11,12 +11,14 @@ from server.calibration.lie import angle_deg, invert, so3_exp
 from server.calibration.refine import rigid_alignment_errors, umeyama
 from server.calibration.resect import (
     Pairs,
+    best_pairs,
     candidate_pairs,
     more_inliers,
     pair_errors,
     persons_without,
     plausible,
     resect,
+    solve_pnp,
 )
 from server.calibration.run import CalibrationRun
 from smartedge.bench.calib import perturb
@@ -75,10 +77,32 @@ def test_resection_finds_the_pose_among_wrong_pairs(world: World) -> None:
     assert found.inliers == np.unique(pairs.detection[np.isfinite(errors)]).size > 0.5 * n_det
 
 
-def test_resection_needs_pairs_from_enough_frames() -> None:
-    one = Pairs(np.zeros((2, 17, 3)), np.zeros((2, 17, 2)), np.ones((2, 17), dtype=bool), np.arange(2),
-                np.zeros(2, dtype=np.int64))
-    assert resect(one, 0.01, np.random.default_rng(0)) is None
+def test_resection_needs_pairs_from_enough_frames(world: World) -> None:
+    pairs, _ = _two_person_pairs(world, "cam_5", 20.0)
+    two_frames = np.flatnonzero(pairs.frame < 2)  # 8 usable pairs, 2 frames: no sample of 3 frames
+    sub = Pairs(pairs.xyz_world_m[two_frames], pairs.xn[two_frames], pairs.valid[two_frames],
+                pairs.detection[two_frames], pairs.frame[two_frames])
+    assert sub.n == 8 and resect(sub, 0.012, np.random.default_rng(0)) is None
+
+
+def test_resection_only_returns_poses_it_may_accept(world: World) -> None:
+    pairs, _ = _two_person_pairs(world, "cam_5", 20.0)
+    assert resect(pairs, 0.012, np.random.default_rng(0), accept=lambda T: False) is None
+
+
+def test_best_pairs_keep_one_person_per_detection() -> None:
+    errors = np.array([0.5, 0.2, 3.0, 0.1, np.inf])
+    detection = np.array([0, 0, 1, 2, 2])
+    assert best_pairs(errors, detection, 1.0).tolist() == [1, 3]  # detection 1: none within the gate
+
+
+def test_pnp_refuses_degenerate_points_instead_of_raising() -> None:
+    line = np.stack([np.linspace(0, 1, 6), np.zeros(6), np.full(6, 3.0)], axis=1)  # collinear
+    assert solve_pnp(line, line[:, :2] / line[:, 2:]) is None
+    assert solve_pnp(line[:3], line[:3, :2]) is None  # fewer than 4
+    bad = line.copy()
+    bad[0, 0] = np.nan
+    assert solve_pnp(bad, np.zeros((6, 2))) is None
 
 
 def test_adoption_needs_enough_and_clearly_more_detections_and_a_plausible_pose() -> None:
@@ -99,12 +123,17 @@ def test_persons_are_triangulated_without_the_camera_and_mixed_ones_dropped(worl
     conf = np.ones(xn.shape[:3])
     focal = np.full(len(ids), 1000.0)
     trusted = np.ones(len(ids), dtype=bool)
-    xyz = persons_without(xn, conf, T, trusted, 0, focal, 12.0)
-    np.testing.assert_allclose(xyz, joints, atol=1e-6)
+    own_view_wrong = xn.copy()
+    own_view_wrong[:, 0] += 0.2  # the resected camera's own views do not take part
+    np.testing.assert_allclose(persons_without(own_view_wrong, conf, T, trusted, 0, focal, 12.0), joints, atol=1e-6)
     mixed = xn.copy()
     mixed[0, 1] = xn[1, 1]  # camera 1's view of person 0 is person 1's detection
     xyz = persons_without(mixed, conf, T, trusted, 0, focal, 12.0)
     assert np.all(np.isnan(xyz[0])) and np.all(np.isfinite(xyz[1]))
+    # ... unless camera 1 is not trusted: then its views do not take part either.
+    untrusted = trusted.copy()
+    untrusted[1] = False
+    np.testing.assert_allclose(persons_without(mixed, conf, T, untrusted, 0, focal, 12.0), joints, atol=1e-6)
 
 
 def test_candidate_pairs_pair_every_person_of_a_frame_with_every_detection_of_the_camera() -> None:
@@ -115,11 +144,17 @@ def test_candidate_pairs_pair_every_person_of_a_frame_with_every_detection_of_th
         return CalibrationDetections(0.0, np.array(cameras), np.zeros((n, 17, 2)), np.ones((n, 17)),
                                      np.zeros((n, 17, 2, 2)), -np.ones(n, dtype=np.int64))
 
-    frames = [det([0, 1, 1]), det([0, 2])]
-    xyz = np.zeros((3, 17, 3))
-    pairs = candidate_pairs(xyz, np.array([0, 0, 1]), frames, 1)
-    assert pairs.n == 4  # frame 0: 2 persons × 2 detections of camera 1; frame 1: none
-    assert sorted(set(pairs.detection.tolist())) == [1, 2] and set(pairs.frame.tolist()) == {0}
+    frames = [det([0, 1, 1]), det([0, 2]), det([1, 0])]
+    xyz = np.arange(4, dtype=float)[:, None, None] * np.ones((4, 17, 3))  # person p at (p, p, p)
+    xyz[3] = np.nan  # not usable (dropped by persons_without)
+    pairs = candidate_pairs(xyz, np.array([0, 0, 1, 2]), frames, 1)
+    # frame 0: persons 0, 1 × detections 1, 2 of camera 1; frame 1: no detection of it; frame 2: its
+    # detection (row 0, id 3 + 2 + 0 = 5) but person 3 is not usable.
+    assert pairs.n == 4 and set(pairs.frame.tolist()) == {0}
+    assert sorted(zip(pairs.xyz_world_m[:, 0, 0].tolist(), pairs.detection.tolist(), strict=True)) == [
+        (0.0, 1), (0.0, 2), (1.0, 1), (1.0, 2)]
+    pairs = candidate_pairs(np.zeros((4, 17, 3)), np.array([0, 0, 1, 2]), frames, 1)
+    assert sorted(pairs.detection.tolist()) == [1, 1, 2, 2, 5]  # ids count the rows of earlier frames
 
 
 def test_a_camera_the_association_cannot_reach_is_resected_to_its_pose(world: World) -> None:
@@ -139,10 +174,11 @@ def test_a_camera_the_association_cannot_reach_is_resected_to_its_pose(world: Wo
         run.process(perfect_frameset(world, ids, f, RATE_HZ))
         if engine.resections:
             break
-    assert engine.bundles and engine.bundles[0].solved < len(ids)  # the first solve left it out
     assert [r.camera_id for r in engine.resections] == [far]
     r = engine.resections[0]
+    # Its guess explained none of its detections, and no solve had moved it from there.
     assert r.inliers_before == 0 and r.inliers_after >= settings.resect_min_inliers
+    assert r.moved_deg > 20.0
     # Exact keypoints: the rig is right up to the scale the guess sets (refine.match_initial_scale), and
     # the resected camera with it.
     truth = np.stack([T_true[i] for i in engine.camera_ids])
@@ -157,15 +193,45 @@ def test_a_camera_the_association_cannot_reach_is_resected_to_its_pose(world: Wo
     assert sum(cam.resections for cam in run.state().cameras) == 1
 
 
-def test_resection_off_leaves_the_camera_where_it_was(world: World) -> None:
+
+
+def _far_camera_engine(world: World, **settings: float) -> CalibrationEngine:
+    """Engine over SEEN from the truth with cam_5 25° / 0.6 m off, fed 12 s of exact keypoints."""
     ids = list(SEEN)
-    T_true = {c: world.cameras[c].T_world_camera for c in ids}
-    T0 = dict(T_true)
-    T0["cam_5"] = offset_pose(T_true["cam_5"], 0.6, 25.0)
-    settings = CalibrationSettings(min_queued=10, hypotheses_per_cycle=10, bundle_every_s=6.0, bundle_next_s=4.0,
-                                   bundle_min_factors=50, seed=1, resect=False)
-    engine = CalibrationEngine({c: world.cameras[c].model for c in ids}, T0, settings, "cam_11")
+    T0 = {c: world.cameras[c].T_world_camera for c in ids}
+    T0["cam_5"] = offset_pose(T0["cam_5"], 0.6, 25.0)
+    quick = dict(min_queued=10, hypotheses_per_cycle=10, bundle_every_s=6.0, bundle_next_s=4.0, bundle_min_factors=50,
+                 seed=1)
+    engine = CalibrationEngine({c: world.cameras[c].model for c in ids}, T0,
+                               CalibrationSettings(**{**quick, **settings}), "cam_11")
     for f in range(int(12 * RATE_HZ)):
         engine.add_frameset(perfect_frameset(world, ids, f, RATE_HZ))
-    assert len(engine.bundles) >= 2 and not engine.resections
-    np.testing.assert_allclose(engine.T_world_camera[engine.camera_ids.index("cam_5")], T0["cam_5"])
+    return engine
+
+
+def test_resection_off_or_too_far_from_the_guess_leaves_the_camera_where_it_was(world: World) -> None:
+    for settings in ({"resect": False}, {"resect_max_from_initial_deg": 10.0}):
+        engine = _far_camera_engine(world, **settings)
+        assert len(engine.bundles) >= 2 and not engine.resections
+        c = engine.camera_ids.index("cam_5")
+        np.testing.assert_allclose(engine.T_world_camera[c], offset_pose(world.cameras["cam_5"].T_world_camera,
+                                                                          0.6, 25.0))
+
+
+def test_a_good_rig_with_noisy_keypoints_is_left_to_the_solves(world: World) -> None:
+    """Simulated detector noise, a 0.05 m / 2° guess, solves from 16 s every 6 s: association reaches
+    every camera, and no resection explains 1.5× more than the solves' poses do. (With the first solve
+    at 8 s, 40 framesets, that solve put a camera 1.8 m off, and its resection rightly moved it back.)"""
+    from edge_client.perception.topdown import TopDownPerception
+    from smartedge.bench.calib import sim_frameset
+
+    ids = list(SEEN)
+    T0 = perturb({c: world.cameras[c].T_world_camera for c in ids}, "cam_11", 0.05, 2.0, np.random.default_rng(0))
+    settings = CalibrationSettings(min_queued=20, hypotheses_per_cycle=20, bundle_every_s=16.0, bundle_next_s=6.0,
+                                   bundle_min_factors=50, seed=1)
+    engine = CalibrationEngine({c: world.cameras[c].model for c in ids}, T0, settings, "cam_11")
+    perception = TopDownPerception()
+    for f in range(int(36 * RATE_HZ)):
+        engine.add_frameset(sim_frameset(world, perception, ids, f, RATE_HZ))
+    assert len(engine.bundles) >= 3
+    assert not engine.resections
