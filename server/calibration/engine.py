@@ -12,7 +12,9 @@ one graph over the archive — a few of every cycle's filtered framesets, associ
 estimate of the solve — first after `bundle_every_s`, then every `bundle_next_s` (of watched time:
 watched_step_s) over the whole archive, and at the end, and restarts the filters from its result
 (its marginals scaled by the solve's variance of unit weight). The end solve is the run's result
-(CalibrationRun calls finish() when the run finishes, converges or is stopped).
+(CalibrationRun calls finish() when the run finishes, converges or is stopped). Before every solve but
+the first, a camera whose guess is too far off for association to reach it is placed by resection
+(resect.py) against the persons the cameras the previous solve solved see.
 
 Convergence (`converged_at_s`) is decided on the periodic solves, not on the online estimate: each
 solve moves the cameras in a step, so the online estimate never stays still for long, while two
@@ -102,7 +104,8 @@ class BundleStats:
     solved: int = 0
     since_previous_m: float = float("nan")
     since_previous_deg: float = float("nan")
-    # Cameras resected just before this solve (resect.py), and the resection's wall seconds (not in wall_s).
+    # Cameras resected just before this solve (resect.py), and the wall seconds of the association and
+    # resection before it (not in wall_s; the first round reuses that association when no camera moved).
     resected: int = 0
     resect_wall_s: float = 0.0
 
