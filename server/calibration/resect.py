@@ -32,7 +32,7 @@ from server.calibration.config import CalibrationSettings
 from server.calibration.filter import CalibrationDetections
 from server.calibration.hypotheses import Hypothesis
 from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
-from server.calibration.lie import invert
+from server.calibration.lie import angle_deg, invert
 from server.calibration.optimise import stack_observations
 
 # A pair needs this many joints seen in both (3D person and detection) to count: a third of the 17,
@@ -213,8 +213,7 @@ def plausible(T_found: NDArray[np.float64], T_initial: NDArray[np.float64], max_
     detections too (simulated lab, 0.50 m / 20°, seed 2: a camera resected 6.9 m / 78° from its
     guess on 44 detections; the next solve's resection, 128 detections, put it back)."""
     d = invert(T_initial[None])[0] @ T_found
-    cos = np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    return bool(np.linalg.norm(d[:3, 3]) <= max_m and np.degrees(np.arccos(cos)) <= max_deg)
+    return bool(np.linalg.norm(d[:3, 3]) <= max_m and angle_deg(d[None, :3, :3])[0] <= max_deg)
 
 
 def _subset(pairs: Pairs, idx: NDArray[np.int64]) -> Pairs:
