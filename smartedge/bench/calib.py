@@ -10,8 +10,9 @@ the true error is also taken when the convergence test fires (`pos_at_converge_m
 solve's), with the end solve of a copy of the run then (`pos_stopped_m`: what a run with auto_stop
 returns; --no-stop-solve skips it), while the run itself goes on to the end. Runs go seed by seed
 across the cases and each row prints as its run ends. The issue's full protocol is
-`--duration 180 --seeds 10 --persons 1 2 --large-init` (split over processes with --seed-start);
-the default is shorter to fit a shared 2-core machine. Note the floor the protocol sets: the scale
+`--duration 180 --seeds 10 --persons 1 2 --large-init` (`--jobs 2` runs two at once, one process
+each; rows print as runs end, the table and the JSON come in protocol order); the default is
+shorter to fit a shared 2-core machine. Note the floor the protocol sets: the scale
 is the one that best matches the perturbed guess (refine.match_initial_scale), which alone costs
 ≈ 0.024 m (0.25 m guesses) and ≈ 0.048 m (0.50 m guesses) of mean position error over seeds 0–9,
 with the shape exact.
@@ -36,7 +37,7 @@ import argparse
 import copy
 import json
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -81,6 +82,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shelf-passes", type=int, default=SHELF_PASSES,
                         help="replays of Shelf frames 300-450 (each 6 s of capture time, 12 cycles)")
     parser.add_argument("--no-sim", action="store_true", help="skip the simulated lab (with --shelf)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="runs at once, one process each (the issue's protocol: --jobs 2 on 2 cores)")
 
 
 def perturb(T_true: Mapping[str, NDArray[np.float64]], reference: str | None, pos_m: float, rot_deg: float,
@@ -334,6 +337,30 @@ def _fmt(value: float | None, spec: str) -> str:
     return "—" if value is None else format(value, spec)
 
 
+def _shelf_row(seed: int, r: Mapping[str, float]) -> tuple[str, str]:
+    return (f"  shelf seed {seed}",
+            f"reproj {r['reproj_px_ours']:.2f} px ours vs {r['reproj_px_official']:.2f} official "
+            f"({r['reproj_px_initial']:.2f} initial), pos {r['pos_err_m']:.3f} m / rot "
+            f"{r['rot_err_deg']:.2f}° vs official (from {r['init_pos_m']:.3f} / {r['init_rot_deg']:.2f})")
+
+
+def _case_row(key: tuple[int, float, float], seed: int, r: Mapping) -> tuple[str, str]:
+    n, pm, rd = key
+    return (f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
+            f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}° "
+            f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
+            f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
+            f"actual/claimed {r['sigma0']:.2f}), "
+            f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m (stopped there: "
+            f"{r['pos_stopped_m']:.3f} m / {r['rot_stopped_deg']:.2f}°), "
+            f"mixed {100 * r['mixed_rate']:.1f} %, {r['resections']:.0f} resections "
+            f"({r['resect_s']:.1f} s per solve), "
+            f"cycle {r['cycle_s']:.3f} s, final max σ "
+            f"{r['sigma_max_m']:.3f} m / {r['sigma_max_deg']:.2f}°; solves (t: step from the previous, "
+            f"σ) " + ", ".join(f"{v[0]:.0f} s: {v[1]:.3f} m {v[2]:.2f}° σ {v[3]:.3f} m {v[4]:.2f}°"
+                               for v in r["solves"][1:]))
+
+
 def main(args: argparse.Namespace) -> int:
     data = Path(args.data) if args.data else None
     cases = [(n, args.init_m, args.init_deg) for n in args.persons]
@@ -342,45 +369,52 @@ def main(args: argparse.Namespace) -> int:
     if args.sweep:
         cases += [(2, 0.10, 5.0), (2, 0.35, 15.0), (2, 0.75, 20.0)]
     seeds = range(args.seed_start, args.seed_start + args.seeds)
-    results: dict[tuple[int, float, float], list[dict[str, float]]] = {}
-    rows = []
-    shelf: list[dict[str, float]] = []
+    keys = [(n, pm, rd) for n, pm, rd in ([] if args.no_sim else cases)]
+    # Seed by seed across the cases, each row printed as its run ends: a protocol cut short by a
+    # deadline still has every case's first seeds. Shelf's seeds go first.
+    jobs: list[tuple[tuple[int, float, float] | None, int]] = [(None, s) for s in (seeds if args.shelf else [])]
+    jobs += [(key, s) for s in ([] if args.no_sim else seeds) for key in keys]
+    shelf_dir = None
     if args.shelf:
         from edge_client.sim.scenes import default_data_dir
         shelf_dir = (data or default_data_dir()) / "shelf"
-        for seed in seeds:
-            r = run_shelf(shelf_dir, seed, args.init_m, args.init_deg, args.shelf_passes, args.reference)
-            shelf.append(r)
-            rows.append((f"  shelf seed {seed}",
-                         f"reproj {r['reproj_px_ours']:.2f} px ours vs {r['reproj_px_official']:.2f} official "
-                         f"({r['reproj_px_initial']:.2f} initial), pos {r['pos_err_m']:.3f} m / rot "
-                         f"{r['rot_err_deg']:.2f}° vs official (from {r['init_pos_m']:.3f} / {r['init_rot_deg']:.2f})"))
-    for n, pm, rd in ([] if args.no_sim else cases):
-        results[(n, pm, rd)] = []
-    # Seed by seed across the cases, each row printed as it ends: a protocol cut short by a deadline
-    # still has every case's first seeds.
-    for seed in ([] if args.no_sim else seeds):
-        for (n, pm, rd), rs in results.items():
-            r = run_case(n, seed, args.duration, pm, rd, args.rate, data, args.reference, not args.no_stop_solve)
-            rs.append(r)
-            rows.append((f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
-                         f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}° "
-                         f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
-                         f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
-                         f"actual/claimed {r['sigma0']:.2f}), "
-                         f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m (stopped there: "
-                         f"{r['pos_stopped_m']:.3f} m / {r['rot_stopped_deg']:.2f}°), "
-                         f"mixed {100 * r['mixed_rate']:.1f} %, {r['resections']:.0f} resections "
-                         f"({r['resect_s']:.1f} s per solve), "
-                         f"cycle {r['cycle_s']:.3f} s, final max σ "
-                         f"{r['sigma_max_m']:.3f} m / {r['sigma_max_deg']:.2f}°; solves (t: step from the previous, "
-                         f"σ) " + ", ".join(f"{v[0]:.0f} s: {v[1]:.3f} m {v[2]:.2f}° σ {v[3]:.3f} m {v[4]:.2f}°"
-                                            for v in r["solves"][1:])))
-            print(*rows[-1], flush=True)
-            if args.trace:  # rewritten after every run, like the rows
-                Path(args.trace).write_text(json.dumps({
-                    f"{n}p_{pm:.2f}m_{rd:.0f}deg_seed{seeds[i]}": {"cycles": r["trace"], "solves": r["solves"]}
-                    for (n, pm, rd), rs in results.items() for i, r in enumerate(rs)}))
+    by_job: dict[tuple[tuple[int, float, float] | None, int], dict] = {}
+    row_of: dict[tuple[tuple[int, float, float] | None, int], tuple[str, str]] = {}
+
+    def record(job: tuple[tuple[int, float, float] | None, int], r: dict) -> None:
+        by_job[job] = r
+        key, seed = job
+        row_of[job] = _shelf_row(seed, r) if key is None else _case_row(key, seed, r)
+        print(*row_of[job], flush=True)
+        if args.trace and key is not None:  # rewritten after every run, like the rows
+            Path(args.trace).write_text(json.dumps({
+                f"{k[0]}p_{k[1]:.2f}m_{k[2]:.0f}deg_seed{s}": {"cycles": by_job[(k, s)]["trace"],
+                                                              "solves": by_job[(k, s)]["solves"]}
+                for k, s in jobs if k is not None and (k, s) in by_job}))
+
+    def call_of(job: tuple[tuple[int, float, float] | None, int]) -> tuple[Callable[..., dict], tuple]:
+        key, seed = job
+        if key is None:
+            return run_shelf, (shelf_dir, seed, args.init_m, args.init_deg, args.shelf_passes, args.reference)
+        n, pm, rd = key
+        return run_case, (n, seed, args.duration, pm, rd, args.rate, data, args.reference, not args.no_stop_solve)
+
+    if args.jobs <= 1:
+        for job in jobs:
+            fn, fn_args = call_of(job)
+            record(job, fn(*fn_args))
+    else:
+        # Runs are independent and single-threaded: one process each (spawned: GTSAM, numba and the
+        # simulator start clean in every worker), their rows printed as they end.
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(fn, *fn_args): job for job in jobs for fn, fn_args in [call_of(job)]}
+            for fut in as_completed(futures):
+                record(futures[fut], fut.result())
+    rows = [row_of[job] for job in jobs]  # the table in protocol order, whatever order the runs ended
+    shelf = [by_job[(None, s)] for s in seeds if (None, s) in by_job]
+    results = {key: [by_job[(key, s)] for s in seeds] for key in keys}
     for (n, pm, rd), rs in results.items():
         rows.append((f"{n} person(s), init {pm:.2f} m / {rd:.0f}°",
                      f"pos {_fmt(_mean(rs, 'pos_err_m'), '.3f')} ± {_fmt(_std(rs, 'pos_err_m'), '.3f')} m "
