@@ -16,6 +16,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from shared_data import needs_lab
 
 from api.messages import Capability
 from edge_client.daemon import Sensor, SensorSummary
@@ -49,6 +50,7 @@ async def _run_until_mapped(sensor: Sensor, base_url: str) -> tuple[dict[str, An
 
 
 @pytest.mark.e2e
+@needs_lab
 def test_a_simulated_depth_sensor_fills_the_map_over_the_socket(tmp_path: Path) -> None:
     with LiveServer(ServerSettings(data_dir=tmp_path / "data", admin_token=ADMIN)) as live:
         r = httpx.post(f"{live.base_url}/api/v1/sensors", json={"sensor_id": SENSOR},

@@ -4,6 +4,7 @@ reports joints hidden behind furniture where the default lets the 0.30 threshold
 from __future__ import annotations
 
 import numpy as np
+from shared_data import needs_lab
 
 from edge_client.sim.furniture import HALLUCINATING_DETECTOR, FurnishedLab
 from edge_client.sim.observe import NoiseModel
@@ -22,6 +23,7 @@ def _hidden_joint_confidences(world: FurnishedLab) -> np.ndarray:
     return np.asarray(out)
 
 
+@needs_lab
 def test_occluded_joints_pass_the_part_threshold_only_with_the_hallucinating_detector() -> None:
     default = FurnishedLab(4, 0)
     hallucinating = FurnishedLab(4, 0, noise=HALLUCINATING_DETECTOR)

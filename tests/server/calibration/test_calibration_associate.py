@@ -1,9 +1,9 @@
 from __future__ import annotations
 
 import numpy as np
+from shared_data import lab_world
 from synthetic import perfect_frameset
 
-from edge_client.sim import World
 from server.calibration.associate import associate, implied_heights_m
 from server.calibration.config import CalibrationSettings
 from server.calibration.filter import TORSO, filter_frameset
@@ -18,7 +18,7 @@ def test_implied_heights_of_a_model_torso() -> None:
 
 
 def test_noise_free_people_are_grouped_without_mixing_persons() -> None:
-    world = World("lab", 2, 3)
+    world = lab_world(2, 3)
     ids = sorted(world.cameras)
     index = {c: i for i, c in enumerate(ids)}
     T = np.stack([world.cameras[c].T_world_camera for c in ids])

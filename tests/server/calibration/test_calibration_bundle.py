@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from shared_data import lab_world
 from synthetic import perfect_frameset
 
 from edge_client.sim import World
@@ -25,7 +26,7 @@ RATE_HZ = 5.0
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    return World("lab", 2, 3)
+    return lab_world(2, 3)
 
 
 @pytest.fixture(scope="module")

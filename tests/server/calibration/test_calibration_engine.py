@@ -4,6 +4,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
+from shared_data import lab_world
 from synthetic import perfect_frameset
 
 from edge_client.sim import World
@@ -18,7 +19,7 @@ RATE_HZ = 5.0
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    return World("lab", 2, 3)
+    return lab_world(2, 3)
 
 
 def test_noise_free_rig_converges_towards_the_truth(world: World) -> None:

@@ -14,6 +14,7 @@ from functools import partial
 import numpy as np
 import pytest
 from gated import FailingBundleEngine, GatedEngine
+from shared_data import lab_world
 from synthetic import perfect_frameset
 
 from api.rest import CalibrationRunState
@@ -30,7 +31,7 @@ WAIT_S = 60.0  # only against hanging: a spawned child imports numpy and GTSAM f
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    return World("lab", 2, 3)
+    return lab_world(2, 3)
 
 
 def _args(world: World) -> tuple[dict, dict, CalibrationSettings, str]:

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from shared_data import lab_world
 from synthetic import perfect_frameset
 
 from edge_client.sim import World
@@ -29,7 +30,7 @@ SEEN = ("cam_11", "cam_12", "cam_13", "cam_15", "cam_19", "cam_3", "cam_5", "cam
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    return World("lab", 2, 3)
+    return lab_world(2, 3)
 
 
 def offset_pose(T: np.ndarray, moved_m: float, turned_deg: float) -> np.ndarray:

@@ -10,12 +10,12 @@ import time
 import httpx
 import numpy as np
 import websockets
+from shared_data import lab_world
 from synthetic import perfect_percepts, put_camera
 
 from api.camera import Extrinsics
 from api.codec import encode
 from api.messages import Encoding
-from edge_client.sim import World
 from server.main import LiveServer
 from server.settings import Settings
 from smartedge.bench.calib import perturb
@@ -33,7 +33,7 @@ def _admin(settings: Settings) -> dict[str, str]:
 def test_run_lifecycle_apply_rollback_and_restart(server_settings: Settings) -> None:
     # Views of one frame arrive one POST after another: let a frameset wait for all of them.
     server_settings = server_settings.model_copy(update={"frameset_max_wait_s": 2.0, "frameset_window_s": 0.05})
-    world = World("lab", 2, 3)
+    world = lab_world(2, 3)
     ids = list(CAMERAS)
     T_guess = perturb({c: world.cameras[c].T_world_camera for c in ids}, ids[0], 0.05, 2.0,
                       np.random.default_rng(0))
@@ -104,7 +104,7 @@ def test_run_lifecycle_apply_rollback_and_restart(server_settings: Settings) -> 
 
 
 def test_server_shutdown_ends_the_run_child_process(server_settings: Settings) -> None:
-    world = World("lab", 2, 3)
+    world = lab_world(2, 3)
     admin = _admin(server_settings)
     with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
         for sid in CAMERAS[:2]:

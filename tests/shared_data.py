@@ -1,0 +1,20 @@
+"""The shared benchmark data beside the repository (../shared/data): tests that need the Bonn lab
+layout skip when it is absent (a clone without ../shared still runs the rest of the suite)."""
+
+from __future__ import annotations
+
+import pytest
+
+from edge_client.sim import World
+from edge_client.sim.scenes import default_data_dir
+
+LAB = default_data_dir() / "bonn_lab"
+HAS_LAB = (LAB / "camera_extrinsics_reference.yaml").is_file()
+needs_lab = pytest.mark.skipif(not HAS_LAB, reason=f"{LAB} not present")
+
+
+def lab_world(n_persons: int, seed: int) -> World:
+    """The simulated 20-camera lab, or a skip of the calling test when its layout is absent."""
+    if not HAS_LAB:
+        pytest.skip(f"{LAB} not present")
+    return World("lab", n_persons, seed)
