@@ -75,6 +75,11 @@ KERNEL_MAX_ACTUAL_SIGMA: Final = 5.0
 # 2.93 px with the kernel cap (2.99 -> 2.98 without; with 2 actual σ in the last round 2.89 -> 2.85);
 # held-out 451-600: 4.03 -> 3.99 px. The simulated lab filters at 0.6 already, so nothing changes there.
 BUNDLE_MIN_CONFIDENCE: Final = 0.6
+# Tried and left out: rescaling each joint type's covariances by its own variance of unit weight from the
+# second round (variance components, residuals corrected for the landmark's 3 dof; OpenPose's eyes
+# scatter ≈ 0.3×, its hips ≈ 2× the mean). Shelf's 2-fold CV (engines run on 300–375 or 376–450,
+# seeds 0–4; official 2.49 / 3.15 px) split: 376–450 3.43 -> 3.38 px on all seeds, 300–375 2.51 -> 2.73
+# (seed 4 slid to 0.36 m / 7°; the other four 2.42 -> 2.47); held-out 451–600 4.01 -> 3.96 px.
 
 
 def gated_observations(
