@@ -9,7 +9,9 @@ from edge_client.sim import World
 from edge_client.sim.scenes import default_data_dir
 
 LAB = default_data_dir() / "bonn_lab"
-HAS_LAB = (LAB / "camera_extrinsics_reference.yaml").is_file()
+# What the lab scene (intrinsics, extrinsics) and the furnished lab (the floor map) read.
+LAB_FILES = ("camera_intrinsics.yaml", "camera_extrinsics_reference.yaml", "map.yaml", "map.pgm")
+HAS_LAB = all((LAB / f).is_file() for f in LAB_FILES)
 needs_lab = pytest.mark.skipif(not HAS_LAB, reason=f"{LAB} not present")
 
 

@@ -10,12 +10,13 @@ the true error is also taken when the convergence test fires (`pos_at_converge_m
 solve's), with the end solve of a copy of the run then (`pos_stopped_m`: what a run with auto_stop
 returns; --no-stop-solve skips it), while the run itself goes on to the end. Runs go seed by seed
 across the cases and each row prints as its run ends. The issue's full protocol is
-`--duration 180 --seeds 10 --persons 1 2 --large-init` (`--jobs 2` runs two at once, one process
-each; rows print as runs end, the table and the JSON come in protocol order); the default is
-shorter to fit a shared 2-core machine. Note the floor the protocol sets: the scale
-is the one that best matches the perturbed guess (refine.match_initial_scale), which alone costs
-≈ 0.024 m (0.25 m guesses) and ≈ 0.048 m (0.50 m guesses) of mean position error over seeds 0–9,
-with the shape exact.
+`--duration 180 --seeds 10 --persons 1 2 --large-init` (`--jobs 2` runs two at once in two worker
+processes; rows print as runs end, the table and the JSON come in protocol order; the first failure
+cancels the runs not yet started; timings — cycle_s, bundle_s, resect_s — compare only at the same
+--jobs on equally free cores); the default is shorter to fit a shared 2-core machine. Note the
+floor the protocol sets: the scale is the one that best matches the perturbed guess
+(refine.match_initial_scale), which alone costs ≈ 0.024 m (0.25 m guesses) and ≈ 0.048 m (0.50 m
+guesses) of mean position error over seeds 0–9, with the shape exact.
 The run ends with the bundle adjustment over the archived hypotheses (engine.finish()): the rows give
 the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's
 wall time (`bundle_s`, not part of `cycle_s`).
@@ -56,6 +57,13 @@ if TYPE_CHECKING:  # the simulator and GTSAM load when a benchmark runs, not for
 RATE_HZ = 15.0
 
 
+def _at_least_one(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="folder holding bonn_lab/ (default ../shared/data)")
     parser.add_argument("--duration", type=float, default=60.0, help="seconds of walking per run (issue: 180)")
@@ -66,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--large-init", action="store_true", help="also run 0.50 m / 20° (2 persons)")
     parser.add_argument("--sweep", action="store_true",
                         help="also the paper's init-error sweep 0.10/5, 0.35/15, 0.75/20 (2 persons)")
-    parser.add_argument("--seed-start", type=int, default=0, help="first seed (split seeds across processes)")
+    parser.add_argument("--seed-start", type=int, default=0, help="first seed (split seeds across machines)")
     parser.add_argument("--reference", choices=("first", "auto"), default="first",
                         help="first: the first camera (cam_0, Shelf's 0) fixed and left unperturbed; auto: "
                              "every camera perturbed, the engine's choice (the camera in most hypotheses) fixed")
@@ -82,8 +90,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shelf-passes", type=int, default=SHELF_PASSES,
                         help="replays of Shelf frames 300-450 (each 6 s of capture time, 12 cycles)")
     parser.add_argument("--no-sim", action="store_true", help="skip the simulated lab (with --shelf)")
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="runs at once, one process each (the issue's protocol: --jobs 2 on 2 cores)")
+    parser.add_argument("--jobs", type=_at_least_one, default=1,
+                        help="runs at once, in that many worker processes (e.g. 2 on 2 free cores)")
 
 
 def perturb(T_true: Mapping[str, NDArray[np.float64]], reference: str | None, pos_m: float, rot_deg: float,
@@ -369,7 +377,7 @@ def main(args: argparse.Namespace) -> int:
     if args.sweep:
         cases += [(2, 0.10, 5.0), (2, 0.35, 15.0), (2, 0.75, 20.0)]
     seeds = range(args.seed_start, args.seed_start + args.seeds)
-    keys = [(n, pm, rd) for n, pm, rd in ([] if args.no_sim else cases)]
+    keys = list(dict.fromkeys([] if args.no_sim else cases))  # a case named twice runs once
     # Seed by seed across the cases, each row printed as its run ends: a protocol cut short by a
     # deadline still has every case's first seeds. Shelf's seeds go first.
     jobs: list[tuple[tuple[int, float, float] | None, int]] = [(None, s) for s in (seeds if args.shelf else [])]
@@ -404,14 +412,19 @@ def main(args: argparse.Namespace) -> int:
             fn, fn_args = call_of(job)
             record(job, fn(*fn_args))
     else:
-        # Runs are independent and single-threaded: one process each (spawned: GTSAM, numba and the
-        # simulator start clean in every worker), their rows printed as they end.
+        # Runs are independent: handed out in protocol order to worker processes (spawned, so GTSAM,
+        # numba and the simulator start clean in each), their rows printed as they end. A failure or
+        # Ctrl-C cancels what has not started instead of running the rest of the protocol unseen.
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
         with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(fn, *fn_args): job for job in jobs for fn, fn_args in [call_of(job)]}
-            for fut in as_completed(futures):
-                record(futures[fut], fut.result())
+            try:
+                for fut in as_completed(futures):
+                    record(futures[fut], fut.result())
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
     rows = [row_of[job] for job in jobs]  # the table in protocol order, whatever order the runs ended
     shelf = [by_job[(None, s)] for s in seeds if (None, s) in by_job]
     results = {key: [by_job[(key, s)] for s in seeds] for key in keys}

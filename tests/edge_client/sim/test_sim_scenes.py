@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from shared_data import LAB, needs_lab
 
 from api.joints import N_COCO
 from edge_client.sim import World
@@ -19,9 +20,6 @@ from edge_client.sim.scenes import (
     project_in_image,
     room_scene,
 )
-
-LAB = default_data_dir() / "bonn_lab"
-needs_lab = pytest.mark.skipif(not LAB.is_dir(), reason="../shared/data/bonn_lab not present")
 
 
 def _person_at(xy: tuple[float, float], heading: float = 0.3) -> np.ndarray:
