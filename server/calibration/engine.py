@@ -14,7 +14,8 @@ watched_step_s) over the whole archive, and at the end, and restarts the filters
 (its marginals scaled by the solve's variance of unit weight). The end solve is the run's result
 (CalibrationRun calls finish() when the run finishes, converges or is stopped). Before every solve but
 the first, a camera whose guess is too far off for association to reach it is placed by resection
-(resect.py) against the persons the cameras the previous solve solved see.
+(resect.py) against the persons the cameras the previous solve solved see; after the end solve, once
+more against the cameras it solved itself, and the end solve runs again if one moved.
 
 Convergence (`converged_at_s`) is decided on the periodic solves, not on the online estimate: each
 solve moves the cameras in a step, so the online estimate never stays still for long, while two
@@ -104,8 +105,9 @@ class BundleStats:
     solved: int = 0
     since_previous_m: float = float("nan")
     since_previous_deg: float = float("nan")
-    # Cameras resected just before this solve (resect.py), and the wall seconds of the association and
-    # resection before it (not in wall_s; the first round reuses that association when no camera moved).
+    # Cameras resected just before this solve (resect.py; for the end solve also those resected against
+    # its own first result, which it was solved again after), and the wall seconds of the association and
+    # resection (not in wall_s; the first round reuses that association when no camera moved).
     resected: int = 0
     resect_wall_s: float = 0.0
 
@@ -213,7 +215,8 @@ class CalibrationEngine:
         self.watched_s = 0.0
         self._last_bundle_watched_s = 0.0
         # The previous periodic solve's poses (C, 4, 4) and the cameras it solved (C,): the convergence test.
-        self._last_solve: tuple[NDArray[np.float64], NDArray[np.bool_]] | None = None
+        self._last_solve: tuple[NDArray[np.float64], NDArray[np.bool_]] | None = None  # periodic
+        self._last_solved = np.zeros(len(self.camera_ids), dtype=bool)  # by any solve, the end solve too
         self.rng = np.random.default_rng(self.settings.seed)
         self.cycles: list[CycleStats] = []
         self.framesets_seen = 0
@@ -379,10 +382,35 @@ class CalibrationEngine:
         resected: list[ResectionStats] = []
         if s.resect and self._last_solve is not None:
             associated, frame_of = self.reassociated_frames()
-            resected = self.resect_cameras(time_s, associated, frame_of)
+            resected = self.resect_cameras(time_s, associated, frame_of, self._last_solve[1])
             if resected:
                 associated = None
         resect_wall_s = time.perf_counter() - t_resect
+        stats = self._solve_rounds(time_s, rounds, whole, final, associated)
+        if final and s.resect and stats is not None:
+            # The end solve's own result as the trusted rig: a run that ends before its second periodic
+            # solve has had no resection at all, and a camera the solve left in a wrong basin is placed
+            # again against the others (Shelf, seed 9: no periodic solve in its 60 s, cameras 3 and 4
+            # 0.5 m / 5-7° off, 25.7 px held-out; camera 3 resected, solved again: 3.96 px).
+            t_again = time.perf_counter()
+            items, frame_of = self.reassociated_frames()
+            again = self.resect_cameras(time_s, items, frame_of, self._last_solved)
+            resect_wall_s += time.perf_counter() - t_again
+            if again:
+                resected += again
+                stats = self._solve_rounds(time_s, rounds, whole, final, None) or stats
+        if stats is not None and (resected or resect_wall_s > 1e-3):
+            stats = replace(stats, resected=len(resected), resect_wall_s=resect_wall_s)
+            self.bundles[-1] = stats
+        return stats
+
+    def _solve_rounds(
+        self, time_s: float, rounds: int, whole: bool, final: bool, associated: list[Hypothesis] | None,
+    ) -> BundleStats | None:
+        """`rounds` solves, each over the archived frames associated afresh under the current estimate
+        (the first over `associated` when given), all of them (`whole`) or a spaced sample; the last
+        one's stats (None when too few hypotheses)."""
+        s = self.settings
         stats = None
         for r in range(rounds):
             items = associated if r == 0 and associated is not None else self.reassociated()
@@ -390,22 +418,19 @@ class CalibrationEngine:
             if len(hyps) < s.min_queued:
                 break
             stats = self._commit(time_s, *self._solve_bundle(time_s, hyps, self.T_world_camera, final))
-        if stats is not None and (resected or resect_wall_s > 1e-3):
-            stats = replace(stats, resected=len(resected), resect_wall_s=resect_wall_s)
-            self.bundles[-1] = stats
         return stats
 
     def resect_cameras(
-        self, time_s: float, hyps: list[Hypothesis], frame_of: NDArray[np.int64],
+        self, time_s: float, hyps: list[Hypothesis], frame_of: NDArray[np.int64], solved: NDArray[np.bool_],
     ) -> list[ResectionStats]:
         """Resection (resect.resect_rig) of every camera but the reference against the archived frames'
         persons (hyps, associated under the current estimate, frame_of (H,) their frames), triangulated by
-        the cameras the previous periodic solve solved; a camera moved so restarts its filter from the
-        initial σ."""
+        the cameras a solve solved (solved (C,): the previous periodic one's, or the end solve's own); a
+        camera moved so restarts its filter from the initial σ."""
         s = self.settings
-        if self._last_solve is None or not hyps:
+        if not hyps:
             return []
-        trusted = self._last_solve[1].copy()
+        trusted = solved.copy()
         trusted[self.ref_index] = True
         found = resect_rig(list(self.frame_archive), hyps, frame_of, self.T_world_camera, self.T_initial, trusted,
                            self.ref_index, self.focal_px, s, self._resect_rng)
@@ -431,6 +456,7 @@ class CalibrationEngine:
                 solved: NDArray[np.bool_]) -> BundleStats:
         """Take a solve's result; a periodic one is also the convergence test's next sample."""
         self.T_world_camera, self.P = T, P
+        self._last_solved = solved.copy()
         stats = replace(stats, solved=int(solved.sum()))
         previous = self._last_solve
         if not stats.final:

@@ -194,8 +194,6 @@ def test_a_camera_the_association_cannot_reach_is_resected_to_its_pose(world: Wo
     assert sum(cam.resections for cam in run.state().cameras) == 1
 
 
-
-
 def _far_camera_engine(world: World, **settings: float) -> CalibrationEngine:
     """Engine over SEEN from the truth with cam_5 25° / 0.6 m off, fed 12 s of exact keypoints."""
     ids = list(SEEN)
@@ -208,6 +206,26 @@ def _far_camera_engine(world: World, **settings: float) -> CalibrationEngine:
     for f in range(int(12 * RATE_HZ)):
         engine.add_frameset(perfect_frameset(world, ids, f, RATE_HZ))
     return engine
+
+
+def test_the_end_solve_resects_a_camera_it_left_unreached_and_solves_again(world: World) -> None:
+    """A run that ends before any periodic solve (no resection before its end solve): the end solve
+    cannot reach cam_5 (25° / 0.6 m off), the resection against the cameras it solved places it, and
+    the end solve runs again with it."""
+    engine = _far_camera_engine(world, bundle_every_s=None)
+    assert not engine.bundles and not engine.resections
+    engine.finish()
+    assert [r.camera_id for r in engine.resections] == ["cam_5"]
+    assert engine.resections[0].inliers_before == 0 and engine.resections[0].moved_deg > 20.0
+    final = [b for b in engine.bundles if b.final]
+    assert len(final) == 2 * engine.settings.bundle_rounds and final[-1].resected == 1
+    c = engine.camera_ids.index("cam_5")
+    truth = np.stack([world.cameras[i].T_world_camera for i in engine.camera_ids])
+    centres = engine.T_world_camera[:, :3, 3]
+    scale, R, t = umeyama(centres, truth[:, :3, 3], with_scale=True)
+    assert np.linalg.norm(scale * R @ centres[c] + t - truth[c, :3, 3]) < 0.01
+    _, rot = rigid_alignment_errors(engine.T_world_camera, truth)
+    assert rot[c] < 0.1
 
 
 def test_resection_off_or_too_far_from_the_guess_leaves_the_camera_where_it_was(world: World) -> None:
