@@ -370,6 +370,8 @@ def _case_row(key: tuple[int, float, float], seed: int, r: Mapping) -> tuple[str
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.no_sim and not args.shelf:
+        raise SystemExit("smartedge bench calib: --no-sim leaves nothing to run without --shelf")
     data = Path(args.data) if args.data else None
     cases = [(n, args.init_m, args.init_deg) for n in args.persons]
     if args.large_init:
@@ -442,7 +444,9 @@ def main(args: argparse.Namespace) -> int:
                      f"cycle {_fmt(_mean(rs, 'cycle_s'), '.3f')} s, "
                      f"{_fmt(_mean(rs, 'cycles'), '.0f')} cycles, "
                      f"{_fmt(_mean(rs, 'unconstrained'), '.1f')} unconstrained"))
-    print_table(rows, f"calibration, simulated 20-camera lab, {args.duration:.0f} s × seeds {list(seeds)}, "
+    print_table(rows, f"calibration, Shelf × seeds {list(seeds)}, reference {args.reference} (paper: 4.01 px ours vs "
+                      "4.57 px its checkerboard reference)" if args.no_sim else
+                      f"calibration, simulated 20-camera lab, {args.duration:.0f} s × seeds {list(seeds)}, "
                       f"reference {args.reference} "
                       "(paper: 0.052 m / 0.44° at 0.25 m / 10°, 2 persons)")
     main_rs = results.get((2, args.init_m, args.init_deg)) or next(iter(results.values()), [])
