@@ -77,7 +77,8 @@ class CalibrationSettings:
     archive_per_cycle: int = 10
     # The solves re-associate archived frames instead (engine.bundle): `archive_frames_per_cycle` of
     # the framesets that gave hypotheses since the previous cycle (at most `archive_frames_len`; 0:
-    # the sampled hypotheses instead), associated afresh before each solve (`bundle_rounds` of them at the end).
+    # the sampled hypotheses instead), associated afresh before each solve (`bundle_rounds` of them at
+    # the end, twice that when the resection after them moves a camera).
     archive_frames_per_cycle: int = 5
     archive_frames_len: int = 2000
     bundle_rounds: int = 2
@@ -102,7 +103,8 @@ class CalibrationSettings:
     bundle_next_s: float | None = 20.0
     bundle_next_whole: bool = True
     bundle_at_end: bool = True
-    # Resection (resect.py) before every periodic solve after the first and before the end solve: each
+    # Resection (resect.py) before every periodic solve after the first, before the end solve, and once
+    # after the end solve against the cameras it solved (the end solve again if one moved): each
     # camera but the reference is placed by PnP against the persons the cameras the previous periodic
     # solve solved triangulate without it, and takes that pose when it brings at least
     # `resect_min_inliers` of its archived detections, and `resect_factor` × as many as its current

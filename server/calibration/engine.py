@@ -105,9 +105,10 @@ class BundleStats:
     solved: int = 0
     since_previous_m: float = float("nan")
     since_previous_deg: float = float("nan")
-    # Cameras resected just before this solve (resect.py; for the end solve also those resected against
-    # its own first result, which it was solved again after), and the wall seconds of the association and
-    # resection (not in wall_s; the first round reuses that association when no camera moved).
+    # Resections (resect.py) just before this solve and, for the end solve, against its own first result
+    # (solved again after them; a camera placed both times counts twice), and the wall seconds of the
+    # association and resection (not in wall_s; the first round reuses that association when no camera
+    # moved). Only the last record of a bundle() call carries them.
     resected: int = 0
     resect_wall_s: float = 0.0
 
@@ -360,7 +361,9 @@ class CalibrationEngine:
         2.91). The solves during the run take one round (at 0.25 m / 10°, seed 0, a second 60 s
         round went from 0.064 to 0.117 m). A gate that kept a solve only if it explained the
         archived frames better (truncated reprojection of a fresh association) was tried and
-        dropped: it refused the end solve that took seed 0 from 0.057 to 0.010 m."""
+        dropped: it refused the end solve that took seed 0 from 0.057 to 0.010 m. After the end solve's
+        rounds, every camera but the reference is resected once against the cameras it solved, and the
+        rounds run again if one moved (their stats then carry those resections)."""
         s = self.settings
         self._last_bundle_s = time_s
         self._last_bundle_watched_s = self.watched_s
@@ -388,17 +391,23 @@ class CalibrationEngine:
         resect_wall_s = time.perf_counter() - t_resect
         stats = self._solve_rounds(time_s, rounds, whole, final, associated)
         if final and s.resect and stats is not None:
-            # The end solve's own result as the trusted rig: a run that ends before its second periodic
+            # The end solve's own result as the trusted rig: a run that ends before its first periodic
             # solve has had no resection at all, and a camera the solve left in a wrong basin is placed
             # again against the others (Shelf, seed 9: no periodic solve in its 60 s, cameras 3 and 4
             # 0.5 m / 5-7° off, 25.7 px held-out; camera 3 resected, solved again: 3.96 px).
             t_again = time.perf_counter()
+            T_kept, P_kept = self.T_world_camera.copy(), self.P.copy()
             items, frame_of = self.reassociated_frames()
             again = self.resect_cameras(time_s, items, frame_of, self._last_solved)
             resect_wall_s += time.perf_counter() - t_again
             if again:
-                resected += again
-                stats = self._solve_rounds(time_s, rounds, whole, final, None) or stats
+                redone = self._solve_rounds(time_s, rounds, whole, final, None)
+                if redone is None:  # too few hypotheses under the moved poses: the end solve's result stands
+                    self.T_world_camera, self.P = T_kept, P_kept
+                    del self.resections[-len(again):]
+                else:
+                    resected += again
+                    stats = redone
         if stats is not None and (resected or resect_wall_s > 1e-3):
             stats = replace(stats, resected=len(resected), resect_wall_s=resect_wall_s)
             self.bundles[-1] = stats
@@ -408,8 +417,9 @@ class CalibrationEngine:
         self, time_s: float, rounds: int, whole: bool, final: bool, associated: list[Hypothesis] | None,
     ) -> BundleStats | None:
         """`rounds` solves, each over the archived frames associated afresh under the current estimate
-        (the first over `associated` when given), all of them (`whole`) or a spaced sample; the last
-        one's stats (None when too few hypotheses)."""
+        (the first over `associated` when given): over the newest `final_bundle_hypotheses` of their
+        hypotheses (`whole`) or a spaced `bundle_hypotheses`; the last one's stats (None when too few
+        hypotheses)."""
         s = self.settings
         stats = None
         for r in range(rounds):

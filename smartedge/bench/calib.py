@@ -67,7 +67,7 @@ def _at_least_one(text: str) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="folder holding bonn_lab/ (default ../shared/data)")
     parser.add_argument("--duration", type=float, default=60.0, help="seconds of walking per run (issue: 180)")
-    parser.add_argument("--seeds", type=int, default=1, help="seeds per scenario (issue: 10)")
+    parser.add_argument("--seeds", type=_at_least_one, default=1, help="seeds per scenario (issue: 10)")
     parser.add_argument("--persons", type=int, nargs="+", default=[2], help="person counts (issue: 1 2)")
     parser.add_argument("--init-m", type=float, default=0.25)
     parser.add_argument("--init-deg", type=float, default=10.0)
@@ -185,7 +185,8 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
     final = [b for b in e.bundles if b.final]
     return {"pos_err_m": float(pos.mean()), "rot_err_deg": float(rot.mean()), "pos_max_m": float(pos.max()),
             "pos_online_m": float(pos_online.mean()), "rot_online_deg": float(rot_online.mean()),
-            "bundle_s": final[-1].wall_s if final else float("nan"),
+            # the end solve's rounds (twice as many when the resection after them moved a camera)
+            "bundle_s": float(sum(b.wall_s for b in final)) if final else float("nan"),
             "bundle_dropped": float(final[-1].views_dropped) if final else float("nan"),
             # actual / claimed keypoint σ of the end solve (√ of its variance of unit weight)
             "sigma0": final[-1].sigma0 if final else float("nan"),
@@ -197,8 +198,10 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
             "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0,
             "resections": float(len(e.resections)),
-            # over the solves that resected first (every periodic one after the first, the end solve)
-            "resect_s": float(np.mean([b.resect_wall_s for b in e.bundles[1:]])) if e.bundles[1:] else float("nan"),
+            # per bundle() call that resected (every periodic one after the first, the end solve: its
+            # resections before and after its rounds)
+            "resect_s": float(np.mean(rs)) if (rs := [b.resect_wall_s for b in e.bundles if b.resect_wall_s > 0])
+            else float("nan"),
             "sigma_max_m": float(e.sigma()[0].max()), "sigma_max_deg": float(e.sigma()[1].max()),
             "trace": trace, "solves": solves}  # type: ignore[dict-item]
 

@@ -74,6 +74,8 @@ def test_final_bundle_adjustment_recovers_the_shape_from_exact_keypoints(
     stats = engine.finish()
     assert stats is not None and stats.final and stats.hypotheses >= 50
     assert engine.finish() is None  # once
+    # Nothing to resect after it on a rig the data reach: its rounds ran once.
+    assert not engine.resections and sum(b.final for b in engine.bundles) == engine.settings.bundle_rounds
     # The filters restart from the solve's marginals, not from its weak pose prior (1 m / 30°).
     sig_m, sig_deg = engine.sigma()
     assert sig_m[seen].max() < 0.1 and sig_deg[seen].max() < 3.0

@@ -219,6 +219,9 @@ def test_the_end_solve_resects_a_camera_it_left_unreached_and_solves_again(world
     assert engine.resections[0].inliers_before == 0 and engine.resections[0].moved_deg > 20.0
     final = [b for b in engine.bundles if b.final]
     assert len(final) == 2 * engine.settings.bundle_rounds and final[-1].resected == 1
+    # ... the second end solve solved it: a pose and a σ of its own, no longer the initial one.
+    assert final[-1].solved == len(engine.camera_ids)
+    assert engine.sigma()[1][engine.camera_ids.index("cam_5")] < 0.5 * engine.settings.initial_sigma_deg
     c = engine.camera_ids.index("cam_5")
     truth = np.stack([world.cameras[i].T_world_camera for i in engine.camera_ids])
     centres = engine.T_world_camera[:, :3, 3]
