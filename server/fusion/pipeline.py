@@ -194,10 +194,10 @@ class FusionPipeline:
                 self.echo.record_points(det.sensor_ids, t_fb, batch.uv_px, batch.sent)
             if s.drop_occluded:
                 self.occluded.record(det.sensor_ids, t_fb, batch.uv_px, batch.sent, batch.occluded)
+        fusion_cpu_ms = (time.thread_time() - cpu_start) * 1e3  # stopped first: its interval lies inside the wall one
         fusion_ms = (time.perf_counter() - t_start) * 1e3
         scene.fusion_ms = fusion_ms
-        return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms,
-                            fusion_cpu_ms=(time.thread_time() - cpu_start) * 1e3)
+        return FusionOutput(scene=scene, feedback=feedback, fusion_ms=fusion_ms, fusion_cpu_ms=fusion_cpu_ms)
 
     # ---- helpers --------------------------------------------------------------------------------
     def _skeleton_input(
