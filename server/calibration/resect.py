@@ -38,8 +38,6 @@ from server.calibration.optimise import stack_observations
 # A pair needs this many joints seen in both (3D person and detection) to count: a third of the 17,
 # enough that the median over them is not one limb's.
 MIN_PAIR_JOINTS: Final = 6
-# Joints nearer than this (m, along the optical axis) are behind the camera for the resection.
-MIN_DEPTH_M: Final = 0.05
 # RANSAC: samples of SAMPLE_PAIRS pairs from as many frames (one skeleton alone is nearly planar; three
 # persons at three places fix the pose well); SAMPLES of them draw an all-right sample with
 # probability 1 − (1 − H⁻³)^SAMPLES: > 99.99 % up to H = 3 persons per frame, 26 % with 10 (there the
@@ -83,13 +81,10 @@ class Resection:
 
 def joint_errors(T_world_camera: NDArray[np.float64], pairs: Pairs) -> NDArray[np.float64]:
     """Reprojection error (N, 17) of every pair's joints (normalised units) under the camera pose
-    T_world_camera (4, 4); NaN where a joint is not valid or not in front of the camera."""
-    T_camera_world = invert(T_world_camera[None])[0]
-    xyz_camera_m = pairs.xyz_world_m @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]  # (N, 17, 3)
-    front = pairs.valid & (xyz_camera_m[..., 2] > MIN_DEPTH_M)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.linalg.norm(xyz_camera_m[..., :2] / xyz_camera_m[..., 2:3] - pairs.xn, axis=-1)
-    return np.where(front, err, np.nan)
+    T_world_camera (4, 4); NaN where a joint is not valid or not in front of the camera
+    (landmarks.reprojection_norm with the pairs as N one-view hypotheses)."""
+    err = reprojection_norm(pairs.xyz_world_m, pairs.xn[:, None], projection_matrices(T_world_camera[None]))[:, 0]
+    return np.where(pairs.valid, err, np.nan)
 
 
 def pair_errors(T_world_camera: NDArray[np.float64], pairs: Pairs) -> NDArray[np.float64]:
