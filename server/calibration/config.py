@@ -78,7 +78,11 @@ class CalibrationSettings:
     # The solves re-associate archived frames instead (engine.bundle): `archive_frames_per_cycle` of
     # the framesets that gave hypotheses since the previous cycle (at most `archive_frames_len`; 0:
     # the sampled hypotheses instead), associated afresh before each solve (`bundle_rounds` of them at
-    # the end, twice that when the resection after them moves a camera).
+    # the end, twice that when the resection after them moves a camera). A frameset whose detections
+    # repeat an archived one's (engine._archive_arrived) is not archived again. Shelf, the bench's 10
+    # replays of frames 300–450 (seed 0): 570 archived frames were 151 distinct ones, each 1–8 times; held-out
+    # 451–600, seeds 0–4: 4.007 -> 3.995 px (every seed as good or better), 2-fold CV inside 300–450
+    # 2.953 -> 2.941 px, and the end solve takes a quarter of the hypotheses.
     archive_frames_per_cycle: int = 5
     archive_frames_len: int = 2000
     bundle_rounds: int = 2

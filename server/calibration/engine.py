@@ -205,6 +205,8 @@ class CalibrationEngine:
         # The final bundle's frames: a few filtered framesets per cycle, re-associated at the end
         # under the estimate of then (not the guess of the time they arrived).
         self.frame_archive: deque[CalibrationDetections] = deque(maxlen=self.settings.archive_frames_len)
+        self._frame_keys: deque[bytes] = deque()  # frame_archive's content keys, same order
+        self._archived_keys: set[bytes] = set()
         self._arrived_frames: list[CalibrationDetections] = []
         self._frame_rng = np.random.default_rng([self.settings.seed, 1])  # leaves self.rng's draws as they were
         self.bundles: list[BundleStats] = []
@@ -322,11 +324,27 @@ class CalibrationEngine:
             keep = select_spaced(centres, order, self.settings.archive_per_cycle, self.settings.min_spacing_m)
             self.archive.extend([arrived[i] for i in keep])
         self._arrived = []
-        frames = self._arrived_frames
+        # Each distinct frameset once: one whose detections repeat an archived one's (a replay, a
+        # sensor resending a frame) would count twice in every solve.
+        arrived: dict[bytes, CalibrationDetections] = {}
+        for det in self._arrived_frames:
+            key = det.content_key()
+            if key not in self._archived_keys:
+                arrived.setdefault(key, det)
+        keys, frames = list(arrived), list(arrived.values())
         if frames:
             pick = self._frame_rng.permutation(len(frames))[: self.settings.archive_frames_per_cycle]
-            self.frame_archive.extend(frames[i] for i in np.sort(pick))
+            for i in np.sort(pick).tolist():
+                self._archive_frame(keys[i], frames[i])
         self._arrived_frames = []
+
+    def _archive_frame(self, key: bytes, det: CalibrationDetections) -> None:
+        if len(self.frame_archive) == self.frame_archive.maxlen:
+            self.frame_archive.popleft()
+            self._archived_keys.discard(self._frame_keys.popleft())
+        self.frame_archive.append(det)
+        self._frame_keys.append(key)
+        self._archived_keys.add(key)
 
     def reassociated(self, T_world_camera: NDArray[np.float64] | None = None) -> list[Hypothesis]:
         """The archived frames' hypotheses, associated afresh under T_world_camera (C, 4, 4; default:

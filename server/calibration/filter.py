@@ -10,6 +10,7 @@ persons whose boxes come within `crowd_gap_px` of another box of the same camera
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Final
@@ -46,6 +47,14 @@ class CalibrationDetections:
     @property
     def n(self) -> int:
         return int(self.camera.shape[0])
+
+    def content_key(self) -> bytes:
+        """A digest of the persons (cameras, keypoints, confidences), not of the time: equal for a
+        frameset whose detections repeat another's exactly (a replay, a sensor resending a frame)."""
+        digest = hashlib.blake2b(digest_size=16)
+        for a in (self.camera, self.xn, self.conf):
+            digest.update(np.ascontiguousarray(a).tobytes())
+        return digest.digest()
 
 
 def times_consistent(capture_time_s: NDArray[np.float64], max_span_s: float, max_std_s: float) -> bool:

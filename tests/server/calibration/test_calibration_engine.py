@@ -10,8 +10,10 @@ from synthetic import perfect_frameset
 from edge_client.sim import World
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import MAX_FRAMESET_GAP_S, CalibrationEngine, solves_agree, watched_step_s
+from server.calibration.filter import filter_frameset
 from server.calibration.refine import rigid_alignment_errors
 from server.calibration.run import CalibrationRun
+from server.fusion.types import Frameset
 from smartedge.bench.calib import perturb
 
 RATE_HZ = 5.0
@@ -170,3 +172,24 @@ def test_a_gap_in_the_stream_does_not_bring_the_next_periodic_solve_forward(worl
     framesets_between_s = (last_before_s - times[0]) + (times[1] - first_after_s)
     assert framesets_between_s >= settings.bundle_next_s - MAX_FRAMESET_GAP_S - 1e-9
     assert times[1] > first_after_s + settings.cycle_period_s
+
+
+def test_a_repeated_frameset_is_archived_once(world: World) -> None:
+    """A stream that repeats its framesets (a replay, a sensor resending its frames) at later times: a
+    frameset archived twice would weigh double in every solve. Four passes of 4 s archive each distinct
+    frameset once (at 5 Hz a cycle's 2–3 framesets are all archived, so the first pass takes them all)."""
+    T = {c: world.cameras[c].T_world_camera for c in SEEN}
+    T0 = perturb(T, "cam_11", 0.05, 2.0, np.random.default_rng(0))
+    engine = CalibrationEngine({c: world.cameras[c].model for c in SEEN}, T0,
+                               CalibrationSettings(**{**QUICK, "bundle_every_s": None}), "cam_11")
+    frames = [perfect_frameset(world, SEEN, f, RATE_HZ) for f in range(int(4 * RATE_HZ))]
+    span_s = len(frames) / RATE_HZ
+    for k in range(4):
+        for fs in frames:
+            engine.add_frameset(Frameset(fs.frameset_id + 1000 * k, fs.capture_time_s + k * span_s, fs.views))
+    keys = [det.content_key() for det in engine.frame_archive]
+    assert len(engine.cycles) > 4 * span_s  # cycles in every pass archived what had arrived
+    assert len(set(keys)) == len(keys)
+    distinct = {d.content_key() for fs in frames
+                if (d := filter_frameset(fs, engine.cameras, engine.index, engine.settings)) is not None}
+    assert len(keys) >= len(distinct) - 3  # all but the last cycle's few, which no cycle has archived yet
