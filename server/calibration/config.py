@@ -82,7 +82,8 @@ class CalibrationSettings:
     # repeat an archived one's (engine._archive_arrived) is not archived again. Shelf, the bench's 10
     # replays of frames 300–450 (seed 0): 570 archived frames were 151 distinct ones, each 1–8 times; held-out
     # 451–600, seeds 0–4: 4.007 -> 3.995 px (every seed as good or better), 2-fold CV inside 300–450
-    # 2.953 -> 2.933 px, and the end solve takes a quarter of the hypotheses.
+    # 2.953 -> 2.933 px (both measured with the archive deduplicated as it fills), and the end solve
+    # re-associates a quarter of the frames.
     archive_frames_per_cycle: int = 5
     archive_frames_len: int = 2000
     bundle_rounds: int = 2

@@ -326,12 +326,12 @@ class CalibrationEngine:
         self._arrived = []
         # Each distinct frameset once: one whose detections repeat an archived one's (a replay, a
         # sensor resending a frame) would count twice in every solve.
-        arrived: dict[bytes, CalibrationDetections] = {}
+        fresh: dict[bytes, CalibrationDetections] = {}
         for det in self._arrived_frames:
             key = det.content_key()
             if key not in self._archived_keys:
-                arrived.setdefault(key, det)
-        keys, frames = list(arrived), list(arrived.values())
+                fresh.setdefault(key, det)
+        keys, frames = list(fresh), list(fresh.values())
         if frames:
             pick = self._frame_rng.permutation(len(frames))[: self.settings.archive_frames_per_cycle]
             for i in np.sort(pick).tolist():
@@ -339,6 +339,10 @@ class CalibrationEngine:
         self._arrived_frames = []
 
     def _archive_frame(self, key: bytes, det: CalibrationDetections) -> None:
+        """Append det (its content key) to the frame archive, evicting the oldest frame and its key together
+        when it is full (an archive of length 0 keeps nothing)."""
+        if not self.frame_archive.maxlen:
+            return
         if len(self.frame_archive) == self.frame_archive.maxlen:
             self.frame_archive.popleft()
             self._archived_keys.discard(self._frame_keys.popleft())

@@ -49,10 +49,11 @@ class CalibrationDetections:
         return int(self.camera.shape[0])
 
     def content_key(self) -> bytes:
-        """A digest of the persons (cameras, keypoints, confidences), not of the time: equal for a
-        frameset whose detections repeat another's exactly (a replay, a sensor resending a frame)."""
+        """A digest of the persons (cameras, keypoints, confidences, covariances), not of the time or the
+        track ids: equal for a frameset whose detections repeat another's exactly (a replay, a sensor
+        resending a frame)."""
         digest = hashlib.blake2b(digest_size=16)
-        for a in (self.camera, self.xn, self.conf):
+        for a in (self.camera, self.xn, self.conf, self.cov_n):
             digest.update(np.ascontiguousarray(a).tobytes())
         return digest.digest()
 

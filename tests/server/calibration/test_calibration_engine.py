@@ -177,19 +177,28 @@ def test_a_gap_in_the_stream_does_not_bring_the_next_periodic_solve_forward(worl
 def test_a_repeated_frameset_is_archived_once(world: World) -> None:
     """A stream that repeats its framesets (a replay, a sensor resending its frames) at later times: a
     frameset archived twice would weigh double in every solve. Four passes of 4 s archive each distinct
-    frameset once (at 5 Hz a cycle's 2–3 framesets are all archived, so the first pass takes them all)."""
+    frameset exactly once (at 5 Hz a cycle's 2–3 new framesets are all archived)."""
     T = {c: world.cameras[c].T_world_camera for c in SEEN}
     T0 = perturb(T, "cam_11", 0.05, 2.0, np.random.default_rng(0))
     engine = CalibrationEngine({c: world.cameras[c].model for c in SEEN}, T0,
                                CalibrationSettings(**{**QUICK, "bundle_every_s": None}), "cam_11")
     frames = [perfect_frameset(world, SEEN, f, RATE_HZ) for f in range(int(4 * RATE_HZ))]
+    distinct = {d.content_key() for fs in frames
+                if (d := filter_frameset(fs, engine.cameras, engine.index, engine.settings)) is not None}
     span_s = len(frames) / RATE_HZ
     for k in range(4):
         for fs in frames:
             engine.add_frameset(Frameset(fs.frameset_id + 1000 * k, fs.capture_time_s + k * span_s, fs.views))
+        if k == 0:
+            after_first = len(engine.frame_archive)
     keys = [det.content_key() for det in engine.frame_archive]
-    assert len(engine.cycles) > 4 * span_s  # cycles in every pass archived what had arrived
-    assert len(set(keys)) == len(keys)
-    distinct = {d.content_key() for fs in frames
-                if (d := filter_frameset(fs, engine.cameras, engine.index, engine.settings)) is not None}
-    assert len(keys) >= len(distinct) - 3  # all but the last cycle's few, which no cycle has archived yet
+    assert len(distinct) == len(frames) and after_first > 0
+    assert len(keys) == len(distinct) and set(keys) == distinct
+
+
+def test_an_archive_of_no_frames_solves_over_the_sampled_hypotheses(world: World) -> None:
+    """archive_frames_len = 0 (config: the sampled hypotheses instead of re-associated frames): the
+    engine keeps no frame and its solves still run, over the hypotheses archived as they arrived."""
+    engine = _fed_engine(world, SEEN, SEEN, 6.0, archive_frames_len=0)
+    assert len(engine.frame_archive) == 0 and not engine._archived_keys
+    assert [b for b in engine.bundles if not b.final] and len(engine.archive.items()) > 0
