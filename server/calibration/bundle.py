@@ -80,6 +80,9 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # scatter ≈ 0.3×, its hips ≈ 2× the mean). Shelf's 2-fold CV (engines run on 300–375 or 376–450,
 # seeds 0–4; official 2.49 / 3.15 px) split: 376–450 3.43 -> 3.38 px on all seeds, 300–375 2.51 -> 2.73
 # (seed 4 slid to 0.36 m / 7°; the other four 2.42 -> 2.47); held-out 451–600 4.01 -> 3.96 px.
+# Re-measured with the frame archive deduplicated (per-joint median whitened residual over the overall
+# one, clipped to 0.1–10×, from the second round): trained on 300–375 2.53 -> 2.56 px (seed 1 2.46 -> 2.59),
+# on 376–450 3.42 -> 3.38 (every seed better), mean 2.977 -> 2.971: still split, still out.
 
 
 def gated_observations(

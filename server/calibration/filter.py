@@ -93,6 +93,12 @@ def filter_frameset(
     track = np.array([p.local_track_id for sid in det.sensor_ids for p in frameset.views[sid].percepts.persons],
                      dtype=np.int64)
     conf = np.where(det.conf >= settings.min_confidence, det.conf, 0.0)
+    # Tried and left out: persons failing only this test (≥ 6 joints) or left alone by the association,
+    # attached in the solves' re-association to the hypothesis whose joints they reproject within 12 px of
+    # (median). On Shelf 300–450 it gives camera 4 the third actor it sees torso-occluded at x ≈ 415 px
+    # (60 views; its hypotheses otherwise cover 530–730 px only), yet held-out 451–600 went 3.96 -> 3.98 px
+    # (seed 0; seed 2: 3.95 -> 3.99; a 30 px gate, seed 0: 3.99) and camera 4 itself 5.46 -> 5.52 (official
+    # 4.89): occluded persons' OpenPose keypoints fit the rig worse than they widen its view.
     keep = np.all(conf[:, TORSO] > 0, axis=1)
     keep &= ~crowded(boxes, det.view, settings.crowd_gap_px)
     per_view = np.bincount(det.view, minlength=len(det.sensor_ids))
