@@ -350,20 +350,24 @@ class CalibrationEngine:
         self._frame_keys.append(key)
         self._archived_keys.add(key)
 
-    def reassociated(self, T_world_camera: NDArray[np.float64] | None = None) -> list[Hypothesis]:
+    def reassociated(
+        self, T_world_camera: NDArray[np.float64] | None = None, final: bool = False,
+    ) -> list[Hypothesis]:
         """The archived frames' hypotheses, associated afresh under T_world_camera (C, 4, 4; default:
-        the current estimate)."""
-        return self.reassociated_frames(T_world_camera)[0]
+        the current estimate); for the end solve (`final`) with the height range of
+        settings.for_reassociation()."""
+        return self.reassociated_frames(T_world_camera, final)[0]
 
     def reassociated_frames(
-        self, T_world_camera: NDArray[np.float64] | None = None,
+        self, T_world_camera: NDArray[np.float64] | None = None, final: bool = False,
     ) -> tuple[list[Hypothesis], NDArray[np.int64]]:
         """reassociated(), with the index into frame_archive of each hypothesis' frame (H,)."""
         T = self.T_world_camera if T_world_camera is None else T_world_camera
         out: list[Hypothesis] = []
         frame: list[int] = []
+        settings = self.settings.for_reassociation() if final else self.settings
         for f, det in enumerate(self.frame_archive):
-            found = make_hypotheses(det, associate(det, T, self.settings), T)
+            found = make_hypotheses(det, associate(det, T, settings), T)
             out.extend(found)
             frame.extend([f] * len(found))
         return out, np.asarray(frame, dtype=np.int64)
@@ -406,7 +410,7 @@ class CalibrationEngine:
         associated: list[Hypothesis] | None = None  # the first round's, when resection leaves the poses
         resected: list[ResectionStats] = []
         if s.resect and self._last_solve is not None:
-            associated, frame_of = self.reassociated_frames()
+            associated, frame_of = self.reassociated_frames(final=final)
             resected = self.resect_cameras(time_s, associated, frame_of, self._last_solve[1])
             if resected:
                 associated = None
@@ -419,7 +423,7 @@ class CalibrationEngine:
             # 0.5 m / 5-7° off, 25.7 px held-out; camera 3 resected, solved again: 3.96 px).
             t_again = time.perf_counter()
             T_kept, P_kept = self.T_world_camera.copy(), self.P.copy()
-            items, frame_of = self.reassociated_frames()
+            items, frame_of = self.reassociated_frames(final=True)
             again = self.resect_cameras(time_s, items, frame_of, self._last_solved)
             resect_wall_s += time.perf_counter() - t_again
             if again:
@@ -445,7 +449,7 @@ class CalibrationEngine:
         s = self.settings
         stats = None
         for r in range(rounds):
-            items = associated if r == 0 and associated is not None else self.reassociated()
+            items = associated if r == 0 and associated is not None else self.reassociated(final=final)
             hyps = items[-s.final_bundle_hypotheses:] if whole else self._spaced(items, s.bundle_hypotheses)
             if len(hyps) < s.min_queued:
                 break

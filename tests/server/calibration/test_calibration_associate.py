@@ -6,7 +6,7 @@ from synthetic import perfect_frameset
 
 from server.calibration.associate import associate, implied_heights_m
 from server.calibration.config import CalibrationSettings
-from server.calibration.filter import TORSO, filter_frameset
+from server.calibration.filter import TORSO, CalibrationDetections, filter_frameset
 from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
 
 
@@ -52,3 +52,39 @@ def test_a_hypothesis_is_mixed_when_its_views_carry_different_track_ids() -> Non
     assert not hyp([3, 3, 3]).mixed
     assert hyp([3, 4]).mixed
     assert not hyp([-1, -1]).mixed and not hyp([-1, 2]).mixed  # unknown ids never count
+
+
+def _front_and_side_views(height_m: float, distance_m: float) -> tuple[CalibrationDetections, np.ndarray]:
+    """A model torso (proportions of implied_heights_m, `height_m` tall) at the origin, seen face-on by a
+    camera `distance_m` in front of it and side-on by one as far to its side: its detections and the
+    true poses."""
+    h = height_m
+    torso = np.array([[0.1753 * h / 2, 0, 1.5], [-0.1753 * h / 2, 0, 1.5],
+                      [0.1526 * h / 2, 0, 1.5 - 0.2924 * h], [-0.1526 * h / 2, 0, 1.5 - 0.2924 * h]])
+    T = np.tile(np.eye(4), (2, 1, 1))
+    T[0, :3, :3] = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).T  # rows: its x, y, z axes; looks along +y
+    T[1, :3, :3] = np.array([[0, 1, 0], [0, 0, -1], [-1, 0, 0]]).T  # looks along −x
+    T[0, :3, 3], T[1, :3, 3] = [0, -distance_m, 1.2], [distance_m, 0, 1.2]
+    xn = np.zeros((2, 17, 2))
+    for c in range(2):
+        p_cam = (np.linalg.inv(T[c]) @ np.c_[torso, np.ones(4)].T).T[:, :3]
+        xn[c, TORSO] = p_cam[:, :2] / p_cam[:, 2:]
+    conf = np.zeros((2, 17))
+    conf[:, TORSO] = 1.0
+    det = CalibrationDetections(0.0, np.arange(2), xn, conf, np.broadcast_to(np.eye(2), (2, 17, 2, 2)).copy(),
+                                np.full(2, -1))
+    return det, T
+
+
+def test_the_reassociation_meets_a_tall_person_the_guess_s_scale_puts_past_the_height_range() -> None:
+    settings = CalibrationSettings()
+    det, T_true = _front_and_side_views(1.98, 20.0)
+    assert [sorted(g) for g in associate(det, T_true, settings)] == [[0, 1]]
+    # The guess's scale 5 % over metric: the person's rays, cut at 2.00 m of body height, end 0.8 m short of
+    # it (1.1 m apart, over the 1.0 m gate); the re-association's 2.10 m reaches it.
+    T_guess = T_true.copy()
+    T_guess[:, :3, 3] *= 1.05
+    assert associate(det, T_guess, settings) == []
+    wide = settings.for_reassociation()
+    assert wide.height_max_m == 2.0 * (1 + settings.reassociation_height_slack)
+    assert [sorted(g) for g in associate(det, T_guess, wide)] == [[0, 1]]
