@@ -19,7 +19,10 @@ from api.messages import Encoding, Error, ErrorCode, Feedback, HelloAck, SensorS
 from server.main import LiveServer
 from server.settings import Settings
 
-TIMEOUT_S = 5.0
+# How long a wait for a message the server owes may take before the test calls it lost: a liveness guard,
+# not a speed bound (every wait here expects its message). At 5 s, the restart test lost its first
+# feedback on this 2-core machine while a benchmark held both cores.
+TIMEOUT_S = 30.0
 
 
 @pytest.fixture
