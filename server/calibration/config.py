@@ -21,7 +21,8 @@ class CalibrationSettings:
 
     Frameset filter: timestamp span and std (s), keypoint confidence, boxes closer than
     `crowd_gap_px` dropped, at most `max_persons_per_camera`.
-    Association: person height range (m), torso-ray segment distance gate (m).
+    Association: person height range (m), torso-ray segment distance gate (m); the end solve's
+    re-association widens the upper height by `reassociation_height_slack`.
     Optimisation: a cycle every `cycle_period_s` of capture time once `min_queued` hypotheses
     wait, `hypotheses_per_cycle` per graph spaced ≥ `min_spacing_m`;
     `robust_k` the narrowest Geman–McClure width, whitened units.
@@ -40,15 +41,16 @@ class CalibrationSettings:
     height_min_m: float = 1.70
     height_max_m: float = 2.00
     # The end solve's re-association of archived frames (engine.reassociated_frames) takes persons up to
-    # height_max_m × (1 + this): the world is in the initial guess's scale (match_initial_scale), which
-    # the guess's own error puts a few % off metric, and the height range is metric. Shelf at 0.25 m /
-    # 10°, seeds 0–4: the guess's scale 1.1–3.5 % too large; OpenPose's torsos there imply heights up to
-    # 2.06 m at the official scale (95 % of views under 1.99 m), so at 3.5 % a quarter of the views' rays
-    # ended short of their person and 73 of the 151 frames associated differently: seed 4's archive,
-    # solved from the official poses, 4.11 px held-out with its own scale, 3.95 with the official one.
+    # height_max_m × (1 + this) (its rays' far bound and the pair check's upper height): the world is in
+    # the initial guess's scale (match_initial_scale), which the guess's own error puts a few % off
+    # metric, and the height range is metric. Shelf at 0.25 m / 10°: the guess's scale 1.1 % (seed 0)
+    # and 3.5 % (seed 4) too large; OpenPose's torsos there imply heights up to 2.06 m at the official
+    # scale (95 % of views under 1.99 m), so at 3.5 % a quarter of the views' rays ended short of their
+    # person and 73 of the 151 frames associated differently: seed 4's archive, solved from the official
+    # poses, 4.11 px held-out with its own scale, 3.95 with the official one.
     # 2-fold CV inside 300–450 (seeds 0–4): trained on 300–375 2.530 -> 2.406 px (seed 4 3.03 -> 2.45),
     # on 376–450 3.425 -> 3.448, mean 2.977 -> 2.927; 10 % (2.2 m): 2.416 / 3.470, every seed alike.
-    # The online association and the periodic solves' keep height_max_m: they run under poses still
+    # The online association and the periodic solves keep height_max_m: they run under poses still
     # settling, where a longer ray meets more of the wrong persons (2.2 m online: fold 376–450 seed 0
     # 3.45 -> 3.81 px; 2.1 m in the periodic solves of a 9-camera lab run from 0.05 m / 2°, 36 s: the
     # one at 22 s put a camera 3.0 m off, 0.57 m without). Shelf's 60 s runs have only the end solve.
@@ -138,6 +140,6 @@ class CalibrationSettings:
     seed: int = 0
 
     def for_reassociation(self) -> CalibrationSettings:
-        """These settings as the solves' re-association uses them: the upper height widened by
-        reassociation_height_slack."""
+        """These settings as the end solve's re-association of the archived frames uses them
+        (engine.reassociated_frames(final=True)): height_max_m widened by reassociation_height_slack."""
         return replace(self, height_max_m=self.height_max_m * (1.0 + self.reassociation_height_slack))

@@ -351,15 +351,15 @@ class CalibrationEngine:
         self._archived_keys.add(key)
 
     def reassociated(
-        self, T_world_camera: NDArray[np.float64] | None = None, final: bool = False,
+        self, T_world_camera: NDArray[np.float64] | None = None, *, final: bool = False,
     ) -> list[Hypothesis]:
         """The archived frames' hypotheses, associated afresh under T_world_camera (C, 4, 4; default:
         the current estimate); for the end solve (`final`) with the height range of
         settings.for_reassociation()."""
-        return self.reassociated_frames(T_world_camera, final)[0]
+        return self.reassociated_frames(T_world_camera, final=final)[0]
 
     def reassociated_frames(
-        self, T_world_camera: NDArray[np.float64] | None = None, final: bool = False,
+        self, T_world_camera: NDArray[np.float64] | None = None, *, final: bool = False,
     ) -> tuple[list[Hypothesis], NDArray[np.int64]]:
         """reassociated(), with the index into frame_archive of each hypothesis' frame (H,)."""
         T = self.T_world_camera if T_world_camera is None else T_world_camera
@@ -423,7 +423,7 @@ class CalibrationEngine:
             # 0.5 m / 5-7° off, 25.7 px held-out; camera 3 resected, solved again: 3.96 px).
             t_again = time.perf_counter()
             T_kept, P_kept = self.T_world_camera.copy(), self.P.copy()
-            items, frame_of = self.reassociated_frames(final=True)
+            items, frame_of = self.reassociated_frames(final=final)
             again = self.resect_cameras(time_s, items, frame_of, self._last_solved)
             resect_wall_s += time.perf_counter() - t_again
             if again:

@@ -1,11 +1,16 @@
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 from shared_data import lab_world
 from synthetic import perfect_frameset
 
+from api.camera import CameraModel, Intrinsics
 from server.calibration.associate import associate, implied_heights_m
 from server.calibration.config import CalibrationSettings
+from server.calibration.engine import CalibrationEngine
 from server.calibration.filter import TORSO, CalibrationDetections, filter_frameset
 from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
 
@@ -86,5 +91,17 @@ def test_the_reassociation_meets_a_tall_person_the_guess_s_scale_puts_past_the_h
     T_guess[:, :3, 3] *= 1.05
     assert associate(det, T_guess, settings) == []
     wide = settings.for_reassociation()
-    assert wide.height_max_m == 2.0 * (1 + settings.reassociation_height_slack)
+    assert wide.height_max_m == pytest.approx(2.10) and replace(wide, height_max_m=settings.height_max_m) == settings
     assert [sorted(g) for g in associate(det, T_guess, wide)] == [[0, 1]]
+
+
+def test_the_engine_widens_the_height_range_for_the_end_solve_s_reassociation_only() -> None:
+    det, T_true = _front_and_side_views(1.98, 20.0)
+    T_guess = T_true.copy()
+    T_guess[:, :3, 3] *= 1.05
+    K = Intrinsics(K=[[500, 0, 320], [0, 500, 240], [0, 0, 1]], width_px=640, height_px=480)
+    engine = CalibrationEngine({c: CameraModel(K, T_true[i]) for i, c in enumerate("ab")},
+                               {c: T_guess[i] for i, c in enumerate("ab")}, CalibrationSettings(), "a")
+    engine._archive_frame(det.content_key(), det)
+    assert engine.reassociated() == []  # the periodic solves' (and the online) range
+    assert [sorted(h.camera.tolist()) for h in engine.reassociated(final=True)] == [[0, 1]]
