@@ -39,7 +39,8 @@ async def _run_until_mapped(sensor: Sensor, base_url: str) -> tuple[dict[str, An
     loop = asyncio.get_running_loop()
     deadline = loop.time() + MAP_TIMEOUT_S
     info: dict[str, Any] = {}
-    async with httpx.AsyncClient(base_url=base_url, timeout=5.0) as client:
+    # A lost response, not a slow one: at 5 s a poll timed out on 2 cores shared with a benchmark.
+    async with httpx.AsyncClient(base_url=base_url, timeout=30.0) as client:
         while loop.time() < deadline and not task.done():
             info = (await client.get("/api/v1/map")).json()
             if info["occupied"] > MIN_OCCUPIED:
