@@ -15,11 +15,16 @@ from server.calibration.filter import TORSO, CalibrationDetections, filter_frame
 from server.calibration.landmarks import projection_matrices, reprojection_norm, triangulate
 
 
+def _model_torso(height_m: float) -> np.ndarray:
+    """Shoulders l, r and hips l, r (4, 3) of a torso with the reference proportions, `height_m` tall,
+    facing −y, shoulders 1.5 m up."""
+    h = height_m
+    return np.array([[0.1753 * h / 2, 0, 1.5], [-0.1753 * h / 2, 0, 1.5],
+                     [0.1526 * h / 2, 0, 1.5 - 0.2924 * h], [-0.1526 * h / 2, 0, 1.5 - 0.2924 * h]])
+
+
 def test_implied_heights_of_a_model_torso() -> None:
-    h = 1.8
-    torso = np.array([[0.1753 * h / 2, 0, 1.5], [-0.1753 * h / 2, 0, 1.5],
-                      [0.1526 * h / 2, 0, 1.5 - 0.2924 * h], [-0.1526 * h / 2, 0, 1.5 - 0.2924 * h]])
-    np.testing.assert_allclose(implied_heights_m(torso), [h, h, h])
+    np.testing.assert_allclose(implied_heights_m(_model_torso(1.8)), [1.8, 1.8, 1.8])
 
 
 def test_noise_free_people_are_grouped_without_mixing_persons() -> None:
@@ -60,12 +65,9 @@ def test_a_hypothesis_is_mixed_when_its_views_carry_different_track_ids() -> Non
 
 
 def _front_and_side_views(height_m: float, distance_m: float) -> tuple[CalibrationDetections, np.ndarray]:
-    """A model torso (proportions of implied_heights_m, `height_m` tall) at the origin, seen face-on by a
-    camera `distance_m` in front of it and side-on by one as far to its side: its detections and the
-    true poses."""
-    h = height_m
-    torso = np.array([[0.1753 * h / 2, 0, 1.5], [-0.1753 * h / 2, 0, 1.5],
-                      [0.1526 * h / 2, 0, 1.5 - 0.2924 * h], [-0.1526 * h / 2, 0, 1.5 - 0.2924 * h]])
+    """A model torso (_model_torso) at the origin, seen face-on by a camera `distance_m` in front of it and
+    side-on by one as far to its side: its detections and the true poses."""
+    torso = _model_torso(height_m)
     T = np.tile(np.eye(4), (2, 1, 1))
     T[0, :3, :3] = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).T  # rows: its x, y, z axes; looks along +y
     T[1, :3, :3] = np.array([[0, 1, 0], [0, 0, -1], [-1, 0, 0]]).T  # looks along −x
