@@ -84,15 +84,15 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # one, clipped to 0.1–10×, from the second round): trained on 300–375 2.53 -> 2.56 px (seed 1 2.46 -> 2.59),
 # on 376–450 3.42 -> 3.38 (every seed better), mean 2.977 -> 2.971: still split, still out.
 # Also left out, Shelf (with the end solve's wider height range: 2-fold CV seeds 0–4 2.406 / 3.448 px, mean
-# 2.927; held-out 451–600 3.96):
+# 2.927, held-out 451–600 3.96; seed 0 alone 2.379 / 3.442 / 3.960):
 # - COCO's per-joint keypoint σ (its OKS constants: eyes and nose 0.4×, ears 0.5×, hips 1.6× their mean)
-#   on the covariances: CV 2.450 / 3.459 (mean 2.955), held-out 3.92 on every seed. The CV decides, so it
-#   stays out.
-# - Bone-length range factors between a hypothesis' limb joints (the reference bone statistics), seed 0:
-#   CV 2.58 / 3.38, held-out 4.24 (σ × 0.3: 4.50).
+#   on the covariances: CV 2.450 / 3.459 (mean 2.955), held-out 3.92 (3.915–3.924 by seed). Both folds
+#   worse and the CV decides, so it stays out.
+# - Bone-length range factors between a hypothesis' limb joints (api.joints' reference bone statistics),
+#   seed 0: CV 2.58 / 3.38, held-out 4.24 (σ × 0.3: 2.77 / 3.35 / 4.50).
 # - Each hypothesis' covariances × (hypotheses within 0.3 m)^p, to weigh a standing person no more than a
-#   passing one, seed 0 (without: 2.379 / 3.442, held-out 3.960): p = 0.5 2.373 / 3.439 / 3.957, p = 1
-#   2.551 / 3.338 / 3.973.
+#   passing one, seed 0: p = 0.5 2.373 / 3.439 / 3.957 (≤ 0.006 px better on one seed: noise, not worth a
+#   setting), p = 1 2.551 / 3.338 / 3.973.
 
 
 def gated_observations(

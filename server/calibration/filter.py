@@ -11,6 +11,8 @@ The solves take the contract's COCO-17 joints. Tried and left out: OpenPose's ot
 well (its own neck and mid-hip, the six foot points), carried through to the solves and not scored.
 Shelf, seed 0 (without them: 2-fold CV inside 300–450 2.38 / 3.44 px, held-out 451–600 3.96): all
 eight 2.49 / 3.53 / 4.04, the feet 2.42 / 3.37 / 4.00, neck and mid-hip 2.40 / 11.9 (a runaway) / 4.00.
+The feet's CV is split between the folds (mean 2.90 against 2.91) and held-out worse; carrying them would
+also take the contract beyond COCO-17.
 """
 
 from __future__ import annotations
@@ -97,10 +99,10 @@ def filter_frameset(
                      dtype=np.float64).reshape(-1, 4)
     track = np.array([p.local_track_id for sid in det.sensor_ids for p in frameset.views[sid].percepts.persons],
                      dtype=np.int64)
-    conf = np.where(det.conf >= settings.min_confidence, det.conf, 0.0)
-    # Tried and left out: a threshold for the other joints apart from the torso's (Shelf, the torso at 0.5,
-    # seed 0; one threshold: 2-fold CV inside 300–450 2.38 / 3.44 px, held-out 451–600 3.960): 0.3 2.37 /
+    # Tried and left out: a separate threshold for the joints outside the torso (Shelf, seed 0, torso at 0.5;
+    # one threshold of 0.5: 2-fold CV inside 300–450 2.38 / 3.44 px, held-out 451–600 3.960): 0.3 2.37 /
     # 4.36 / 3.959, 0.7 2.40 / 3.49 / 3.956.
+    conf = np.where(det.conf >= settings.min_confidence, det.conf, 0.0)
     # Tried and left out: persons failing only this test (≥ 6 joints) or left alone by the association,
     # attached in the solves' re-association to the hypothesis whose joints they reproject within 12 px of
     # (median). On Shelf 300–450 it gives camera 4 the third actor it sees torso-occluded at x ≈ 415 px
