@@ -16,7 +16,10 @@ cancels the runs not yet started; timings — cycle_s, bundle_s, resect_s — co
 --jobs on equally free cores); the default is shorter to fit a shared 2-core machine. Note the
 floor the protocol sets: the scale is the one that best matches the perturbed guess
 (refine.match_initial_scale), which alone costs ≈ 0.024 m (0.25 m guesses) and ≈ 0.048 m (0.50 m
-guesses) of mean position error over seeds 0–9, with the shape exact.
+guesses) of mean position error over seeds 0–9, with the shape exact. The cameras a run reports
+unconstrained (engine.unconstrained(): with 1 person, some never see it at the filter's confidence) keep
+their guess and count in pos_err_m / rot_err_deg; `pos_calibrated_m` / `rot_calibrated_deg` are the
+means over the others.
 The run ends with the bundle adjustment over the archived hypotheses (engine.finish()): the rows give
 the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's
 wall time (`bundle_s`, not part of `cycle_s`).
@@ -109,6 +112,13 @@ def perturb(T_true: Mapping[str, NDArray[np.float64]], reference: str | None, po
     return out
 
 
+def calibrated_mean(err: NDArray[np.float64], camera_ids: Sequence[str], unconstrained: Mapping[str, str]) -> float:
+    """Mean of per-camera errors err (C,) over the cameras a run calibrated: those not in its unconstrained
+    list (engine.unconstrained(), camera id -> reason), which keep their initial guess (NaN when none)."""
+    keep = np.array([sid not in unconstrained for sid in camera_ids], dtype=bool)
+    return float(err[keep].mean()) if np.any(keep) else float("nan")
+
+
 def sim_frameset(world: World, perception: TopDownPerception, camera_ids: Sequence[str], frame: int,
                  rate_hz: float) -> Frameset:
     """One frameset of every camera's simulated percepts at frame / rate_hz."""
@@ -181,9 +191,13 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
     pos_online, rot_online = rigid_alignment_errors(e.T_world_camera, truth)
     run.finish()  # the final bundle adjustment
     pos, rot = rigid_alignment_errors(e.T_world_camera, truth)
+    unconstrained = e.unconstrained()
     walls = [c.wall_s for c in e.cycles]
     final = [b for b in e.bundles if b.final]
     return {"pos_err_m": float(pos.mean()), "rot_err_deg": float(rot.mean()), "pos_max_m": float(pos.max()),
+            # the same over the cameras the run calibrated (the unconstrained ones keep their guess)
+            "pos_calibrated_m": calibrated_mean(pos, e.camera_ids, unconstrained),
+            "rot_calibrated_deg": calibrated_mean(rot, e.camera_ids, unconstrained),
             "pos_online_m": float(pos_online.mean()), "rot_online_deg": float(rot_online.mean()),
             # the end solve's rounds (twice as many when the resection after them moved a camera)
             "bundle_s": float(sum(b.wall_s for b in final)) if final else float("nan"),
@@ -196,7 +210,7 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
             "pos_stopped_m": stopped[0], "rot_stopped_deg": stopped[1],
             "mixed_rate": e.mixed_total / max(e.queue.added_total, 1),
             "cycle_s": float(np.mean(walls)) if walls else float("nan"), "cycles": float(len(e.cycles)),
-            "unconstrained": float(len(e.unconstrained())), "wall_s": time.perf_counter() - t0,
+            "unconstrained": float(len(unconstrained)), "wall_s": time.perf_counter() - t0,
             "resections": float(len(e.resections)),
             # per bundle() call that resected (every periodic one after the first, the end solve: its
             # resections before and after its rounds)
@@ -359,6 +373,8 @@ def _case_row(key: tuple[int, float, float], seed: int, r: Mapping) -> tuple[str
     n, pm, rd = key
     return (f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
             f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}° "
+            f"({r['unconstrained']:.0f} unconstrained; the calibrated cameras {r['pos_calibrated_m']:.3f} m / "
+            f"{r['rot_calibrated_deg']:.2f}°) "
             f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
             f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
             f"actual/claimed {r['sigma0']:.2f}), "
@@ -439,6 +455,8 @@ def main(args: argparse.Namespace) -> int:
                      f"(from {_fmt(_mean(rs, 'init_pos_m'), '.3f')}), "
                      f"rot {_fmt(_mean(rs, 'rot_err_deg'), '.2f')} ± {_fmt(_std(rs, 'rot_err_deg'), '.2f')}° "
                      f"(from {_fmt(_mean(rs, 'init_rot_deg'), '.2f')}), "
+                     f"the calibrated cameras {_fmt(_mean(rs, 'pos_calibrated_m'), '.3f')} m / "
+                     f"{_fmt(_mean(rs, 'rot_calibrated_deg'), '.2f')}°, "
                      f"converged {_fmt(_mean(rs, 'converge_s'), '.1f')} s "
                      f"({sum(np.isfinite(r['converge_s']) for r in rs)}/{len(rs)}, at "
                      f"{_fmt(_mean(rs, 'pos_at_converge_m'), '.3f')} m, stopped there "
@@ -461,7 +479,8 @@ def main(args: argparse.Namespace) -> int:
         "sim_large_init": _stats(large, ("pos_err_m", "rot_err_deg", "converge_s", "pos_at_converge_m",
                                          "pos_stopped_m", "mixed_rate", "pos_online_m",
                                          "rot_online_deg")) if large else None,
-        "cases": {f"{n}p_{pm:.2f}m_{rd:.0f}deg": _stats(rs, ("pos_err_m", "rot_err_deg", "converge_s",
+        "cases": {f"{n}p_{pm:.2f}m_{rd:.0f}deg": _stats(rs, ("pos_err_m", "rot_err_deg", "pos_calibrated_m",
+                                                              "rot_calibrated_deg", "unconstrained", "converge_s",
                                                               "pos_at_converge_m", "rot_at_converge_deg",
                                                               "pos_stopped_m", "rot_stopped_deg",
                                                               "cycle_s", "bundle_s", "mixed_rate",
