@@ -1,7 +1,7 @@
 """Start and stop the real processes (backend, sensors) that the demo and the benchmarks run.
 
 Everything runs over loopback; every child is stopped (SIGINT, then SIGKILL) when the group
-closes, also on Ctrl-C or an exception.
+closes, also on Ctrl-C, SIGTERM or an exception.
 """
 
 from __future__ import annotations
@@ -11,10 +11,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 import httpx
 
@@ -36,12 +39,28 @@ def smartedge_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "smartedge.cli", *args]
 
 
+# The signals that stop the process owning a group: Ctrl-C, and SIGTERM (kill, docker stop, a service manager).
+STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
+
+
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 @dataclass
 class ProcessGroup:
-    """Children started by the demo or a benchmark; closing it stops them all."""
+    """Children started by the demo or a benchmark; closing it stops them all.
+
+    Used as a context manager in the main thread, the group turns STOP_SIGNALS into KeyboardInterrupt
+    while it is open, so that closing it stops the children: they run in their own sessions and would
+    outlive this process. That includes SIGINT inherited as ignored, as a shell's background job has
+    it (`smartedge demo &`, then `kill -INT`). Python's default SIGTERM exits without unwinding, which left
+    a demo's backend and sensors running. While the group closes, further stop signals are ignored,
+    so a second Ctrl-C cannot cut the clean-up short (it takes at most about 10 s)."""
 
     log_dir: Path
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    _saved_handlers: dict[signal.Signals, Any] = field(default_factory=dict)
 
     def start(self, name: str, cmd: Sequence[str],
               env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
@@ -93,10 +112,20 @@ class ProcessGroup:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
 
     def __enter__(self) -> ProcessGroup:
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._saved_handlers[sig] = signal.signal(sig, _interrupt)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.close()
+        for sig in self._saved_handlers:
+            signal.signal(sig, signal.SIG_IGN)
+        try:
+            self.close()
+        finally:
+            for sig, handler in self._saved_handlers.items():
+                signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: set outside Python
+            self._saved_handlers.clear()
 
 
 def wait_healthy(base_url: str, timeout_s: float = 30.0, proc: subprocess.Popen[bytes] | None = None) -> None:

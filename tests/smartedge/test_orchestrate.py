@@ -1,0 +1,70 @@
+"""A process group's children are stopped when its owner is told to stop, however it is told."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+# A liveness bound only (the owner stops its children within about 10 s): no speed is asserted.
+TIMEOUT_S = 60.0
+
+OWNER = """
+import sys, time
+from pathlib import Path
+from smartedge.orchestrate import ProcessGroup
+with ProcessGroup(Path(sys.argv[1])) as group:
+    child = group.start("child", [sys.executable, "-c", "import time; time.sleep(600)"])
+    print(child.pid, flush=True)
+    time.sleep(600)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _start_owner(tmp_path: Path, ignore_sigint: bool) -> tuple[subprocess.Popen[str], int]:
+    def preexec() -> None:  # what a non-interactive shell does to a background job (`smartedge demo &`)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    owner = subprocess.Popen([sys.executable, "-c", OWNER, str(tmp_path / "logs")], stdout=subprocess.PIPE,
+                             text=True, cwd=Path(__file__).resolve().parents[2],
+                             preexec_fn=preexec if ignore_sigint else None)
+    assert owner.stdout is not None
+    child_pid = int(owner.stdout.readline())
+    assert _alive(child_pid)
+    return owner, child_pid
+
+
+@pytest.mark.parametrize(("sig", "ignore_sigint"), [
+    (signal.SIGTERM, False),
+    (signal.SIGINT, False),
+    (signal.SIGINT, True),
+], ids=["sigterm", "sigint", "sigint-inherited-as-ignored"])
+def test_the_owner_stops_its_children_when_it_is_stopped(tmp_path: Path, sig: signal.Signals,
+                                                          ignore_sigint: bool) -> None:
+    owner, child_pid = _start_owner(tmp_path, ignore_sigint)
+    try:
+        owner.send_signal(sig)
+        assert owner.wait(TIMEOUT_S) != 0
+        deadline = time.monotonic() + TIMEOUT_S
+        while _alive(child_pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(child_pid), "the child outlived its group's owner"
+    finally:
+        owner.kill()
+        owner.wait()
+        assert owner.stdout is not None
+        owner.stdout.close()
+        if _alive(child_pid):
+            os.kill(child_pid, signal.SIGKILL)
