@@ -1,7 +1,7 @@
 """Start and stop the real processes (backend, sensors) that the demo and the benchmarks run.
 
 Everything runs over loopback; every child is stopped (SIGINT, then SIGKILL) when the group
-closes, also on Ctrl-C, SIGTERM or an exception.
+closes, also on Ctrl-C, SIGTERM, SIGHUP (as a context manager in the main thread) or an exception.
 """
 
 from __future__ import annotations
@@ -39,28 +39,38 @@ def smartedge_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "smartedge.cli", *args]
 
 
-# The signals that stop the process owning a group: Ctrl-C, and SIGTERM (kill, docker stop, a service manager).
-STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
+# The signals that stop the process owning a group: Ctrl-C, SIGTERM (kill, docker stop, a service manager)
+# and SIGHUP (its terminal closed).
+STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class Stopped(KeyboardInterrupt):
+    """A stop signal received while a ProcessGroup was open (signum: which)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
 def _interrupt(signum: int, frame: FrameType | None) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+    raise Stopped(signum)
 
 
 @dataclass
 class ProcessGroup:
     """Children started by the demo or a benchmark; closing it stops them all.
 
-    Used as a context manager in the main thread, the group turns STOP_SIGNALS into KeyboardInterrupt
-    while it is open, so that closing it stops the children: they run in their own sessions and would
-    outlive this process. That includes SIGINT inherited as ignored, as a shell's background job has
-    it (`smartedge demo &`, then `kill -INT`). Python's default SIGTERM exits without unwinding, which left
-    a demo's backend and sensors running. While the group closes, further stop signals are ignored,
-    so a second Ctrl-C cannot cut the clean-up short (it takes at most about 10 s)."""
+    As a context manager in the main thread, the group turns STOP_SIGNALS into Stopped (a
+    KeyboardInterrupt) while it is open, so that closing it stops the children: they run in their own
+    sessions and would outlive this process, which SIGTERM's and SIGHUP's default actions end without
+    unwinding. A signal inherited as ignored stays ignored (`nohup`; SIGINT for a non-interactive shell's
+    `smartedge demo &`). Stop signals arriving while the group closes (at most about 10 s) wait until it
+    has closed."""
 
     log_dir: Path
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
-    _saved_handlers: dict[signal.Signals, Any] = field(default_factory=dict)
+    _saved_handlers: dict[signal.Signals, Any] = field(default_factory=dict, init=False, repr=False,
+                                                       compare=False)
 
     def start(self, name: str, cmd: Sequence[str],
               env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
@@ -68,10 +78,12 @@ class ProcessGroup:
         log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
         # One BLAS thread per child (as `smartedge` sets for itself): the maths is tiny matrices.
         full_env = {"OPENBLAS_NUM_THREADS": "1", **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
-        proc = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, env=full_env,
-                                start_new_session=True)
-        log.close()
-        self.procs[name] = proc
+        try:
+            proc = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, env=full_env,
+                                    start_new_session=True)
+            self.procs[name] = proc  # before anything can interrupt: close() must know every child
+        finally:
+            log.close()
         return proc
 
     def stop(self, name: str, timeout_s: float = 10.0) -> int | None:
@@ -112,20 +124,24 @@ class ProcessGroup:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
 
     def __enter__(self) -> ProcessGroup:
-        if threading.current_thread() is threading.main_thread():
+        if threading.current_thread() is threading.main_thread() and not self._saved_handlers:
             for sig in STOP_SIGNALS:
-                self._saved_handlers[sig] = signal.signal(sig, _interrupt)
+                if signal.getsignal(sig) != signal.SIG_IGN:
+                    self._saved_handlers[sig] = signal.signal(sig, _interrupt)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for sig in self._saved_handlers:
-            signal.signal(sig, signal.SIG_IGN)
+        deferred: list[int] = []
+        for sig in self._saved_handlers:  # a stop signal now waits: it cannot cut the clean-up short
+            signal.signal(sig, lambda signum, _frame: deferred.append(signum))
         try:
             self.close()
         finally:
             for sig, handler in self._saved_handlers.items():
                 signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: set outside Python
             self._saved_handlers.clear()
+        if deferred and not isinstance(exc[1], KeyboardInterrupt):
+            signal.raise_signal(deferred[0])  # to the restored handler
 
 
 def wait_healthy(base_url: str, timeout_s: float = 30.0, proc: subprocess.Popen[bytes] | None = None) -> None:

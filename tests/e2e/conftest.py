@@ -87,7 +87,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Demo]:
         _wait_streaming(demo)
         yield demo
     finally:
-        proc.send_signal(signal.SIGINT)
+        # SIGTERM: under a non-interactive shell's background job (a CI runner) SIGINT arrives ignored.
+        proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(30)
         except subprocess.TimeoutExpired:

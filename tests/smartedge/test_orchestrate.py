@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from smartedge.orchestrate import STOP_SIGNALS, ProcessGroup
+
 # A liveness bound only (the owner stops its children within about 10 s): no speed is asserted.
 TIMEOUT_S = 60.0
 
@@ -37,6 +39,7 @@ def _start_owner(tmp_path: Path, ignore_sigint: bool) -> tuple[subprocess.Popen[
     def preexec() -> None:  # what a non-interactive shell does to a background job (`smartedge demo &`)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
+    # cwd: `-c` then imports this checkout's smartedge, whatever the environment has installed.
     owner = subprocess.Popen([sys.executable, "-c", OWNER, str(tmp_path / "logs")], stdout=subprocess.PIPE,
                              text=True, cwd=Path(__file__).resolve().parents[2],
                              preexec_fn=preexec if ignore_sigint else None)
@@ -49,14 +52,19 @@ def _start_owner(tmp_path: Path, ignore_sigint: bool) -> tuple[subprocess.Popen[
 @pytest.mark.parametrize(("sig", "ignore_sigint"), [
     (signal.SIGTERM, False),
     (signal.SIGINT, False),
-    (signal.SIGINT, True),
-], ids=["sigterm", "sigint", "sigint-inherited-as-ignored"])
+    (signal.SIGHUP, False),
+    (signal.SIGTERM, True),
+], ids=["sigterm", "sigint", "sighup", "sigterm-with-sigint-ignored"])
 def test_the_owner_stops_its_children_when_it_is_stopped(tmp_path: Path, sig: signal.Signals,
                                                           ignore_sigint: bool) -> None:
     owner, child_pid = _start_owner(tmp_path, ignore_sigint)
     try:
         owner.send_signal(sig)
-        assert owner.wait(TIMEOUT_S) != 0
+        try:
+            rc = owner.wait(TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the owner ignored {sig.name}")
+        assert rc != 0
         deadline = time.monotonic() + TIMEOUT_S
         while _alive(child_pid) and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -68,3 +76,16 @@ def test_the_owner_stops_its_children_when_it_is_stopped(tmp_path: Path, sig: si
         owner.stdout.close()
         if _alive(child_pid):
             os.kill(child_pid, signal.SIGKILL)
+
+
+def test_the_group_restores_the_signal_handlers_and_keeps_an_inherited_ignore(tmp_path: Path) -> None:
+    before = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    previous_hup = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
+    try:
+        with ProcessGroup(tmp_path):
+            assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) is not before[signal.SIGTERM]
+        assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, previous_hup)
+    assert {s: signal.getsignal(s) for s in STOP_SIGNALS} == before
