@@ -17,9 +17,9 @@ cancels the runs not yet started; timings — cycle_s, bundle_s, resect_s — co
 floor the protocol sets: the scale is the one that best matches the perturbed guess
 (refine.match_initial_scale), which alone costs ≈ 0.024 m (0.25 m guesses) and ≈ 0.048 m (0.50 m
 guesses) of mean position error over seeds 0–9, with the shape exact. The cameras a run reports
-unconstrained (engine.unconstrained(): with 1 person, some never see it at the filter's confidence) keep
-their guess and count in pos_err_m / rot_err_deg; `pos_calibrated_m` / `rot_calibrated_deg` are the
-means over the others.
+unconstrained (engine.unconstrained(): with 1 person some never see it at the filter's confidence and
+keep their guess) count in pos_err_m / rot_err_deg; `pos_calibrated_m` / `rot_calibrated_deg` are the
+errors of the others alone, aligned among themselves.
 The run ends with the bundle adjustment over the archived hypotheses (engine.finish()): the rows give
 the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's
 wall time (`bundle_s`, not part of `cycle_s`).
@@ -112,11 +112,19 @@ def perturb(T_true: Mapping[str, NDArray[np.float64]], reference: str | None, po
     return out
 
 
-def calibrated_mean(err: NDArray[np.float64], camera_ids: Sequence[str], unconstrained: Mapping[str, str]) -> float:
-    """Mean of per-camera errors err (C,) over the cameras a run calibrated: those not in its unconstrained
-    list (engine.unconstrained(), camera id -> reason), which keep their initial guess (NaN when none)."""
+def calibrated_errors(T_est: NDArray[np.float64], T_true: NDArray[np.float64], camera_ids: Sequence[str],
+                      unconstrained: Mapping[str, str]) -> tuple[float, float]:
+    """Mean position (m) and orientation (deg) error of the cameras a run calibrated — those not in
+    engine.unconstrained() (camera id -> reason), what CalibrationRun.result_extrinsics returns — after
+    the rigid alignment of those cameras alone, so the others' poses do not move it; T_est, T_true
+    (C, 4, 4). NaN with fewer than 3 such cameras."""
+    from server.calibration.refine import rigid_alignment_errors
+
     keep = np.array([sid not in unconstrained for sid in camera_ids], dtype=bool)
-    return float(err[keep].mean()) if np.any(keep) else float("nan")
+    if keep.sum() < 3:
+        return float("nan"), float("nan")
+    pos, rot = rigid_alignment_errors(T_est[keep], T_true[keep])
+    return float(pos.mean()), float(rot.mean())
 
 
 def sim_frameset(world: World, perception: TopDownPerception, camera_ids: Sequence[str], frame: int,
@@ -192,12 +200,12 @@ def run_case(n_persons: int, seed: int, duration_s: float, pos_m: float, rot_deg
     run.finish()  # the final bundle adjustment
     pos, rot = rigid_alignment_errors(e.T_world_camera, truth)
     unconstrained = e.unconstrained()
+    pos_cal, rot_cal = calibrated_errors(e.T_world_camera, truth, e.camera_ids, unconstrained)
     walls = [c.wall_s for c in e.cycles]
     final = [b for b in e.bundles if b.final]
     return {"pos_err_m": float(pos.mean()), "rot_err_deg": float(rot.mean()), "pos_max_m": float(pos.max()),
-            # the same over the cameras the run calibrated (the unconstrained ones keep their guess)
-            "pos_calibrated_m": calibrated_mean(pos, e.camera_ids, unconstrained),
-            "rot_calibrated_deg": calibrated_mean(rot, e.camera_ids, unconstrained),
+            # the same over the cameras the run calibrated, aligned without the unconstrained ones
+            "pos_calibrated_m": pos_cal, "rot_calibrated_deg": rot_cal,
             "pos_online_m": float(pos_online.mean()), "rot_online_deg": float(rot_online.mean()),
             # the end solve's rounds (twice as many when the resection after them moved a camera)
             "bundle_s": float(sum(b.wall_s for b in final)) if final else float("nan"),
@@ -373,9 +381,9 @@ def _case_row(key: tuple[int, float, float], seed: int, r: Mapping) -> tuple[str
     n, pm, rd = key
     return (f"  seed {seed}: {n} p, {pm:.2f} m / {rd:.0f}°",
             f"pos {r['pos_err_m']:.3f} m (max {r['pos_max_m']:.3f}), rot {r['rot_err_deg']:.2f}° "
-            f"({r['unconstrained']:.0f} unconstrained; the calibrated cameras {r['pos_calibrated_m']:.3f} m / "
-            f"{r['rot_calibrated_deg']:.2f}°) "
-            f"(online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, final bundle "
+            f"({r['unconstrained']:.0f} unconstrained, the others {r['pos_calibrated_m']:.3f} m / "
+            f"{r['rot_calibrated_deg']:.2f}°; online {r['pos_online_m']:.3f} m / {r['rot_online_deg']:.2f}°, "
+            f"final bundle "
             f"{r['bundle_s']:.1f} s, {r['bundle_dropped']:.0f} views dropped, keypoint σ "
             f"actual/claimed {r['sigma0']:.2f}), "
             f"converged {r['converge_s']:.1f} s at {r['pos_at_converge_m']:.3f} m (stopped there: "
@@ -455,7 +463,7 @@ def main(args: argparse.Namespace) -> int:
                      f"(from {_fmt(_mean(rs, 'init_pos_m'), '.3f')}), "
                      f"rot {_fmt(_mean(rs, 'rot_err_deg'), '.2f')} ± {_fmt(_std(rs, 'rot_err_deg'), '.2f')}° "
                      f"(from {_fmt(_mean(rs, 'init_rot_deg'), '.2f')}), "
-                     f"the calibrated cameras {_fmt(_mean(rs, 'pos_calibrated_m'), '.3f')} m / "
+                     f"the calibrated cameras alone {_fmt(_mean(rs, 'pos_calibrated_m'), '.3f')} m / "
                      f"{_fmt(_mean(rs, 'rot_calibrated_deg'), '.2f')}°, "
                      f"converged {_fmt(_mean(rs, 'converge_s'), '.1f')} s "
                      f"({sum(np.isfinite(r['converge_s']) for r in rs)}/{len(rs)}, at "

@@ -6,16 +6,26 @@ import math
 
 import numpy as np
 
-from smartedge.bench.calib import calibrated_mean
+from smartedge.bench.calib import calibrated_errors
 
 
-def test_the_calibrated_mean_leaves_out_the_unconstrained_cameras() -> None:
-    err = np.array([0.01, 0.5, 0.03, 0.4])
-    ids = ["cam_0", "cam_1", "cam_2", "cam_3"]
-    unconstrained = {"cam_1": "no person seen (none passed the frameset filter)", "cam_3": "too few views"}
-    assert calibrated_mean(err, ids, unconstrained) == np.mean([0.01, 0.03])
-    assert calibrated_mean(err, ids, {}) == np.mean(err)
+def _rig(n: int) -> np.ndarray:
+    T = np.stack([np.eye(4)] * n)
+    T[:, :3, 3] = np.random.default_rng(0).normal(size=(n, 3)) * 3.0
+    return T
 
 
-def test_the_calibrated_mean_of_a_run_that_calibrated_nothing_is_nan() -> None:
-    assert math.isnan(calibrated_mean(np.array([0.2, 0.3]), ["a", "b"], {"a": "x", "b": "y"}))
+def test_the_unconstrained_cameras_neither_count_nor_move_the_alignment() -> None:
+    T_true = _rig(6)
+    T_est = T_true.copy()
+    T_est[5, :3, 3] += [0.5, 0.0, 0.0]  # an unconstrained camera still at a wrong guess
+    pos, rot = calibrated_errors(T_est, T_true, [f"c{i}" for i in range(6)], {"c5": "no person seen"})
+    assert pos < 1e-9 and rot < 1e-4
+    pos_all, _ = calibrated_errors(T_est, T_true, [f"c{i}" for i in range(6)], {})
+    assert pos_all > 0.05  # counted, it is seen
+
+
+def test_fewer_than_three_calibrated_cameras_give_nan() -> None:
+    T = _rig(3)
+    pos, rot = calibrated_errors(T, T, ["a", "b", "c"], {"c": "too few views"})
+    assert math.isnan(pos) and math.isnan(rot)
