@@ -36,13 +36,18 @@ def _alive(pid: int) -> bool:
 
 
 def _start_owner(tmp_path: Path, ignore_sigint: bool) -> tuple[subprocess.Popen[str], int]:
-    def preexec() -> None:  # what a non-interactive shell does to a background job (`smartedge demo &`)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    def preexec() -> None:
+        # The owner starts with the default actions, whatever this run inherited (`nohup` ignores SIGHUP, a
+        # backgrounded shell SIGINT); ignore_sigint: what a non-interactive shell does to `smartedge demo &`.
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_DFL)
+        if ignore_sigint:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     # cwd: `-c` then imports this checkout's smartedge, whatever the environment has installed.
     owner = subprocess.Popen([sys.executable, "-c", OWNER, str(tmp_path / "logs")], stdout=subprocess.PIPE,
                              text=True, cwd=Path(__file__).resolve().parents[2],
-                             preexec_fn=preexec if ignore_sigint else None)
+                             preexec_fn=preexec)
     assert owner.stdout is not None
     child_pid = int(owner.stdout.readline())
     assert _alive(child_pid)
