@@ -2,11 +2,21 @@
 
 A camera is constrained when it has enough keypoint observations in optimised hypotheses and
 is connected to the reference camera through a chain of cameras that saw the same persons.
+
+Once a joint solve (bundle.py) has run, its poses are the run's result, and a camera counts as
+constrained only when that solve took it: enough projection factors there (engine's
+`bundle_min_factors`) and tied to the reference. A camera it left out keeps the online filter's
+estimate, whose σ the queue's reuse of hypotheses makes overconfident. The simulated lab with
+1 person (seed 1): a camera with 6 filtered detections, 54 factors in the end solve, was 7.45° off
+its true pose while its σ said 1.21°, and the run called it constrained; another camera the cycles
+never took (no overlap) had 322 factors in the end solve, which placed it 0.18 m / 0.85° off with a
+σ of 0.10 m, and the run called it unconstrained.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
@@ -33,31 +43,47 @@ def components(adjacency: NDArray[np.bool_]) -> NDArray[np.int64]:
     return label
 
 
+@dataclass(frozen=True)
+class SolveSupport:
+    """What the latest joint solve rested on: factors (C,) projection factors per camera, co_observed
+    (C, C) cameras that shared a landmark in it, min_factors the fewest it takes a camera's pose from."""
+
+    factors: NDArray[np.int64]
+    co_observed: NDArray[np.bool_]
+    min_factors: int
+
+
 def unconstrained_cameras(
     camera_ids: Sequence[str], ref_index: int, detections: NDArray[np.int64], observations: NDArray[np.int64],
-    co_observed: NDArray[np.bool_], min_observations: int = MIN_OBSERVATIONS,
+    co_observed: NDArray[np.bool_], min_observations: int = MIN_OBSERVATIONS, solve: SolveSupport | None = None,
 ) -> dict[str, str]:
     """{camera id: reason} for every camera the run cannot calibrate.
 
     detections (C,): persons that passed the filter per camera; observations (C,): projection
-    factors per camera over all cycles; co_observed (C, C): cameras that shared a landmark.
+    factors per camera over all cycles; co_observed (C, C): cameras that shared a landmark in them;
+    solve: the latest joint solve's support (None before the first), which then decides.
     """
-    label = components(co_observed | np.eye(len(camera_ids), dtype=bool))
+    factors = observations if solve is None else solve.factors
+    least = min_observations if solve is None else solve.min_factors
+    label = components((co_observed if solve is None else solve.co_observed) | np.eye(len(camera_ids), dtype=bool))
+    where = "" if solve is None else " in the joint solve"
     ref = camera_ids[ref_index]
     out: dict[str, str] = {}
     for c, cid in enumerate(camera_ids):
         if c == ref_index:
-            if observations[c] == 0:
+            if factors[c] == 0:
                 out[cid] = "reference camera: no person seen together with another camera"
             continue
         if detections[c] == 0:
             out[cid] = "no person seen (none passed the frameset filter)"
-        elif observations[c] == 0:
+        elif factors[c] == 0 and observations[c] == 0:
             out[cid] = "persons seen, but never by another camera at the same time (no overlap)"
-        elif label[c] != label[ref_index]:
+        elif factors[c] > 0 and label[c] != label[ref_index]:
             group = [camera_ids[i] for i in np.nonzero(label == label[c])[0]]
             out[cid] = (f"camera graph disconnected: its group {group} shares no person with the "
                         f"reference camera {ref}'s")
-        elif observations[c] < min_observations:
-            out[cid] = f"too few views: {int(observations[c])} keypoint observations (< {min_observations})"
+        elif factors[c] < least:
+            out[cid] = f"too few views: {int(factors[c])} keypoint observations{where} (< {least})"
+            if solve is not None:
+                out[cid] += "; its pose is the online estimate's, not calibrated"
     return out

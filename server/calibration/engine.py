@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from api.camera import CameraModel
 from server.calibration.associate import associate
 from server.calibration.bundle import bundle_adjust
-from server.calibration.checks import components, unconstrained_cameras
+from server.calibration.checks import SolveSupport, components, unconstrained_cameras
 from server.calibration.config import CalibrationSettings
 from server.calibration.filter import CalibrationDetections, filter_frameset
 from server.calibration.hypotheses import (
@@ -220,6 +220,7 @@ class CalibrationEngine:
         # The previous periodic solve's poses (C, 4, 4) and the cameras it solved (C,): the convergence test.
         self._last_solve: tuple[NDArray[np.float64], NDArray[np.bool_]] | None = None  # periodic
         self._last_solved = np.zeros(len(self.camera_ids), dtype=bool)  # by any solve, the end solve too
+        self._last_support: SolveSupport | None = None  # what that solve rested on: decides unconstrained()
         self.rng = np.random.default_rng(self.settings.seed)
         self.cycles: list[CycleStats] = []
         self.framesets_seen = 0
@@ -489,10 +490,11 @@ class CalibrationEngine:
         return [items[i] for i in select_spaced(centres, order, n, self.settings.min_spacing_m)]
 
     def _commit(self, time_s: float, T: NDArray[np.float64], P: NDArray[np.float64], stats: BundleStats,
-                solved: NDArray[np.bool_]) -> BundleStats:
+                solved: NDArray[np.bool_], support: SolveSupport) -> BundleStats:
         """Take a solve's result; a periodic one is also the convergence test's next sample."""
         self.T_world_camera, self.P = T, P
         self._last_solved = solved.copy()
+        self._last_support = support
         stats = replace(stats, solved=int(solved.sum()))
         previous = self._last_solve
         if not stats.final:
@@ -511,9 +513,10 @@ class CalibrationEngine:
     def _solve_bundle(
         self, time_s: float, hyps: list[Hypothesis], T_start: NDArray[np.float64], final: bool,
         P_start: NDArray[np.float64] | None = None,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], BundleStats, NDArray[np.bool_]]:
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], BundleStats, NDArray[np.bool_], SolveSupport]:
         """One bundle solve from T_start: the new poses, covariances (P_start's where not updated), its
-        stats and the cameras it solved (C,; the reference counts as solved); nothing committed."""
+        stats, the cameras it solved (C,; the reference counts as solved) and what it rested on;
+        nothing committed."""
         s = self.settings
         t0 = time.perf_counter()
         bundle = bundle_adjust(hyps, T_start, self.ref_index, self.focal_px, s.robust_k)
@@ -545,7 +548,7 @@ class CalibrationEngine:
         # the queue's reuse of hypotheses makes that one overconfident).
         solved = upd & res.marginals_ok
         solved[self.ref_index] = True
-        return T_new, P_new, stats, solved
+        return T_new, P_new, stats, solved, SolveSupport(res.n_obs.copy(), res.co_observed.copy(), s.bundle_min_factors)
 
     def finish(self) -> BundleStats | None:
         """The run ends: the final bundle adjustment (settings.bundle_at_end), once."""
@@ -574,8 +577,10 @@ class CalibrationEngine:
         return np.sqrt(np.maximum(ev_pos, 0)), np.degrees(np.sqrt(np.maximum(ev_rot, 0)))
 
     def unconstrained(self) -> dict[str, str]:
+        """{camera id: reason} for the cameras the run cannot calibrate; once a joint solve has run, those it
+        did not take (checks.py)."""
         return unconstrained_cameras(self.camera_ids, self.ref_index, self.detections, self.observations,
-                                     self.co_observed)
+                                     self.co_observed, solve=self._last_support)
 
     def poses(self) -> dict[str, NDArray[np.float64]]:
         return {sid: self.T_world_camera[i].copy() for i, sid in enumerate(self.camera_ids)}

@@ -18,7 +18,8 @@ floor the protocol sets: the scale is the one that best matches the perturbed gu
 (refine.match_initial_scale), which alone costs ≈ 0.024 m (0.25 m guesses) and ≈ 0.048 m (0.50 m
 guesses) of mean position error over seeds 0–9, with the shape exact. The cameras a run reports
 unconstrained (engine.unconstrained(): with 1 person some never see it at the filter's confidence and
-keep their guess) count in pos_err_m / rot_err_deg; `pos_calibrated_m` / `rot_calibrated_deg` are the
+keep their guess, and some the end solve sees too little to take keep the online estimate) count in
+pos_err_m / rot_err_deg; `pos_calibrated_m` / `rot_calibrated_deg` are the
 errors of the others alone, aligned among themselves.
 The run ends with the bundle adjustment over the archived hypotheses (engine.finish()): the rows give
 the online estimate's error just before it (`pos_online_m`, `rot_online_deg`) and the end solve's

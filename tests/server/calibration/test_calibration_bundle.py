@@ -198,3 +198,24 @@ def test_keypoints_under_the_bundle_confidence_have_no_factor(
     assert base.solve.n_obs.sum() - res.solve.n_obs.sum() >= n_low
     pos, rot = _seen_errors(res, truth)
     assert pos < 0.005 and rot < 0.05
+
+
+def test_a_camera_the_end_solve_barely_sees_is_reported_and_not_applied(world: World) -> None:
+    """One camera streams only its first 3 framesets (≤ 2 persons × 17 joints × 3 < bundle_min_factors):
+    the end solve keeps it at the online estimate, so the run reports it and why instead of calling it
+    calibrated; every camera the solve took stays constrained."""
+    ids = sorted(world.cameras)
+    T_true = {c: world.cameras[c].T_world_camera for c in ids}
+    T0 = perturb(T_true, ids[0], 0.10, 4.0, np.random.default_rng(0))
+    settings = CalibrationSettings(min_queued=30, hypotheses_per_cycle=30, seed=1, bundle_every_s=None)
+    engine = CalibrationEngine({c: world.cameras[c].model for c in ids}, T0, settings, ids[0])
+    brief = next(c for c in ids[1:] if all(perfect_frameset(world, [c], f, RATE_HZ).views[c].percepts.persons
+                                          for f in range(3)))
+    for f in range(int(30 * RATE_HZ)):
+        engine.add_frameset(perfect_frameset(world, ids if f < 3 else [c for c in ids if c != brief], f, RATE_HZ))
+    before = engine.unconstrained()
+    assert engine.finish() is not None
+    after = engine.unconstrained()
+    assert brief in after and "in the joint solve (< 200)" in after[brief] and "online estimate" in after[brief]
+    solved = set(ids) - set(after)
+    assert len(solved) >= 10 and solved >= set(ids) - set(before) - {brief}

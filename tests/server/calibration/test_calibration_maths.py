@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from server.calibration.associate import depth_interval, segment_distance
-from server.calibration.checks import components, unconstrained_cameras
+from server.calibration.checks import SolveSupport, components, unconstrained_cameras
 from server.calibration.lie import se3_exp, se3_log, so3_exp
 from server.calibration.refine import (
     ceiling_factor,
@@ -141,3 +141,24 @@ def test_ceiling_factor_is_the_scale_that_brings_the_largest_sigma_to_the_ceilin
         sig_m = np.sqrt(np.max(np.linalg.eigvalsh(f[c] * P[c, 3:, 3:])))
         sig_deg = np.degrees(np.sqrt(np.max(np.linalg.eigvalsh(f[c] * P[c, :3, :3]))))
         assert max(sig_m / 0.10, sig_deg / 4.0) == pytest.approx(1.0)
+
+
+def test_after_a_joint_solve_the_cameras_it_did_not_take_are_unconstrained_and_those_it_took_are_not() -> None:
+    """Cycles' counts say b and c were optimised and d never overlapped; the joint solve took b and d
+    (≥ 200 factors each) but gave c only 54: c keeps the online estimate and is reported, d is calibrated."""
+    ids = ("a", "b", "c", "d")
+    cycles_co = np.ones((4, 4), dtype=bool)
+    cycles_co[3, :] = cycles_co[:, 3] = False
+    solve_co = np.ones((4, 4), dtype=bool)
+    detections = np.array([500, 400, 6, 110])
+    observations = np.array([4000, 3000, 264, 0])
+    before = unconstrained_cameras(ids, 0, detections, observations, cycles_co)
+    assert set(before) == {"d"} and "no overlap" in before["d"]
+    solve = SolveSupport(np.array([6000, 4000, 54, 322]), solve_co, 200)
+    after = unconstrained_cameras(ids, 0, detections, observations, cycles_co, solve=solve)
+    assert set(after) == {"c"}
+    assert "54 keypoint observations in the joint solve (< 200)" in after["c"] and "online estimate" in after["c"]
+    apart = solve_co.copy()
+    apart[3, :3] = apart[:3, 3] = False  # d shares no landmark with the others in the solve
+    assert "disconnected" in unconstrained_cameras(ids, 0, detections, observations, cycles_co,
+                                                   solve=SolveSupport(solve.factors, apart, 200))["d"]
