@@ -7,8 +7,8 @@ Once a joint solve (bundle.py) has run, its poses are the run's result, and a ca
 constrained only when that solve took it: enough projection factors there (engine's
 `bundle_min_factors`) and tied to the reference. A camera it left out keeps the online filter's
 estimate, whose σ the queue's reuse of hypotheses makes overconfident. The simulated lab with
-1 person (seed 1): a camera with 6 filtered detections, 54 factors in the end solve, was 7.45° off
-its true pose while its σ said 1.21°, and the run called it constrained; another camera the cycles
+1 person, seed 1: a camera with 6 filtered detections, 54 factors in the end solve, was 7.45° off
+its true pose while its σ said 1.21°, and the run called it constrained. Seed 8: a camera the cycles
 never took (no overlap) had 322 factors in the end solve, which placed it 0.18 m / 0.85° off with a
 σ of 0.10 m, and the run called it unconstrained.
 """
