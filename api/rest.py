@@ -194,6 +194,9 @@ class CameraCalibrationState(_Body):
     sigma_position_m: float = Field(description="σ of the largest position axis, m")
     sigma_rotation_deg: float = Field(description="σ of the largest rotation axis, degrees")
     observations: int = Field(description="keypoint observations in optimised graphs, all cycles")
+    solve_observations: int | None = Field(
+        default=None, description="keypoint observations in the latest joint solve (the run's bundle adjustment, "
+                                  "which decides `constrained` once it has run); none before the first")
     resections: int = Field(default=0, description="times the run placed this camera by resection: its guess was too "
                                                    "far off for its detections to join any person hypothesis")
     constrained: bool

@@ -175,6 +175,7 @@ function showRun(run) {
     cell(row, fixed(c.sigma_position_m * 1e3, 1), "num");
     cell(row, fixed(c.sigma_rotation_deg, 2), "num");
     cell(row, String(c.observations), "num");
+    cell(row, c.solve_observations == null ? "–" : String(c.solve_observations), "num");
     // A camera whose guess was too far off for association was placed by resection: say so.
     const placed = c.resections ? `placed by resection ${c.resections}×` : "";
     cell(row, [c.reason, placed].filter(Boolean).join("; "));

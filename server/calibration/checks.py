@@ -3,10 +3,11 @@
 A camera is constrained when it has enough keypoint observations in optimised hypotheses and
 is connected to the reference camera through a chain of cameras that saw the same persons.
 
-Once a joint solve (bundle.py) has run, its poses are the run's result, and a camera counts as
-constrained only when that solve took it: enough projection factors there (engine's
-`bundle_min_factors`) and tied to the reference. A camera it left out keeps the online filter's
-estimate, whose σ the queue's reuse of hypotheses makes overconfident. The simulated lab with
+Once a joint solve (bundle.py) has run, the run's result builds on its poses, and a camera counts
+as constrained only when the latest solve took it: enough projection factors there (engine's
+`bundle_min_factors`) and tied to the reference. A camera it left out keeps an earlier estimate
+(mostly the online filter's, whose σ the queue's reuse of hypotheses makes overconfident), and one
+placed by resection after it (engine.resect_cameras) is not calibrated until a solve takes it there. The simulated lab with
 1 person, seed 1: a camera with 6 filtered detections, 54 factors in the end solve, was 7.45° off
 its true pose while its σ said 1.21°, and the run called it constrained. Seed 8: a camera the cycles
 never took (no overlap) had 322 factors in the end solve, which placed it 0.18 m / 0.85° off with a
@@ -46,11 +47,13 @@ def components(adjacency: NDArray[np.bool_]) -> NDArray[np.int64]:
 @dataclass(frozen=True)
 class SolveSupport:
     """What the latest joint solve rested on: factors (C,) projection factors per camera, co_observed
-    (C, C) cameras that shared a landmark in it, min_factors the fewest it takes a camera's pose from."""
+    (C, C) cameras that shared a landmark in it, min_factors the fewest it takes a camera's pose from;
+    resected_since (C,): cameras resection has moved since (None: none)."""
 
     factors: NDArray[np.int64]
     co_observed: NDArray[np.bool_]
     min_factors: int
+    resected_since: NDArray[np.bool_] | None = None
 
 
 def unconstrained_cameras(
@@ -76,6 +79,8 @@ def unconstrained_cameras(
             continue
         if detections[c] == 0:
             out[cid] = "no person seen (none passed the frameset filter)"
+        elif solve is not None and solve.resected_since is not None and solve.resected_since[c]:
+            out[cid] = "placed by resection after the latest joint solve, not yet solved jointly at that pose"
         elif factors[c] == 0 and observations[c] == 0:
             out[cid] = "persons seen, but never by another camera at the same time (no overlap)"
         elif factors[c] > 0 and label[c] != label[ref_index]:
@@ -85,5 +90,5 @@ def unconstrained_cameras(
         elif factors[c] < least:
             out[cid] = f"too few views: {int(factors[c])} keypoint observations{where} (< {least})"
             if solve is not None:
-                out[cid] += "; its pose is the online estimate's, not calibrated"
+                out[cid] += ", which did not take its pose"
     return out

@@ -423,14 +423,14 @@ class CalibrationEngine:
             # again against the others (Shelf, seed 9: no periodic solve in its 60 s, cameras 3 and 4
             # 0.5 m / 5-7° off, 25.7 px held-out; camera 3 resected, solved again: 3.96 px).
             t_again = time.perf_counter()
-            T_kept, P_kept = self.T_world_camera.copy(), self.P.copy()
+            T_kept, P_kept, support_kept = self.T_world_camera.copy(), self.P.copy(), self._last_support
             items, frame_of = self.reassociated_frames(final=final)
             again = self.resect_cameras(time_s, items, frame_of, self._last_solved)
             resect_wall_s += time.perf_counter() - t_again
             if again:
                 redone = self._solve_rounds(time_s, rounds, whole, final, None)
                 if redone is None:  # too few hypotheses under the moved poses: the end solve's result stands
-                    self.T_world_camera, self.P = T_kept, P_kept
+                    self.T_world_camera, self.P, self._last_support = T_kept, P_kept, support_kept
                     del self.resections[-len(again):]
                 else:
                     resected += again
@@ -479,6 +479,11 @@ class CalibrationEngine:
             T_new[c] = res.T_world_camera
             self.P[c] = pose_covariance(s.initial_sigma_m, s.initial_sigma_deg)
         self.T_world_camera = T_new
+        if out and self._last_support is not None:  # not solved jointly at its new pose until a solve commits
+            since = self._last_support.resected_since
+            since = np.zeros(len(self.camera_ids), dtype=bool) if since is None else since.copy()
+            since[[self.index[r.camera_id] for r in out]] = True
+            self._last_support = replace(self._last_support, resected_since=since)
         self.resections.extend(out)
         return out
 
@@ -575,6 +580,10 @@ class CalibrationEngine:
         ev_rot = np.linalg.eigvalsh(self.P[:, :3, :3])[:, -1]
         ev_pos = np.linalg.eigvalsh(self.P[:, 3:, 3:])[:, -1]
         return np.sqrt(np.maximum(ev_pos, 0)), np.degrees(np.sqrt(np.maximum(ev_rot, 0)))
+
+    def solve_factors(self) -> NDArray[np.int64] | None:
+        """Projection factors per camera (C,) in the latest joint solve; None before the first."""
+        return None if self._last_support is None else self._last_support.factors.copy()
 
     def unconstrained(self) -> dict[str, str]:
         """{camera id: reason} for the cameras the run cannot calibrate; once a joint solve has run, those it

@@ -271,12 +271,15 @@ class CalibrationRun:
             e = self.engine
             bad = e.unconstrained()
             sig_m, sig_deg = e.sigma()
+            factors = e.solve_factors()
             resected = Counter(r.camera_id for r in e.resections)
             cams = [
                 CameraCalibrationState(
                     sensor_id=sid, extrinsics=Extrinsics.from_matrix(e.T_world_camera[i]),
                     sigma_position_m=float(sig_m[i]), sigma_rotation_deg=float(sig_deg[i]),
-                    observations=int(e.observations[i]), resections=resected[sid], constrained=sid not in bad,
+                    observations=int(e.observations[i]),
+                    solve_observations=None if factors is None else int(factors[i]),
+                    resections=resected[sid], constrained=sid not in bad,
                     reason=bad.get(sid),
                 )
                 for i, sid in enumerate(e.camera_ids)

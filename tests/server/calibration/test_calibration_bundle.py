@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from server.calibration.bundle import (
     outlier_views,
     without_views,
 )
+from server.calibration.checks import SolveSupport
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import CalibrationEngine
 from server.calibration.refine import rigid_alignment_errors, umeyama
@@ -214,8 +216,46 @@ def test_a_camera_the_end_solve_barely_sees_is_reported_and_not_applied(world: W
     for f in range(int(30 * RATE_HZ)):
         engine.add_frameset(perfect_frameset(world, ids if f < 3 else [c for c in ids if c != brief], f, RATE_HZ))
     before = engine.unconstrained()
+    b = engine.index[brief]
+    R_online = engine.T_world_camera[b, :3, :3].copy()
     assert engine.finish() is not None
     after = engine.unconstrained()
-    assert brief in after and "in the joint solve (< 200)" in after[brief] and "online estimate" in after[brief]
+    factors = engine.solve_factors()
+    assert factors is not None and 0 < factors[b] < settings.bundle_min_factors
+    assert brief in after and f"{factors[b]} keypoint observations in the joint solve" in after[brief]
+    assert "did not take its pose" in after[brief]
+    # ... and it did not: its orientation is the online one (the scale match moves positions only).
+    np.testing.assert_allclose(engine.T_world_camera[b, :3, :3], R_online, atol=1e-12)
+    assert not engine.resections
     solved = set(ids) - set(after)
     assert len(solved) >= 10 and solved >= set(ids) - set(before) - {brief}
+    assert all(factors[engine.index[c]] >= settings.bundle_min_factors for c in solved - {ids[0]})
+
+
+def test_a_camera_resected_after_the_latest_solve_is_not_taken_for_solved(
+    world: World, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Resection moves a camera after a solve: until a solve takes it at its new pose, the run does not
+    report it as calibrated by the solve before; the others stay as that solve left them."""
+    import server.calibration.engine as engine_module
+
+    ids = sorted(world.cameras)
+    settings = CalibrationSettings(min_queued=10**6, seed=1)
+    engine = CalibrationEngine({c: world.cameras[c].model for c in ids},
+                               {c: world.cameras[c].T_world_camera for c in ids}, settings, ids[0])
+    for f in range(3):
+        engine.add_frameset(perfect_frameset(world, ids, f, RATE_HZ))
+    C = len(ids)
+    engine._last_support = SolveSupport(np.full(C, 500), np.ones((C, C), dtype=bool), settings.bundle_min_factors)
+    taken = [c for c in ids[1:] if c not in engine.unconstrained()]
+    assert len(taken) >= 2
+    moved = engine.index[taken[0]]
+    T_moved = engine.T_world_camera[moved].copy()
+    T_moved[:3, 3] += 0.3
+    monkeypatch.setattr(engine_module, "resect_rig",
+                        lambda *a, **k: [(moved, 5, SimpleNamespace(T_world_camera=T_moved, inliers=40))])
+    out = engine.resect_cameras(0.0, [object()], np.zeros(1, dtype=np.int64), np.ones(C, dtype=bool))
+    assert [r.camera_id for r in out] == [taken[0]]
+    bad = engine.unconstrained()
+    assert taken[0] in bad and "placed by resection after the latest joint solve" in bad[taken[0]]
+    assert not set(taken[1:]) & set(bad)

@@ -145,7 +145,8 @@ def test_ceiling_factor_is_the_scale_that_brings_the_largest_sigma_to_the_ceilin
 
 def test_after_a_joint_solve_the_cameras_it_did_not_take_are_unconstrained_and_those_it_took_are_not() -> None:
     """Cycles' counts say b and c were optimised and d never overlapped; the joint solve took b and d
-    (≥ 200 factors each) but gave c only 54: c keeps the online estimate and is reported, d is calibrated."""
+    (≥ 200 factors each) but gave c only 54: c is reported, d is calibrated; b, once resected after the
+    solve, is reported until a solve takes it."""
     ids = ("a", "b", "c", "d")
     cycles_co = np.ones((4, 4), dtype=bool)
     cycles_co[3, :] = cycles_co[:, 3] = False
@@ -157,7 +158,10 @@ def test_after_a_joint_solve_the_cameras_it_did_not_take_are_unconstrained_and_t
     solve = SolveSupport(np.array([6000, 4000, 54, 322]), solve_co, 200)
     after = unconstrained_cameras(ids, 0, detections, observations, cycles_co, solve=solve)
     assert set(after) == {"c"}
-    assert "54 keypoint observations in the joint solve (< 200)" in after["c"] and "online estimate" in after["c"]
+    assert "54 keypoint observations in the joint solve (< 200)" in after["c"] and "did not take" in after["c"]
+    moved = SolveSupport(solve.factors, solve_co, 200, resected_since=np.array([False, True, False, False]))
+    again = unconstrained_cameras(ids, 0, detections, observations, cycles_co, solve=moved)
+    assert set(again) == {"b", "c"} and again["b"].startswith("placed by resection after the latest joint solve")
     apart = solve_co.copy()
     apart[3, :3] = apart[:3, 3] = False  # d shares no landmark with the others in the solve
     assert "disconnected" in unconstrained_cameras(ids, 0, detections, observations, cycles_co,
