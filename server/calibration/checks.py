@@ -7,11 +7,11 @@ Once a joint solve (bundle.py) has run, the run's result builds on its poses, an
 as constrained only when the latest solve took it: enough projection factors there (engine's
 `bundle_min_factors`) and tied to the reference. A camera it left out keeps an earlier estimate
 (mostly the online filter's, whose σ the queue's reuse of hypotheses makes overconfident), and one
-placed by resection after it (engine.resect_cameras) is not calibrated until a solve takes it there. The simulated lab with
-1 person, seed 1: a camera with 6 filtered detections, 54 factors in the end solve, was 7.45° off
-its true pose while its σ said 1.21°, and the run called it constrained. Seed 8: a camera the cycles
-never took (no overlap) had 322 factors in the end solve, which placed it 0.18 m / 0.85° off with a
-σ of 0.10 m, and the run called it unconstrained.
+placed by resection after it (engine.resect_cameras) is not calibrated until a solve takes it there.
+`smartedge bench calib`'s lab with 1 person (15 Hz): in seed 1 a camera with 8 filtered detections,
+53 factors in the end solve, was 8.08° off its true pose while its σ said 1.22°, and the run called it
+constrained. In seed 8 a camera the cycles never took (no overlap) had 263 factors in the end solve,
+which placed it 0.067 m / 0.35° off with a σ of 0.17 m / 0.86°, and the run called it unconstrained.
 """
 
 from __future__ import annotations
