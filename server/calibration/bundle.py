@@ -93,6 +93,10 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # - Each hypothesis' covariances × (hypotheses within 0.3 m)^p, to weigh a standing person no more than a
 #   passing one, seed 0: p = 0.5 2.373 / 3.439 / 3.957 (≤ 0.006 px better on one seed: noise, not worth a
 #   setting), p = 1 2.551 / 3.338 / 3.973.
+# - More rounds of view and observation gating (3), seeds 0–4: 5 rounds 2.417 / 3.424 (mean 2.920), 8 rounds
+#   2.422 / 3.425: split between the folds, within 0.01 px of the mean.
+# - Another kernel in the bundle's solves at the same width, seed 0 (2.379 / 3.442): Cauchy 2.411 / 3.437,
+#   Huber 2.376 / 3.473, Tukey 2.361 / 3.446.
 
 
 def gated_observations(
