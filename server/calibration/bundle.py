@@ -97,6 +97,8 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 #   2.422 / 3.425: split between the folds, within 0.01 px of the mean.
 # - Another kernel in the bundle's solves at the same width, seed 0 (2.379 / 3.442): Cauchy 2.411 / 3.437,
 #   Huber 2.376 / 3.473, Tukey 2.361 / 3.446.
+# - Each camera's covariances rescaled by its median whitened residual over the overall one after each round
+#   (per-camera variance components; ratios 0.6–1.9), seed 0: 2.370 / 3.460.
 
 
 def gated_observations(
