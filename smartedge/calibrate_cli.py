@@ -85,7 +85,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         for cam in state["cameras"]:
             print(f"  {cam['sensor_id']:<12} σ {cam['sigma_position_m']:.3f} m / {cam['sigma_rotation_deg']:.2f}°  "
                   f"{cam['observations']:6d} obs"
-                  + (f" ({cam['solve_observations']} in the joint solve)" if cam.get("solve_observations") is not None
+                  + (f" ({cam['solve_observations']:6d} in the joint solve)" if cam.get("solve_observations") is not None
                      else "")
                   + f"  {cam['reason'] or 'ok'}"
                   + (f"  (placed by resection {cam['resections']}×)" if cam.get("resections") else ""))

@@ -96,7 +96,7 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # - More rounds of view and observation gating (3), seeds 0–4: 5 rounds 2.417 / 3.424 (mean 2.920), 8 rounds
 #   2.422 / 3.425: split between the folds, within 0.01 px of the mean.
 # - Another kernel in the bundle's solves at the same width, seed 0 (2.379 / 3.442): Cauchy 2.411 / 3.437,
-#   Huber 2.376 / 3.473, Tukey 2.361 / 3.446.
+#   Huber 2.376 / 3.473, Tukey 2.361 / 3.446 (the folds split again).
 # - Each camera's covariances rescaled by its median whitened residual over the overall one after each round
 #   (per-camera variance components; ratios 0.6–1.9), seed 0: 2.370 / 3.460.
 

@@ -216,6 +216,7 @@ def test_a_camera_the_end_solve_barely_sees_is_reported_and_not_applied(world: W
     for f in range(int(30 * RATE_HZ)):
         engine.add_frameset(perfect_frameset(world, ids if f < 3 else [c for c in ids if c != brief], f, RATE_HZ))
     before = engine.unconstrained()
+    assert brief not in before  # the cycles' counts took it for constrained
     b = engine.index[brief]
     R_online = engine.T_world_camera[b, :3, :3].copy()
     assert engine.finish() is not None
