@@ -196,8 +196,8 @@ class CameraCalibrationState(_Body):
     observations: int = Field(description="keypoint observations in optimised graphs, all cycles")
     solve_observations: int | None = Field(
         default=None, description="keypoint observations in the latest joint solve (the run's bundle adjustment, "
-                                  "which decides `constrained` once it has run, with a camera resection moved after it not constrained "
-                                  "until a solve takes it there); none before the first")
+                                  "which decides `constrained` once it has run; a camera resection moved after it "
+                                  "is not constrained until a solve takes it there); none before the first")
     resections: int = Field(default=0, description="times the run placed this camera by resection: its guess was too "
                                                    "far off for its detections to join any person hypothesis")
     constrained: bool

@@ -83,10 +83,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
             print(_bar(state, args.duration), end="", flush=True)
         print()
         for cam in state["cameras"]:
+            solved = cam.get("solve_observations")
             print(f"  {cam['sensor_id']:<12} σ {cam['sigma_position_m']:.3f} m / {cam['sigma_rotation_deg']:.2f}°  "
                   f"{cam['observations']:6d} obs"
-                  + (f" ({cam['solve_observations']:6d} in the joint solve)" if cam.get("solve_observations") is not None
-                     else "")
+                  + (f" ({solved:6d} in the joint solve)" if solved is not None else "")
                   + f"  {cam['reason'] or 'ok'}"
                   + (f"  (placed by resection {cam['resections']}×)" if cam.get("resections") else ""))
         if state["status"] == "failed":
