@@ -46,10 +46,13 @@ def components(adjacency: NDArray[np.bool_]) -> NDArray[np.int64]:
 
 @dataclass(frozen=True)
 class SolveSupport:
-    """What the latest joint solve rested on: factors (C,) projection factors per camera, co_observed
-    (C, C) cameras that shared a landmark in it, min_factors the fewest it takes a camera's pose from;
-    resected_since (C,): cameras resection has moved since (None: none)."""
+    """What the latest joint solve rested on: taken (C,) the cameras whose pose it took (the solve's own
+    decision, engine._solve_bundle; the reference is not among them), factors (C,) projection factors
+    per camera, co_observed (C, C) cameras that shared a landmark in it, min_factors the fewest it takes
+    a camera's pose from (these three only say why a camera was not taken); resected_since (C,): cameras
+    resection has moved since (None: none)."""
 
+    taken: NDArray[np.bool_]
     factors: NDArray[np.int64]
     co_observed: NDArray[np.bool_]
     min_factors: int
@@ -64,7 +67,8 @@ def unconstrained_cameras(
 
     detections (C,): persons that passed the filter per camera; observations (C,): projection
     factors per camera over all cycles; co_observed (C, C): cameras that shared a landmark in them;
-    solve: the latest joint solve's support (None before the first), which then decides.
+    solve: the latest joint solve's support (None before the first); then a camera is constrained
+    exactly when that solve took it and resection has not moved it since.
     """
     factors = observations if solve is None else solve.factors
     least = min_observations if solve is None else solve.min_factors
@@ -81,6 +85,8 @@ def unconstrained_cameras(
             out[cid] = "no person seen (none passed the frameset filter)"
         elif solve is not None and solve.resected_since is not None and solve.resected_since[c]:
             out[cid] = "placed by resection after the latest joint solve, not yet solved jointly at that pose"
+        elif solve is not None and solve.taken[c]:
+            continue
         elif factors[c] == 0 and observations[c] == 0:
             out[cid] = "persons seen, but never by another camera at the same time (no overlap)"
         elif factors[c] > 0 and label[c] != label[ref_index]:
@@ -91,4 +97,6 @@ def unconstrained_cameras(
             out[cid] = f"too few views: {int(factors[c])} keypoint observations{where} (< {least})"
             if solve is not None:
                 out[cid] += ", which did not take its pose"
+        elif solve is not None:
+            out[cid] = "the joint solve did not take its pose"
     return out

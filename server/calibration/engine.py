@@ -553,7 +553,8 @@ class CalibrationEngine:
         # the queue's reuse of hypotheses makes that one overconfident).
         solved = upd & res.marginals_ok
         solved[self.ref_index] = True
-        return T_new, P_new, stats, solved, SolveSupport(res.n_obs.copy(), res.co_observed.copy(), s.bundle_min_factors)
+        support = SolveSupport(upd.copy(), res.n_obs.copy(), res.co_observed.copy(), s.bundle_min_factors)
+        return T_new, P_new, stats, solved, support
 
     def finish(self) -> BundleStats | None:
         """The run ends: the final bundle adjustment (settings.bundle_at_end), once."""

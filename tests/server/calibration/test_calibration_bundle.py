@@ -247,7 +247,9 @@ def test_a_camera_resected_after_the_latest_solve_is_not_taken_for_solved(
     for f in range(3):
         engine.add_frameset(perfect_frameset(world, ids, f, RATE_HZ))
     C = len(ids)
-    engine._last_support = SolveSupport(np.full(C, 500), np.ones((C, C), dtype=bool), settings.bundle_min_factors)
+    taken = np.arange(C) != engine.ref_index
+    engine._last_support = SolveSupport(taken, np.full(C, 500), np.ones((C, C), dtype=bool),
+                                        settings.bundle_min_factors)
     taken = [c for c in ids[1:] if c not in engine.unconstrained()]
     assert len(taken) >= 2
     moved = engine.index[taken[0]]

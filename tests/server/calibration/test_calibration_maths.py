@@ -155,14 +155,16 @@ def test_after_a_joint_solve_the_cameras_it_did_not_take_are_unconstrained_and_t
     observations = np.array([4000, 3000, 264, 0])
     before = unconstrained_cameras(ids, 0, detections, observations, cycles_co)
     assert set(before) == {"d"} and "no overlap" in before["d"]
-    solve = SolveSupport(np.array([6000, 4000, 54, 322]), solve_co, 200)
+    taken = np.array([False, True, False, True])  # the reference is never among the taken
+    solve = SolveSupport(taken, np.array([6000, 4000, 54, 322]), solve_co, 200)
     after = unconstrained_cameras(ids, 0, detections, observations, cycles_co, solve=solve)
     assert set(after) == {"c"}
     assert "54 keypoint observations in the joint solve (< 200)" in after["c"] and "did not take" in after["c"]
-    moved = SolveSupport(solve.factors, solve_co, 200, resected_since=np.array([False, True, False, False]))
+    moved = SolveSupport(taken, solve.factors, solve_co, 200, resected_since=np.array([False, True, False, False]))
     again = unconstrained_cameras(ids, 0, detections, observations, cycles_co, solve=moved)
     assert set(again) == {"b", "c"} and again["b"].startswith("placed by resection after the latest joint solve")
     apart = solve_co.copy()
     apart[3, :3] = apart[:3, 3] = False  # d shares no landmark with the others in the solve
     assert "disconnected" in unconstrained_cameras(ids, 0, detections, observations, cycles_co,
-                                                   solve=SolveSupport(solve.factors, apart, 200))["d"]
+                                                   solve=SolveSupport(taken & [True, True, True, False], solve.factors,
+                                                                      apart, 200))["d"]
