@@ -99,6 +99,18 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 #   Huber 2.376 / 3.473, Tukey 2.361 / 3.446 (the folds split again).
 # - Each camera's covariances rescaled by its median whitened residual over the overall one after each round
 #   (per-camera variance components; ratios 0.6–1.9), seed 0: 2.370 / 3.460.
+# - Each view's covariances × (its person's depth in that camera / the median)^(−2p), i.e. a keypoint σ that
+#   shrinks with the person's image size, seeds 0–4: p = 1 2.419 / 3.467, p = 0.5 2.411 / 3.437, p = −0.5
+#   2.407 / 3.451; from the torso's image length instead of the depth, p = 1: 2.408 / 3.446. The weights
+#   barely move the result.
+# - BUNDLE_MIN_CONFIDENCE 0.7, seeds 0–4: 2.386 / 3.560 (mean 2.973).
+# - Not a cause: the cameras' time offsets. Each camera's leave-one-out residual (official calibration,
+#   frames 300–600) regressed on its keypoints' image velocity gives offsets of 0.04–0.06 frames (≈ 0.1 px
+#   at the median 2 px/frame), and the residuals of fast keypoints are no larger than those of slow ones.
+# Where the gap is (seed 0, held out 451–600, median px official / ours): cameras 0–4 3.31 / 3.40, 3.50 /
+# 3.49, 3.90 / 3.89, 4.28 / 4.48, 4.89 / 5.48; on 300–450 ours fits every camera better (2.71 against 2.91
+# in all). Consistent over seeds (rotation 0.65 ± 0.005° from the official): the end solve fits what the
+# calibration window's detections have in common, which the held-out frames do not share.
 
 
 def gated_observations(
