@@ -1,9 +1,10 @@
 """`smartedge calibrate --server URL`: run an online calibration on the live streams, with a
 progress bar, and apply the result (or not, with --no-apply).
 
-Admin token from --token or SMARTEDGE_ADMIN_TOKEN. Exit codes: 0 applied (or finished with
---no-apply), 1 the run failed or left cameras unconstrained without --allow-unconstrained, 2 bad
-arguments / server refused.
+Admin token from --token or SMARTEDGE_ADMIN_TOKEN (a server without one set generates it into
+<data-dir>/admin_token). Exit codes: 0 applied (or finished with --no-apply), 1 the run failed, left
+cameras unconstrained without --allow-unconstrained, was stopped by --timeout or went missing, 2 bad
+arguments / server unreachable or refused, 130 interrupted (the run is asked to stop, nothing applied).
 """
 
 from __future__ import annotations
@@ -41,7 +42,47 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-apply", action="store_true", help="only report the result")
     parser.add_argument("--allow-unconstrained", action="store_true",
                         help="apply even if some cameras could not be calibrated (they keep their pose)")
-    parser.add_argument("--timeout", type=float, default=None, help="give up after S wall seconds")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="stop the run after S wall seconds and report it without applying")
+
+
+class CliError(Exception):
+    """A failure to report in one line, with the exit code."""
+
+    def __init__(self, message: str, code: int) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _call(client: httpx.Client, method: str, path: str, expect: int, what: str, code: int = 1,
+          **kw: Any) -> dict[str, Any]:
+    """The JSON body of a request that must answer `expect`; CliError otherwise: exit code 2 when the server
+    cannot be reached or refuses the token, else `code`, with the server's detail."""
+    try:
+        r = client.request(method, path, **kw)
+    except httpx.HTTPError as e:
+        raise CliError(f"{what}: cannot reach the server at {client.base_url}: {e}", 2) from None
+    if r.status_code != expect:
+        try:
+            body = r.json()
+        except ValueError:
+            body = None
+        detail = body["detail"] if isinstance(body, dict) and "detail" in body else r.text
+        raise CliError(f"{what} ({r.status_code}): {detail}", 2 if r.status_code in (401, 403) else code)
+    return dict(r.json())
+
+
+def _load_initial(path: str) -> dict[str, Any]:
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except OSError as e:
+        raise CliError(f"--initial: cannot read {path}: {e.strerror}", 2) from None
+    except ValueError as e:
+        raise CliError(f"--initial: {path} is not JSON: {e}", 2) from None
+    if not isinstance(doc, dict):
+        raise CliError(f"--initial: {path} must map sensor ids to 4×4 T_world_camera matrices", 2)
+    return {sid: {"T_world_camera": T} for sid, T in doc.items()}
 
 
 def _bar(state: dict[str, Any], duration_s: float, width: int = 30) -> str:
@@ -54,52 +95,79 @@ def _bar(state: dict[str, Any], duration_s: float, width: int = 30) -> str:
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
+    try:
+        return _calibrate(args)
+    except CliError as e:
+        print(e, file=sys.stderr)
+        return e.code
+
+
+def _calibrate(args: argparse.Namespace) -> int:
     token = args.token or os.environ.get("SMARTEDGE_ADMIN_TOKEN")
     if not token:
-        print("an admin token is needed (--token or SMARTEDGE_ADMIN_TOKEN)", file=sys.stderr)
-        return 2
+        raise CliError("an admin token is needed (--token or SMARTEDGE_ADMIN_TOKEN; a server started without "
+                       "one wrote it to <data-dir>/admin_token)", 2)
     body: dict[str, Any] = {"duration_s": args.duration, "auto_stop": args.auto_stop,
                             "height_min_m": args.height_min, "height_max_m": args.height_max,
                             "reference_camera": args.reference}
     if args.initial:
-        with open(args.initial) as f:
-            body["initial_extrinsics"] = {sid: {"T_world_camera": T} for sid, T in json.load(f).items()}
+        body["initial_extrinsics"] = _load_initial(args.initial)
     headers = {"Authorization": f"Bearer {token}"}
     deadline = time.monotonic() + args.timeout if args.timeout else None
     with httpx.Client(base_url=args.server.rstrip("/") + API, headers=headers, timeout=30.0) as client:
-        r = client.post("/calibration/runs", json=body)
-        if r.status_code != 201:
-            print(f"server refused the run ({r.status_code}): {r.text}", file=sys.stderr)
-            return 2
-        state = r.json()
+        state = _call(client, "POST", "/calibration/runs", 201, "server refused the run", code=2, json=body)
         run_id = state["run_id"]
-        while state["status"] not in TERMINAL:
-            if deadline is not None and time.monotonic() > deadline:
-                print("\nstopping: the final bundle adjustment can take minutes …", file=sys.stderr, flush=True)
-                state = client.post(f"/calibration/runs/{run_id}/stop", timeout=FINISH_TIMEOUT_S).json()
-                break
-            time.sleep(POLL_S)
-            state = client.get(f"/calibration/runs/{run_id}").json()
-            print(_bar(state, args.duration), end="", flush=True)
+        timed_out = False
+        try:
+            while state["status"] not in TERMINAL:
+                if deadline is not None and time.monotonic() > deadline:
+                    print("\n--timeout: stopping; the final bundle adjustment can take minutes …",
+                          file=sys.stderr, flush=True)
+                    state = _call(client, "POST", f"/calibration/runs/{run_id}/stop", 200, f"stopping run {run_id}",
+                                  timeout=FINISH_TIMEOUT_S)
+                    timed_out = True
+                    break
+                time.sleep(POLL_S)
+                try:
+                    state = _call(client, "GET", f"/calibration/runs/{run_id}", 200,
+                                  f"run {run_id} is no longer on the server (restarted?)")
+                except CliError:
+                    print()  # end the progress bar's line
+                    raise
+                print(_bar(state, args.duration), end="", flush=True)
+        except KeyboardInterrupt:
+            print(f"\ninterrupted: asking the server to stop run {run_id}; nothing applied", file=sys.stderr)
+            try:
+                client.post(f"/calibration/runs/{run_id}/stop", timeout=5.0)
+            except httpx.HTTPError:
+                pass  # the stop request may outlast the wait: the server finishes it on its own
+            return 130
         print()
-        for cam in state["cameras"]:
-            solved = cam.get("solve_observations")
-            print(f"  {cam['sensor_id']:<12} σ {cam['sigma_position_m']:.3f} m / {cam['sigma_rotation_deg']:.2f}°  "
-                  f"{cam['observations']:6d} obs"
-                  + (f" ({solved:6d} in the joint solve)" if solved is not None else "")
-                  + f"  {cam['reason'] or 'ok'}"
-                  + (f"  (placed by resection {cam['resections']}×)" if cam.get("resections") else ""))
+        _print_cameras(state)
+        if state.get("error"):
+            print(f"run {state['status']}: {state['error']}", file=sys.stderr)
         if state["status"] == "failed":
-            print(f"run failed: {state['error']}", file=sys.stderr)
+            return 1
+        if timed_out:
+            print(f"not applied: stopped by --timeout; run {run_id} keeps its result until the server restarts "
+                  f"(POST {API}/calibration/runs/{run_id}/apply stores it)", file=sys.stderr)
             return 1
         if state["unconstrained"] and not args.allow_unconstrained:
             print("not applied: unconstrained cameras " + ", ".join(state["unconstrained"]), file=sys.stderr)
             return 1
         if args.no_apply:
             return 0
-        r = client.post(f"/calibration/runs/{run_id}/apply", timeout=FINISH_TIMEOUT_S)
-        if r.status_code != 200:
-            print(f"apply refused ({r.status_code}): {r.text}", file=sys.stderr)
-            return 1
-        print(f"applied as calibration version {r.json()['version']}")
+        applied = _call(client, "POST", f"/calibration/runs/{run_id}/apply", 200, "apply refused",
+                        timeout=FINISH_TIMEOUT_S)
+        print(f"applied as calibration version {applied['version']}")
     return 0
+
+
+def _print_cameras(state: dict[str, Any]) -> None:
+    for cam in state["cameras"]:
+        solved = cam.get("solve_observations")
+        print(f"  {cam['sensor_id']:<12} σ {cam['sigma_position_m']:.3f} m / {cam['sigma_rotation_deg']:.2f}°  "
+              f"{cam['observations']:6d} obs"
+              + (f" ({solved:6d} in the joint solve)" if solved is not None else "")
+              + f"  {cam['reason'] or 'ok'}"
+              + (f"  (placed by resection {cam['resections']}×)" if cam.get("resections") else ""))

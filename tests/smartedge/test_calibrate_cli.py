@@ -58,8 +58,92 @@ def test_refused_run_and_a_run_that_sees_nobody(settings: Settings, capsys: pyte
         code = _run(["--server", server.base_url, "--token", ADMIN, "--timeout", "1", "--duration", "30"])
         out = capsys.readouterr()
         assert code == 1
-        assert "not applied: unconstrained cameras" in out.err
+        assert "not applied: stopped by --timeout" in out.err
         assert "no person seen" in out.out
         with httpx.Client(base_url=server.base_url + "/api/v1") as c:
             runs = c.get("/calibration/runs").json()
         assert [r["status"] for r in runs] == ["stopped"]
+
+
+def test_an_unreachable_server_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert _run(["--server", "http://127.0.0.1:9", "--token", ADMIN]) == 2
+    err = capsys.readouterr().err
+    assert "cannot reach the server at http://127.0.0.1:9" in err
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("content", [None, "{not json", "[1, 2]"])
+def test_a_bad_initial_guess_file(tmp_path: Path, capsys: pytest.CaptureFixture[str], content: str | None) -> None:
+    path = tmp_path / "initial.json"
+    if content is not None:
+        path.write_text(content)
+    assert _run(["--server", "http://127.0.0.1:9", "--token", ADMIN, "--initial", str(path)]) == 2
+    assert "--initial:" in capsys.readouterr().err
+
+
+def _state(status: str) -> dict:
+    return {"run_id": 7, "status": status, "elapsed_s": 1.0, "cycles": 0, "hypotheses_used": 0,
+            "reprojection_px": None, "cameras": [], "unconstrained": {}, "error": None}
+
+
+def _mock_server(monkeypatch: pytest.MonkeyPatch, handler) -> list[str]:
+    """httpx.Client in the CLI answered by handler(request) -> httpx.Response; returns the requests seen."""
+    seen: list[str] = []
+    real = httpx.Client
+
+    def client(*args, **kwargs):
+        def record(request: httpx.Request) -> httpx.Response:
+            seen.append(f"{request.method} {request.url.path}")
+            return handler(request)
+        return real(*args, transport=httpx.MockTransport(record), **kwargs)
+
+    monkeypatch.setattr(httpx, "Client", client)
+    return seen
+
+
+def test_a_run_that_disappears_is_reported(monkeypatch: pytest.MonkeyPatch,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr("smartedge.calibrate_cli.POLL_S", 0.0)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.method == "POST":
+            return httpx.Response(201, json=_state("running"))
+        return httpx.Response(404, json={"detail": "unknown calibration run 7"})
+
+    seen = _mock_server(monkeypatch, handler)
+    assert _run(["--server", "http://backend", "--token", ADMIN]) == 1
+    assert "run 7 is no longer on the server (restarted?) (404): unknown calibration run 7" in capsys.readouterr().err
+    assert seen == ["POST /api/v1/calibration/runs", "GET /api/v1/calibration/runs/7"]
+
+
+def test_an_error_beside_a_finished_run_is_shown(monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    finished = {**_state("finished"), "error": "final bundle adjustment failed: the online estimate stands"}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/apply"):
+            return httpx.Response(200, json={"version": 3})
+        return httpx.Response(201, json=finished)
+
+    _mock_server(monkeypatch, handler)
+    assert _run(["--server", "http://backend", "--token", ADMIN]) == 0
+    out = capsys.readouterr()
+    assert "run finished: final bundle adjustment failed" in out.err
+    assert "applied as calibration version 3" in out.out
+
+
+def test_interrupted_asks_the_server_to_stop(monkeypatch: pytest.MonkeyPatch,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.method == "POST" and request.url.path.endswith("/stop"):
+            return httpx.Response(200, json=_state("stopped"))
+        return httpx.Response(201, json=_state("running"))
+
+    def interrupt(_s: float) -> None:
+        raise KeyboardInterrupt
+
+    seen = _mock_server(monkeypatch, handler)
+    monkeypatch.setattr("smartedge.calibrate_cli.time.sleep", interrupt)
+    assert _run(["--server", "http://backend", "--token", ADMIN]) == 130
+    assert "nothing applied" in capsys.readouterr().err
+    assert seen == ["POST /api/v1/calibration/runs", "POST /api/v1/calibration/runs/7/stop"]
