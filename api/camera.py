@@ -40,6 +40,15 @@ class Intrinsics(BaseModel):
             raise ValueError("K focal lengths must be positive")
         return v
 
+    @field_validator("distortion")
+    @classmethod
+    def _radtan_only(cls, v: list[float]) -> list[float]:
+        # up to 8 entries for files that pad OpenCV's 5-coefficient model, but nothing is dropped silently
+        if any(c != 0 for c in v[5:]):
+            raise ValueError("distortion: only radtan k1, k2, p1, p2[, k3] is supported; coefficients past "
+                             "the fifth (OpenCV's rational model) must be 0")
+        return v
+
     def K_matrix(self) -> NDArray[np.float64]:
         return np.asarray(self.K, dtype=np.float64)
 

@@ -22,6 +22,7 @@ Two layouts are accepted:
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -175,7 +176,7 @@ def _int_of(p: Path, value: Any, name: str) -> int:
         f = float(value)
     except (TypeError, ValueError):
         raise CameraFileError(f"{p}: field '{name}' must be a positive integer, got {value!r}") from None
-    if f != int(f) or f <= 0:
+    if not math.isfinite(f) or f != int(f) or f <= 0:
         raise CameraFileError(f"{p}: field '{name}' must be a positive integer, got {value!r}")
     return int(f)
 

@@ -58,7 +58,7 @@ def export_camera_file(sensor_id: str, intrinsics: Intrinsics, extrinsics: Extri
                        fmt: FileFormat) -> str:
     """The text of one camera's file in our layout (the same writer as `save_camera_file`)."""
     with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / f"{sensor_id}.{fmt}"
+        p = Path(d) / f"camera.{fmt}"
         save_camera_file(p, intrinsics, extrinsics, sensor_id=sensor_id)
         return p.read_text(encoding="utf-8")
 
@@ -66,7 +66,7 @@ def export_camera_file(sensor_id: str, intrinsics: Intrinsics, extrinsics: Extri
 def _load_text(text: str, name: str) -> tuple[Intrinsics, Extrinsics | None]:
     """load_camera_file on text (its parser and field-naming errors, with `name` as the file)."""
     with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / name
+        p = Path(d) / "upload"  # not `name`: it holds the file's own sensor id, which may be no file name
         p.write_text(text, encoding="utf-8")
         try:
             return load_camera_file(p)

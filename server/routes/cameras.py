@@ -26,8 +26,11 @@ def list_cameras(session: SessionDep) -> list[CameraInfo]:
     return camera_infos(session)
 
 
-_FILE_BODY = {"requestBody": {"required": True, "description": "a camera file with one or many cameras, JSON "
-                              "or YAML (layout: server/calibration/camera_files.py)",
+_FILE_BODY = {"requestBody": {"required": True, "description": "a camera file, JSON or YAML: one camera in our "
+                              "layout ({sensor_id, intrinsics: {K, distortion, width_px, height_px}, "
+                              "T_world_camera}) or OpenCV's calibration output (camera_matrix, "
+                              "distortion_coefficients, image_width, image_height), or many in ours under "
+                              "`cameras` (a list, or a mapping sensor id → camera)",
                               "content": {t: {"schema": {"type": "string"}} for t in
                                           ("application/json", "application/yaml", "text/plain")}}}
 

@@ -127,6 +127,10 @@ def test_ros_style_rows_cols_data(tmp_path: Path) -> None:
     ({"camera_matrix": K.tolist(), "image_height": 480}, "image_width"),
     ({"camera_matrix": [[1, 2], [3, 4]], "image_width": 640, "image_height": 480}, "camera_matrix.*3×3"),
     ({"camera_matrix": K.tolist(), "image_width": 640.5, "image_height": 480}, "image_width.*integer"),
+    ({"camera_matrix": K.tolist(), "image_width": float("inf"), "image_height": 480}, "image_width.*integer"),
+    ({"camera_matrix": K.tolist(), "image_width": float("nan"), "image_height": 480}, "image_width.*integer"),
+    ({"intrinsics": {**INTRINSICS.model_dump(), "distortion": [0.1, 0, 0, 0, 0, 0.2, 0, 0]}},
+     "intrinsics.distortion.*past the fifth"),
     ({"lens": 1}, "'intrinsics'.*'camera_matrix'"),
 ])
 def test_errors_name_the_field(tmp_path: Path, content: dict, message: str) -> None:

@@ -89,5 +89,8 @@ def test_import_reads_an_opencv_file_and_names_bad_fields(server_settings: Setti
         ghost = {"cameras": {"nobody": {"intrinsics": INTRINSICS.model_dump(mode="json")}}}
         r = await c.post("/cameras/import", content=json.dumps(ghost), headers=admin)
         assert r.status_code == 404 and "nobody" in r.json()["detail"]
+        odd = {"cameras": {"a/b" + "x" * 300: {"intrinsics": INTRINSICS.model_dump(mode="json")}}}
+        r = await c.post("/cameras/import", content=json.dumps(odd), headers=admin)  # no file name: still read
+        assert r.status_code == 404 and "a/b" in r.json()["detail"]
         assert (await c.get("/cameras/nobody/file")).status_code == 404
     run(server_settings, body)
