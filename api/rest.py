@@ -182,7 +182,8 @@ class CalibrationRunCreate(_Body):
         default=None, description="camera kept fixed (the gauge); default: at the first cycle, the camera in most "
                     "person hypotheses")
     initial_extrinsics: dict[str, Extrinsics] | None = Field(
-        default=None, description="initial guess per camera; default the active calibration (else the guesses)")
+        default=None, description="initial guess per camera; default the active calibration (else the guesses). A "
+                    "registered camera with intrinsics but no pose yet takes part only with a pose given here")
     seed: Annotated[int, Field(ge=0)] = 0
 
 

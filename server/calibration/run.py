@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.camera import CameraModel, Extrinsics
-from api.rest import CalibrationRunState, CameraCalibrationState
+from api.rest import CalibrationRunState, CameraCalibrationState, CameraInfo
 from server.calibration.config import CalibrationSettings
 from server.calibration.engine import CalibrationEngine, CycleStats
 from server.calibration.process import CONTEXT, RunSnapshot, child_main
@@ -43,7 +43,8 @@ INBOX_LEN: Final = 64
 TERMINAL: Final = frozenset({"converged", "finished", "stopped", "failed", "applied"})
 POLL_S: Final = 0.1
 # stop() waits this long for the child's final bundle adjustment (10-200 s measured) before it
-# kills the child and reports the run failed (the last snapshot's poses stay available).
+# kills the child and reports the run failed (GET still shows the last snapshot's poses; apply refuses a
+# failed run).
 STOP_TIMEOUT_S: Final = 900.0
 JOIN_S: Final = 10.0
 
@@ -298,6 +299,39 @@ class CalibrationRun:
             )
             poses = e.poses() if e.cycles else {}
             return RunSnapshot(state=state, poses_world_camera=poses, unconstrained=dict(bad), pid=os.getpid())
+
+
+def run_cameras(
+    infos: list[CameraInfo], supplied: Mapping[str, Extrinsics] | None
+) -> tuple[dict[str, CameraModel], dict[str, NDArray[np.float64]]]:
+    """The cameras a run calibrates and their initial guess: every stored camera with intrinsics, from
+    the supplied pose, else its active one (calibration, else guess). A camera with neither is left out.
+    Raises ValueError naming the supplied camera that is not registered or has no intrinsics, and,
+    with fewer than 2 cameras, the ones left out and why."""
+    by_id = {info.sensor_id: info for info in infos}
+    supplied = supplied or {}
+    for sid in supplied:
+        if sid not in by_id:
+            raise ValueError(f"initial_extrinsics: {sid!r} is not a registered camera")
+        if by_id[sid].intrinsics is None:
+            raise ValueError(f"initial_extrinsics: camera {sid!r} has no intrinsics yet (its sensor's hello, "
+                             f"PUT /cameras/{sid} or a camera file import sets them)")
+    cameras: dict[str, CameraModel] = {}
+    initial: dict[str, NDArray[np.float64]] = {}
+    for info in infos:
+        pose = supplied.get(info.sensor_id, info.extrinsics)
+        if info.intrinsics is None or pose is None:
+            continue
+        cameras[info.sensor_id] = CameraModel(info.intrinsics, pose.matrix())
+        initial[info.sensor_id] = pose.matrix()
+    if len(cameras) < 2:
+        no_intr = sorted(i.sensor_id for i in infos if i.intrinsics is None)
+        no_pose = sorted(i.sensor_id for i in infos if i.intrinsics is not None and i.sensor_id not in cameras)
+        raise ValueError(
+            f"calibration needs at least 2 cameras with intrinsics and a pose, got {len(cameras)}"
+            + (f"; without intrinsics: {no_intr}" if no_intr else "")
+            + (f"; without any pose (give one in initial_extrinsics): {no_pose}" if no_pose else ""))
+    return cameras, initial
 
 
 class RunRegistry:

@@ -14,9 +14,10 @@ from starlette.requests import HTTPConnection
 
 from api.rest import CalibrationRunCreate, CalibrationRunState, CalibrationVersionInfo
 from server.calibration.config import CalibrationSettings
-from server.calibration.run import TERMINAL, CalibrationRun, RunNotReadyError, RunRegistry
+from server.calibration.run import TERMINAL, CalibrationRun, RunNotReadyError, RunRegistry, run_cameras
 from server.deps import AdminDep, HubDep, SessionDep
 from server.store.calibrations import active_extrinsics, calibration_info, create_calibration_version
+from server.store.cameras import camera_infos
 
 router = APIRouter(prefix="/calibration/runs", tags=["calibration"])
 PROGRESS_POLL_S = 0.25
@@ -42,21 +43,16 @@ def _run(registry: RunRegistry, run_id: int) -> CalibrationRun:
 @router.post("", status_code=status.HTTP_201_CREATED,
              responses={409: {"description": "a run is already running"},
                         422: {"description": "too few cameras, unknown reference camera"}})
-async def start_run(body: CalibrationRunCreate, hub: HubDep, registry: RegistryDep,
+async def start_run(body: CalibrationRunCreate, hub: HubDep, session: SessionDep, registry: RegistryDep,
                     _: AdminDep) -> CalibrationRunState:
     if body.height_min_m >= body.height_max_m:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "height_min_m must be below height_max_m")
     if (running := registry.running()) is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, f"calibration run {running.run_id} is still running")
-    cameras = dict(hub.cameras)
-    initial = {sid: cam.T_world_camera for sid, cam in cameras.items()}
-    for sid, e in (body.initial_extrinsics or {}).items():
-        if sid not in cameras:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"initial_extrinsics: unknown camera {sid!r}")
-        initial[sid] = e.matrix()
     settings = CalibrationSettings(height_min_m=body.height_min_m, height_max_m=body.height_max_m,
                                    duration_s=body.duration_s, auto_stop=body.auto_stop, seed=body.seed)
     try:
+        cameras, initial = run_cameras(camera_infos(session), body.initial_extrinsics)
         run = registry.create(cameras, initial, settings, body.reference_camera)
     except ValueError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
