@@ -37,7 +37,7 @@ from server.auth import SensorTokenCache
 from server.hub import Hub
 from server.ingest.outbox import Outbox
 from server.logs import kv
-from server.store.cameras import upsert_camera
+from server.store.cameras import get_camera_row, upsert_camera
 from server.store.db import session_scope
 from server.store.sensors import get_sensor, register_sensor, set_sensor_kind
 
@@ -154,6 +154,12 @@ def admit(factory: sessionmaker[Session], hello: Hello, token: str | None, auto_
         elif not token or not cache.verify(hello.sensor_id, token, row.token_hash):
             raise refusal(ErrorCode.forbidden, "missing or wrong sensor token", close_code=CLOSE_POLICY)
         set_sensor_kind(session, hello.sensor_id, hello.kind)
+        stored = get_camera_row(session, hello.sensor_id)
+        if stored is not None and stored.intrinsics and stored.intrinsics != hello.intrinsics.model_dump(mode="json"):
+            # the sensor's own lens (its --camera file) describes the pixels it streams, so it wins; an
+            # import or PUT of other intrinsics lasts only until the sensor's next hello
+            log.warning(kv("camera_intrinsics_replaced", sensor=hello.sensor_id,
+                           reason="the sensor's hello carries other intrinsics than the stored ones"))
         upsert_camera(session, hello.sensor_id, hello.intrinsics, hello.extrinsics_guess)
 
 
