@@ -57,3 +57,17 @@ class MapSnapshotRow(Base):
     name: Mapped[str] = mapped_column(String(128))
     meta: Mapped[dict[str, Any]] = mapped_column(JSON)
     blob: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)  # listings skip the payload
+
+
+class CalibrationRunRow(Base):
+    __tablename__ = "calibration_runs"
+
+    run_id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    status: Mapped[str] = mapped_column(String(16))
+    # True once the run came to its proper end (final bundle adjustment done, or applied); a row still
+    # False at the next start is a run the server stopped in the middle
+    ended: Mapped[bool] = mapped_column(Boolean, default=False)
+    state: Mapped[dict[str, Any]] = mapped_column(JSON)  # api.rest.CalibrationRunState
+    poses: Mapped[dict[str, Any]] = mapped_column(JSON)  # {sensor_id: 4×4 T_world_camera}, all cameras
+    unconstrained: Mapped[dict[str, Any]] = mapped_column(JSON)  # {sensor_id: reason}
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utc_now)

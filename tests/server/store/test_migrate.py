@@ -25,7 +25,7 @@ def test_upgrade_from_empty_creates_every_table_and_is_repeatable(tmp_path: Path
         db_columns = {c["name"] for c in inspect(engine).get_columns(name)}
         assert db_columns == set(table.columns.keys()), name
     with engine.connect() as conn:
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0002"
     engine.dispose()
 
 
