@@ -9,6 +9,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from api.version import SOFTWARE_VERSION
+from server.calibration.run import RunRegistry
 from server.fusion.passthrough import PassThroughPipeline
 from server.fusion.types import Pipeline
 from server.hub import Hub
@@ -27,6 +28,7 @@ from server.routes import map as map_routes
 from server.settings import Settings
 from server.store.db import make_engine, make_session_factory
 from server.store.migrate import upgrade_to_head
+from server.store.runs import RunStore
 
 API_PREFIX = "/api/v1"
 
@@ -40,12 +42,12 @@ def create_app(settings: Settings | None = None, pipeline: Pipeline | None = Non
         engine = make_engine(settings.database_url)
         app.state.session_factory = make_session_factory(engine)
         app.state.hub = Hub(settings, app.state.session_factory, pipeline or PassThroughPipeline())
+        app.state.calibration_runs = RunRegistry(RunStore(app.state.session_factory))  # with earlier runs
         await app.state.hub.start()
         try:
             yield
         finally:
-            if (runs := getattr(app.state, "calibration_runs", None)) is not None:
-                await asyncio.to_thread(runs.close)  # end calibration child processes (no orphans)
+            await asyncio.to_thread(app.state.calibration_runs.close)  # end calibration child processes
             await app.state.hub.stop()
             engine.dispose()
 

@@ -149,7 +149,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         if state["status"] == "failed":
             return 1
         if timed_out:
-            print(f"not applied: stopped by --timeout; run {run_id} keeps its result until the server restarts "
+            print(f"not applied: stopped by --timeout; the server keeps run {run_id} and its result "
                   f"(POST {API}/calibration/runs/{run_id}/apply stores it)", file=sys.stderr)
             return 1
         if state["unconstrained"] and not args.allow_unconstrained:

@@ -20,6 +20,7 @@ import logging
 import os
 import queue
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from typing import Any, Final
@@ -34,6 +35,7 @@ from server.calibration.engine import CalibrationEngine, CycleStats
 from server.calibration.process import CONTEXT, RunSnapshot, child_main
 from server.fusion.types import Frameset
 from server.logs import kv
+from server.store.runs import RunRecord, RunStore
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +49,9 @@ POLL_S: Final = 0.1
 # failed run).
 STOP_TIMEOUT_S: Final = 900.0
 JOIN_S: Final = 10.0
+# A running run's progress is written to the store at most this often (its ends always): a server that
+# dies keeps the run's last state, and one restarted keeps its runs and their ids.
+PERSIST_EVERY_S: Final = 2.0
 
 
 class RunNotReadyError(RuntimeError):
@@ -58,6 +63,7 @@ class CalibrationRun:
         self, run_id: int, cameras: Mapping[str, CameraModel], T_initial: Mapping[str, NDArray[np.float64]],
         settings: CalibrationSettings | None = None, reference_camera: str | None = None,
         engine_factory: Callable[..., Any] = CalibrationEngine,
+        persist: Callable[[RunRecord], None] | None = None,
     ) -> None:
         self.run_id = run_id
         # Here for process() and the state before the child's first snapshot; a started run's
@@ -80,6 +86,10 @@ class CalibrationRun:
         self._child: Any = None  # multiprocessing (spawn) Process
         self._snapshot: RunSnapshot | None = None
         self._revision = 0
+        self._persist = persist
+        self._persist_lock = threading.Lock()  # records are written in the order they are taken
+        self._persisted_at = -float("inf")
+        self._ended_properly = False  # the final bundle adjustment ran (or the run was applied)
 
     # feeding -----------------------------------------------------------------------------------
     def on_frameset(self, frameset: Frameset, cameras: Mapping[str, CameraModel]) -> None:
@@ -110,17 +120,20 @@ class CalibrationRun:
             if self.status != "running":
                 self._finish_engine()
             self._revision += 1
-            return stats
+        self._save()
+        return stats
 
     def finish(self) -> None:
         """End of the input (a replay or benchmark ran out of framesets): the final bundle adjustment."""
         with self._lock:
             self._finish_engine()
             self._revision += 1
+        self._save()
 
     def _finish_engine(self) -> None:
         """The final bundle adjustment (lock held). If it fails, the run keeps its status and the online
         filter's poses, and says why in `error`: a converged run is not turned into a failed one."""
+        self._ended_properly = True  # the bundle adjustment's own failure still leaves a result
         try:
             self.engine.finish()
         except Exception as exc:
@@ -138,6 +151,7 @@ class CalibrationRun:
         self._forwarder = threading.Thread(target=self._forward, args=(parent_conn,),
                                            name=f"calibration-run-{self.run_id}", daemon=True)
         self._forwarder.start()
+        self._save()
 
     def _forward(self, conn: Any) -> None:
         outstanding = False  # a frameset is with the child (one at a time: the inbox drops meanwhile)
@@ -156,9 +170,10 @@ class CalibrationRun:
                         pass
                 if conn.poll(POLL_S if waiting else 0):
                     kind, snapshot = conn.recv()
+                    if kind == "final":
+                        self._ended_properly = self._final_received = True
                     self._take(snapshot)
                     if kind == "final":
-                        self._final_received = True
                         break
                     outstanding = outstanding and kind != "snapshot"
                 elif not self._child.is_alive() and not conn.poll(0):
@@ -190,6 +205,7 @@ class CalibrationRun:
             if self.status != "applied":
                 self.status, self.error = snapshot.state.status, snapshot.state.error
             self._revision += 1
+        self._save()
 
     def _fail(self, reason: str) -> None:
         log.error(kv("calibration_run_failed", run=self.run_id, reason=reason))
@@ -200,6 +216,26 @@ class CalibrationRun:
             if self.status != "applied":
                 self.status, self.error = status, reason
             self._revision += 1
+        self._save()
+
+    def _save(self) -> None:
+        """Write the run's record to the store: its ends always, its progress at most every PERSIST_EVERY_S.
+        A store that fails is logged; the run goes on."""
+        if self._persist is None:
+            return
+        with self._persist_lock:
+            with self._lock:
+                status, ended = self.status, self._ended_properly
+            now = time.monotonic()
+            if status == "running" and now - self._persisted_at < PERSIST_EVERY_S:
+                return
+            snapshot = self._latest()
+            try:
+                self._persist(RunRecord(self.state(), snapshot.poses_world_camera, dict(snapshot.unconstrained),
+                                        ended=ended))
+                self._persisted_at = now
+            except Exception:
+                log.exception(kv("calibration_run_persist_failed", run=self.run_id))
 
     def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
         """Stop taking framesets and run the final bundle adjustment; returns when it is done (or
@@ -211,6 +247,7 @@ class CalibrationRun:
                     self.status = "stopped"
                     self._finish_engine()
                     self._revision += 1
+            self._save()
             return
         self._stop.set()
         if not self._ended.wait(timeout_s):
@@ -253,7 +290,9 @@ class CalibrationRun:
     def mark_applied(self, version: int) -> None:
         with self._lock:
             self.status, self.applied_version = "applied", version
+            self._ended_properly = True
             self._revision += 1
+        self._save()
 
     def state(self) -> CalibrationRunState:
         snapshot = self._latest()
@@ -334,29 +373,93 @@ def run_cameras(
     return cameras, initial
 
 
-class RunRegistry:
-    """The runs of one server process (in memory; applied results persist as calibration versions)."""
+class StoredRun:
+    """A run of an earlier server process, read back from the store: its last state and result. One the
+    server stopped in the middle (no final bundle adjustment) is failed; a finished one can still be
+    applied."""
 
-    def __init__(self) -> None:
-        self._runs: dict[int, CalibrationRun] = {}
-        self._next_id = 1
+    revision: Final = 0  # it does not change, except by apply (whose answer carries the new state)
+
+    def __init__(self, record: RunRecord, persist: Callable[[RunRecord], None] | None = None) -> None:
+        state = record.state
+        if not record.ended and state.status != "applied":
+            state = state.model_copy(update={"status": "failed",
+                                             "error": state.error or "the server stopped before the run ended"})
+        self._record = RunRecord(state, record.poses_world_camera, record.unconstrained, record.ended)
+        self._persist = persist
+        self.run_id = state.run_id
+
+    @property
+    def status(self) -> str:
+        return self._record.state.status
+
+    @property
+    def error(self) -> str | None:
+        return self._record.state.error
+
+    @property
+    def applied_version(self) -> int | None:
+        return self._record.state.applied_version
+
+    def on_frameset(self, frameset: Frameset, cameras: Mapping[str, CameraModel]) -> None:
+        """Never listening (it ended in an earlier process)."""
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """Nothing to stop."""
+
+    def close(self) -> None:
+        """Nothing to end."""
+
+    def state(self) -> CalibrationRunState:
+        return self._record.state
+
+    def result_extrinsics(self) -> tuple[dict[str, Extrinsics], dict[str, str]]:
+        if self._record.state.cycles == 0:
+            raise RunNotReadyError("no optimisation cycle has run yet (too few person hypotheses)")
+        bad = self._record.unconstrained
+        return {sid: Extrinsics.from_matrix(T) for sid, T in self._record.poses_world_camera.items()
+                if sid not in bad}, dict(bad)
+
+    def mark_applied(self, version: int) -> None:
+        state = self._record.state.model_copy(update={"status": "applied", "applied_version": version})
+        self._record = RunRecord(state, self._record.poses_world_camera, self._record.unconstrained, ended=True)
+        if self._persist is not None:
+            self._persist(self._record)
+
+
+AnyRun = CalibrationRun | StoredRun
+
+
+class RunRegistry:
+    """The runs of the server: this process's, and (with a store) those of earlier ones, read back at
+    start; run ids continue where the store's end. Each run's progress and result are written to the
+    store as they come (applied results are calibration versions besides)."""
+
+    def __init__(self, store: RunStore | None = None) -> None:
+        self._store = store
+        self._runs: dict[int, AnyRun] = {}
+        if store is not None:
+            for record in store.load():
+                self._runs[record.state.run_id] = StoredRun(record, store.save)
+        self._next_id = (store.last_run_id() if store is not None else 0) + 1
         self._lock = threading.Lock()
 
     def create(self, cameras: Mapping[str, CameraModel], T_initial: Mapping[str, NDArray[np.float64]],
                settings: CalibrationSettings, reference_camera: str | None) -> CalibrationRun:
         with self._lock:
-            run = CalibrationRun(self._next_id, cameras, T_initial, settings, reference_camera)
+            run = CalibrationRun(self._next_id, cameras, T_initial, settings, reference_camera,
+                                 persist=self._store.save if self._store is not None else None)
             self._runs[run.run_id] = run
             self._next_id += 1
             return run
 
-    def get(self, run_id: int) -> CalibrationRun | None:
+    def get(self, run_id: int) -> AnyRun | None:
         return self._runs.get(run_id)
 
-    def all(self) -> list[CalibrationRun]:
+    def all(self) -> list[AnyRun]:
         return list(self._runs.values())
 
-    def running(self) -> CalibrationRun | None:
+    def running(self) -> AnyRun | None:
         return next((r for r in self._runs.values() if r.status == "running"), None)
 
     def close(self) -> None:

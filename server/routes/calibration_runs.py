@@ -1,7 +1,8 @@
 """Calibration runs: start one on the live streams, watch it, stop it, apply its result.
 
-Runs live in a registry on app.state (created on first use); an applied result is an ordinary
-calibration version (GET /calibrations, POST /calibrations/{v}/activate rolls back).
+Runs live in a registry on app.state, which keeps each run's progress and result in the store (a
+restart keeps them; a run the server stopped in the middle is failed); an applied result is an
+ordinary calibration version (GET /calibrations, POST /calibrations/{v}/activate rolls back).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from starlette.requests import HTTPConnection
 
 from api.rest import CalibrationRunCreate, CalibrationRunState, CalibrationVersionInfo
 from server.calibration.config import CalibrationSettings
-from server.calibration.run import TERMINAL, CalibrationRun, RunNotReadyError, RunRegistry, run_cameras
+from server.calibration.run import TERMINAL, AnyRun, RunNotReadyError, RunRegistry, run_cameras
 from server.deps import AdminDep, HubDep, SessionDep
 from server.store.calibrations import active_extrinsics, calibration_info, create_calibration_version
 from server.store.cameras import camera_infos
@@ -24,16 +25,14 @@ PROGRESS_POLL_S = 0.25
 
 
 def _registry(conn: HTTPConnection) -> RunRegistry:
-    state = conn.app.state
-    if not hasattr(state, "calibration_runs"):
-        state.calibration_runs = RunRegistry()
-    return state.calibration_runs
+    registry: RunRegistry = conn.app.state.calibration_runs  # made at start (server.app), with earlier runs
+    return registry
 
 
 RegistryDep = Annotated[RunRegistry, Depends(_registry)]
 
 
-def _run(registry: RunRegistry, run_id: int) -> CalibrationRun:
+def _run(registry: RunRegistry, run_id: int) -> AnyRun:
     run = registry.get(run_id)
     if run is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"unknown calibration run {run_id}")

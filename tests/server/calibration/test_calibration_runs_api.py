@@ -101,6 +101,10 @@ def test_run_lifecycle_apply_rollback_and_restart(server_settings: Settings) -> 
         assert c.post(f"/calibrations/{version}/activate", headers=admin).status_code == 200
     with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
         assert c.get(f"/cameras/{moved}").json()["calibration_version"] == version  # survives a restart
+        runs = c.get("/calibration/runs").json()  # and so does the run, applied, with its result
+        assert [(r["run_id"], r["status"], r["applied_version"]) for r in runs] == [(run_id, "applied", version)]
+        assert runs[0]["cycles"] >= state["cycles"] >= 3
+        assert c.post(f"/calibration/runs/{run_id}/apply", headers=admin).status_code == 409  # applied once
 
 
 def test_server_shutdown_ends_the_run_child_process(server_settings: Settings) -> None:
@@ -122,3 +126,11 @@ def test_server_shutdown_ends_the_run_child_process(server_settings: Settings) -
         assert run.child_pid is not None and run._child.is_alive()
     assert not run._child.is_alive()  # the server's shutdown ended it
     assert run.status == "stopped" and "shut down" in (run.error or "")
+    with LiveServer(server_settings) as server, httpx.Client(base_url=server.base_url + "/api/v1") as c:
+        # after a restart: the run is kept, failed (it never had its end solve), and ids go on
+        runs = c.get("/calibration/runs").json()
+        assert [(r["run_id"], r["status"]) for r in runs] == [(run.run_id, "failed")]
+        assert "shut down" in runs[0]["error"]
+        assert c.post(f"/calibration/runs/{run.run_id}/apply", headers=admin).status_code == 409
+        r = c.post("/calibration/runs", json={"duration_s": 600, "auto_stop": False}, headers=admin)
+        assert r.status_code == 201 and r.json()["run_id"] == run.run_id + 1
