@@ -60,6 +60,8 @@ def _call(client: httpx.Client, method: str, path: str, expect: int, what: str, 
     cannot be reached or refuses the token, else `code`, with the server's detail."""
     try:
         r = client.request(method, path, **kw)
+    except httpx.TimeoutException:
+        raise CliError(f"{what}: no answer from the server at {client.base_url} in time", 1) from None
     except httpx.HTTPError as e:
         raise CliError(f"{what}: cannot reach the server at {client.base_url}: {e}", 2) from None
     if r.status_code != expect:
@@ -100,6 +102,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
     except CliError as e:
         print(e, file=sys.stderr)
         return e.code
+    except KeyboardInterrupt:  # outside the progress loop (which stops the run): starting, or applying
+        print("\ninterrupted", file=sys.stderr)
+        return 130
 
 
 def _calibrate(args: argparse.Namespace) -> int:
@@ -113,7 +118,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     if args.initial:
         body["initial_extrinsics"] = _load_initial(args.initial)
     headers = {"Authorization": f"Bearer {token}"}
-    deadline = time.monotonic() + args.timeout if args.timeout else None
+    deadline = time.monotonic() + args.timeout if args.timeout is not None else None
     with httpx.Client(base_url=args.server.rstrip("/") + API, headers=headers, timeout=30.0) as client:
         state = _call(client, "POST", "/calibration/runs", 201, "server refused the run", code=2, json=body)
         run_id = state["run_id"]

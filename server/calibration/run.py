@@ -287,6 +287,13 @@ class CalibrationRun:
         return {sid: Extrinsics.from_matrix(T) for sid, T in snapshot.poses_world_camera.items()
                 if sid not in bad}, dict(bad)
 
+    def applied_record(self, version: int) -> RunRecord:
+        """The run's record once applied as `version`: apply stores it in the transaction that stores the
+        version, so a restart never finds a run applied without its version, or applicable twice."""
+        snapshot = self._latest()
+        state = self.state().model_copy(update={"status": "applied", "applied_version": version})
+        return RunRecord(state, snapshot.poses_world_camera, dict(snapshot.unconstrained), ended=True)
+
     def mark_applied(self, version: int) -> None:
         with self._lock:
             self.status, self.applied_version = "applied", version
@@ -382,7 +389,7 @@ class StoredRun:
 
     def __init__(self, record: RunRecord, persist: Callable[[RunRecord], None] | None = None) -> None:
         state = record.state
-        if not record.ended and state.status != "applied":
+        if state.status == "running" or (not record.ended and state.status != "applied"):
             state = state.model_copy(update={"status": "failed",
                                              "error": state.error or "the server stopped before the run ended"})
         self._record = RunRecord(state, record.poses_world_camera, record.unconstrained, record.ended)
@@ -420,11 +427,18 @@ class StoredRun:
         return {sid: Extrinsics.from_matrix(T) for sid, T in self._record.poses_world_camera.items()
                 if sid not in bad}, dict(bad)
 
-    def mark_applied(self, version: int) -> None:
+    def applied_record(self, version: int) -> RunRecord:
+        """See CalibrationRun.applied_record."""
         state = self._record.state.model_copy(update={"status": "applied", "applied_version": version})
-        self._record = RunRecord(state, self._record.poses_world_camera, self._record.unconstrained, ended=True)
+        return RunRecord(state, self._record.poses_world_camera, self._record.unconstrained, ended=True)
+
+    def mark_applied(self, version: int) -> None:
+        self._record = self.applied_record(version)
         if self._persist is not None:
-            self._persist(self._record)
+            try:
+                self._persist(self._record)
+            except Exception:
+                log.exception(kv("calibration_run_persist_failed", run=self.run_id))
 
 
 AnyRun = CalibrationRun | StoredRun

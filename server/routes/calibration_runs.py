@@ -19,6 +19,7 @@ from server.calibration.run import TERMINAL, AnyRun, RunNotReadyError, RunRegist
 from server.deps import AdminDep, HubDep, SessionDep
 from server.store.calibrations import active_extrinsics, calibration_info, create_calibration_version
 from server.store.cameras import camera_infos
+from server.store.runs import save_run
 
 router = APIRouter(prefix="/calibration/runs", tags=["calibration"])
 PROGRESS_POLL_S = 0.25
@@ -111,6 +112,7 @@ async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: Reg
         note += "; unchanged (unconstrained): " + ", ".join(sorted(unconstrained))
     row = create_calibration_version(session, {**current, **ours}, source="calibration_run",
                                      residual_px=state.reprojection_px, note=note)
+    save_run(session, run.applied_record(row.version))  # one transaction: the version and the run applied
     session.commit()
     run.mark_applied(row.version)
     hub.calibration_changed()

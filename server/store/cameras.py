@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import logging
+
+from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from api.camera import Extrinsics, Intrinsics
 from api.rest import CameraInfo, CameraUpdate
+from server.logs import kv
 from server.store.calibrations import active_extrinsics, create_calibration_version
 from server.store.models import CameraRow, SensorRow, utc_now
+
+log = logging.getLogger(__name__)
 
 
 def upsert_camera(
@@ -50,8 +56,23 @@ def camera_info(session: Session, sensor_id: str) -> CameraInfo | None:
     return _info(row, version, calibrated)
 
 
+def _stored_intrinsics(row: CameraRow) -> Intrinsics | None:
+    """The row's intrinsics. One stored before distortion past OpenCV's fifth coefficient was refused
+    keeps being read as it was used then: with the first five."""
+    if not row.intrinsics:
+        return None
+    try:
+        return Intrinsics.model_validate(row.intrinsics)
+    except ValidationError:
+        legacy = {**row.intrinsics, "distortion": list(row.intrinsics.get("distortion") or [])[:5]}
+        intrinsics = Intrinsics.model_validate(legacy)  # anything else wrong is a broken store: raise
+        log.warning(kv("camera_distortion_truncated", sensor=row.sensor_id,
+                       reason="stored coefficients past the fifth are not supported and stay unused"))
+        return intrinsics
+
+
 def _info(row: CameraRow, version: int | None, calibrated: dict[str, Extrinsics]) -> CameraInfo:
-    intrinsics = Intrinsics.model_validate(row.intrinsics) if row.intrinsics else None
+    intrinsics = _stored_intrinsics(row)
     if row.sensor_id in calibrated:
         return CameraInfo(sensor_id=row.sensor_id, intrinsics=intrinsics,
                           extrinsics=calibrated[row.sensor_id], calibration_version=version)

@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from api.rest import CalibrationRunState
+from server.logs import kv
 from server.store.db import session_scope
 from server.store.models import CalibrationRunRow, utc_now
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -42,9 +47,15 @@ def save_run(session: Session, record: RunRecord) -> None:
 
 
 def load_runs(session: Session) -> list[RunRecord]:
-    """Every stored run, oldest first."""
-    rows = session.scalars(select(CalibrationRunRow).order_by(CalibrationRunRow.run_id))
-    return [_record(row) for row in rows]
+    """Every stored run that still reads as one, oldest first (a row that does not is logged and skipped:
+    it must not keep the server from starting)."""
+    out = []
+    for row in session.scalars(select(CalibrationRunRow).order_by(CalibrationRunRow.run_id)):
+        try:
+            out.append(_record(row))
+        except (ValidationError, TypeError, ValueError) as e:
+            log.warning(kv("calibration_run_unreadable", run=row.run_id, error=str(e).splitlines()[0]))
+    return out
 
 
 def last_run_id(session: Session) -> int:

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import httpx
 import numpy as np
@@ -143,7 +144,7 @@ def test_interrupted_asks_the_server_to_stop(monkeypatch: pytest.MonkeyPatch,
         raise KeyboardInterrupt
 
     seen = _mock_server(monkeypatch, handler)
-    monkeypatch.setattr("smartedge.calibrate_cli.time.sleep", interrupt)
+    monkeypatch.setattr("smartedge.calibrate_cli.time", SimpleNamespace(monotonic=time.monotonic, sleep=interrupt))
     assert _run(["--server", "http://backend", "--token", ADMIN]) == 130
     assert "nothing applied" in capsys.readouterr().err
     assert seen == ["POST /api/v1/calibration/runs", "POST /api/v1/calibration/runs/7/stop"]

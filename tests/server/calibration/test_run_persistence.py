@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +12,9 @@ from server_factories import INTRINSICS
 from api.camera import CameraModel
 from api.rest import CalibrationRunState
 from server.calibration.run import CalibrationRun, RunNotReadyError, RunRegistry, StoredRun
-from server.store.db import make_engine, make_session_factory
+from server.store.db import make_engine, make_session_factory, session_scope
 from server.store.migrate import upgrade_to_head
+from server.store.models import CalibrationRunRow
 from server.store.runs import RunRecord, RunStore
 
 
@@ -55,6 +57,18 @@ def test_a_run_stopped_in_the_middle_reads_back_failed() -> None:
     shut = StoredRun(RunRecord(_record(4, "stopped", ended=False).state.model_copy(
         update={"error": "the server shut down before the run ended"}), {}, {}, ended=False))
     assert shut.status == "failed" and "shut down" in (shut.error or "")
+    assert StoredRun(_record(5, "running", ended=True)).status == "failed"  # still running: never ended
+
+
+def test_a_row_that_no_longer_reads_is_skipped_not_fatal(store: RunStore, caplog: pytest.LogCaptureFixture) -> None:
+    store.save(_record(1, "finished", ended=True))
+    with session_scope(store._factory) as s:
+        s.add(CalibrationRunRow(run_id=2, status="finished", ended=True, state={"run_id": 2, "mystery": 1},
+                                poses={}, unconstrained={}))
+    with caplog.at_level(logging.WARNING):
+        assert [r.run_id for r in RunRegistry(store).all()] == [1]
+    assert "calibration_run_unreadable run=2" in caplog.text
+    assert store.last_run_id() == 2  # its id is not given out again
 
 
 def test_a_finished_run_read_back_can_be_applied_once() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,7 +22,14 @@ from server.store.calibrations import (
     create_calibration_version,
     list_calibrations,
 )
-from server.store.cameras import UnknownSensorError, camera_info, camera_infos, update_camera, upsert_camera
+from server.store.cameras import (
+    UnknownSensorError,
+    camera_info,
+    camera_infos,
+    get_camera_row,
+    update_camera,
+    upsert_camera,
+)
 from server.store.db import make_engine, make_session_factory, session_scope
 from server.store.maps import get_map_snapshot, list_map_snapshots, save_map_snapshot
 from server.store.migrate import upgrade_to_head
@@ -64,6 +72,21 @@ def test_camera_uses_guess_until_a_calibration_exists(session: Session) -> None:
     assert camera_info(session, "cam1").intrinsics == INTRINSICS  # type: ignore[union-attr]
     assert camera_info(session, "ghost") is None
     assert [c.sensor_id for c in camera_infos(session)] == ["cam1"]
+
+
+def test_a_stored_lens_with_distortion_past_the_fifth_reads_as_it_was_used(
+    session: Session, caplog: pytest.LogCaptureFixture,
+) -> None:
+    register_sensor(session, "cam1", SensorKind.static, "t" * 20)
+    upsert_camera(session, "cam1", INTRINSICS)
+    row = get_camera_row(session, "cam1")
+    assert row is not None
+    row.intrinsics = {**INTRINSICS.model_dump(mode="json"), "distortion": [*INTRINSICS.distortion, 0.3, 0.0, 0.0]}
+    session.flush()  # as stored before such coefficients were refused
+    with caplog.at_level(logging.WARNING):
+        info = camera_info(session, "cam1")
+    assert info is not None and info.intrinsics == INTRINSICS
+    assert "camera_distortion_truncated sensor=cam1" in caplog.text
 
 
 def test_calibration_versions_activate_exclusively_and_roll_back(session: Session) -> None:
