@@ -26,23 +26,28 @@ TERMINAL = {"converged", "finished", "stopped", "failed", "applied"}
 
 
 def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--server", required=True, help="backend base URL, e.g. http://127.0.0.1:8000")
-    parser.add_argument("--token", default=None, help="admin token (default $SMARTEDGE_ADMIN_TOKEN)")
-    parser.add_argument("--duration", type=float, default=120.0, help="seconds of capture time (default 120)")
+    parser.add_argument("--server", required=True, metavar="URL", help="backend base URL, e.g. http://127.0.0.1:8000")
+    parser.add_argument("--token", default=None, metavar="T",
+                        help="admin token (default $SMARTEDGE_ADMIN_TOKEN; a server started without one wrote "
+                             "it to <data-dir>/admin_token)")
+    parser.add_argument("--duration", type=float, default=120.0, metavar="S",
+                        help="seconds of capture time (default 120)")
     parser.add_argument("--auto-stop", action="store_true",
                         help="stop early once two consecutive bundle solves agree (first checked at 80 s of "
                              "watched time, then every 20 s; each solve pauses the run for tens of seconds, "
                              "which count toward --duration: give e.g. 300)")
-    parser.add_argument("--height-min", type=float, default=1.70, help="expected person height, lower end, m")
-    parser.add_argument("--height-max", type=float, default=2.00, help="upper end, m")
-    parser.add_argument("--reference", default=None, help="camera kept fixed (default: the one seeing most people)")
-    parser.add_argument("--initial", default=None,
+    parser.add_argument("--height-min", type=float, default=1.70, metavar="M",
+                        help="expected person height, lower end, m (default 1.70)")
+    parser.add_argument("--height-max", type=float, default=2.00, metavar="M", help="upper end, m (default 2.00)")
+    parser.add_argument("--reference", default=None, metavar="ID",
+                        help="camera kept fixed (default: the one seeing most people)")
+    parser.add_argument("--initial", default=None, metavar="FILE",
                         help="JSON file {sensor_id: 4×4 T_world_camera} as the initial guess "
-                             "(default the active calibration)")
+                             "(default the active calibration; a camera without any pose yet needs one here)")
     parser.add_argument("--no-apply", action="store_true", help="only report the result")
     parser.add_argument("--allow-unconstrained", action="store_true",
                         help="apply even if some cameras could not be calibrated (they keep their pose)")
-    parser.add_argument("--timeout", type=float, default=None,
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="stop the run after S wall seconds and report it without applying")
 
 
@@ -94,6 +99,11 @@ def _bar(state: dict[str, Any], duration_s: float, width: int = 30) -> str:
     return (f"\r[{'#' * filled}{'.' * (width - filled)}] {state['elapsed_s']:6.1f}/{duration_s:.0f} s  "
             f"cycles {state['cycles']:4d}  hyps {state['hypotheses_used']:6d}  "
             f"reproj {rp if rp is None else f'{rp:.2f}'} px  {state['status']:<9}")
+
+
+EPILOG = ("exit codes: 0 applied (or finished, with --no-apply); 1 the run failed, left cameras unconstrained "
+          "(without --allow-unconstrained), was stopped by --timeout, or went missing; 2 bad arguments, or the "
+          "server unreachable or refusing; 130 interrupted")
 
 
 def run_calibrate(args: argparse.Namespace) -> int:

@@ -118,10 +118,11 @@ def _detect(sub: argparse._SubParsersAction, wanted: bool) -> None:
 
 
 def _calibrate(sub: argparse._SubParsersAction) -> None:
-    from smartedge.calibrate_cli import add_calibrate_arguments
+    from smartedge.calibrate_cli import EPILOG, add_calibrate_arguments
 
     p = sub.add_parser("calibrate", help="refine every camera pose from the people walking through (live)",
-                       description="Start an online calibration run on a backend, show its progress, apply it.")
+                       description="Start an online calibration run on a backend, show its progress, apply it.",
+                       epilog=EPILOG)
     add_calibrate_arguments(p)
 
     def run(a: argparse.Namespace) -> int:
