@@ -45,8 +45,8 @@ INBOX_LEN: Final = 64
 TERMINAL: Final = frozenset({"converged", "finished", "stopped", "failed", "applied"})
 POLL_S: Final = 0.1
 # stop() waits this long for the child's final bundle adjustment (10-200 s measured) before it
-# kills the child and reports the run failed (GET still shows the last snapshot's poses; apply refuses a
-# failed run).
+# kills the child; the run is then stopped with the online estimate of its last snapshot, says so in
+# its error, and can still be applied, as when the final bundle adjustment raises.
 STOP_TIMEOUT_S: Final = 900.0
 JOIN_S: Final = 10.0
 # A running run's progress is written to the store at most this often (its ends always): a server that
@@ -79,6 +79,7 @@ class CalibrationRun:
         self._inbox: queue.Queue[Frameset] = queue.Queue(INBOX_LEN)
         self._accepting = True
         self._closing = False  # close(): the child's end is a shutdown, not a failure
+        self._abandoned: str | None = None  # stop() timed out: why the online estimate stands
         self._stop = threading.Event()
         self._ended = threading.Event()  # the forwarder is done (final snapshot, or the child died)
         self._final_received = False  # the child sent its final snapshot (the run ended as it should)
@@ -182,6 +183,8 @@ class CalibrationRun:
             self._child.join(JOIN_S)
             if self._closing:
                 self._end("stopped", "the server shut down before the run ended")
+            elif self._abandoned is not None:  # stop() gave up waiting for the final bundle adjustment
+                self._end_abandoned()
             else:
                 self._fail(f"calibration process ended unexpectedly (exit code {self._child.exitcode}): "
                            f"{type(exc).__name__}")
@@ -238,8 +241,9 @@ class CalibrationRun:
                 log.exception(kv("calibration_run_persist_failed", run=self.run_id))
 
     def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
-        """Stop taking framesets and run the final bundle adjustment; returns when it is done (or
-        the child failed). Blocks: call it off the event loop."""
+        """Stop taking framesets and run the final bundle adjustment; returns when it is done, the
+        child failed, or timeout_s passed (the child is then killed and the online estimate stands,
+        see STOP_TIMEOUT_S). Blocks: call it off the event loop."""
         self._accepting = False
         if self._child is None:  # never started: in this process
             with self._lock:
@@ -251,10 +255,18 @@ class CalibrationRun:
             return
         self._stop.set()
         if not self._ended.wait(timeout_s):
-            self._child.terminate()
-            self._ended.wait(JOIN_S)
-            if not self._final_received:  # the final snapshot may have come in just before terminate()
-                self._fail(f"the final bundle adjustment did not end within {timeout_s:.0f} s")
+            self._abandoned = (f"the final bundle adjustment did not end within {timeout_s:.0f} s, "
+                               "the online estimate stands")
+            self._child.terminate()  # the forwarder sees the pipe close and ends the run stopped
+            if not self._ended.wait(JOIN_S) and not self._final_received:
+                self._end_abandoned()
+
+    def _end_abandoned(self) -> None:
+        log.warning(kv("calibration_bundle_abandoned", run=self.run_id, reason=self._abandoned))
+        self._ended_properly = True  # like a final bundle adjustment that raised: the online estimate stands
+        with self._lock:
+            status = self.status if self.status in TERMINAL else "stopped"  # a converged run stays converged
+        self._end(status, self._abandoned or "")
 
     def close(self) -> None:
         """Server shutdown: end the child now (no bundle adjustment)."""

@@ -110,6 +110,8 @@ async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: Reg
     note = f"run {run_id}: {state.cycles} cycles, {state.hypotheses_used} hypotheses"
     if unconstrained:
         note += "; unchanged (unconstrained): " + ", ".join(sorted(unconstrained))
+    if state.error:  # e.g. the final bundle adjustment failed or timed out: the online estimate
+        note += f"; {state.error}"
     row = create_calibration_version(session, {**current, **ours}, source="calibration_run",
                                      residual_px=state.reprojection_px, note=note)
     save_run(session, run.applied_record(row.version))  # one transaction: the version and the run applied

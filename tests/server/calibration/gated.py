@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 from server.calibration.engine import CalibrationEngine, CycleStats
@@ -27,3 +28,10 @@ class FailingBundleEngine(CalibrationEngine):
 
     def finish(self) -> None:
         raise RuntimeError("indeterminant linear system")
+
+
+class HangingBundleEngine(CalibrationEngine):
+    """An engine whose final bundle adjustment never ends (a solve far slower than the stop timeout)."""
+
+    def finish(self) -> None:
+        threading.Event().wait(3600.0)

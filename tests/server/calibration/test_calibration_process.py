@@ -13,7 +13,7 @@ from functools import partial
 
 import numpy as np
 import pytest
-from gated import FailingBundleEngine, GatedEngine
+from gated import FailingBundleEngine, GatedEngine, HangingBundleEngine
 from shared_data import lab_world
 from synthetic import perfect_frameset
 
@@ -22,6 +22,7 @@ from edge_client.sim import World
 from server.calibration.config import CalibrationSettings
 from server.calibration.process import CONTEXT
 from server.calibration.run import CalibrationRun, RunNotReadyError
+from server.store.runs import RunRecord
 from smartedge.bench.calib import perturb
 
 RATE_HZ = 5.0
@@ -152,3 +153,27 @@ def test_a_failing_final_bundle_adjustment_keeps_the_run_and_its_estimate(world:
     state = run.state()
     assert state.status == "finished"  # not "failed": the online estimate stands
     assert state.error is not None and "bundle adjustment failed" in state.error
+
+
+def test_a_final_bundle_adjustment_past_the_timeout_leaves_the_online_estimate(world: World) -> None:
+    records: list[RunRecord] = []
+    run = CalibrationRun(1, *_args(world), engine_factory=HangingBundleEngine, persist=records.append)
+    run.start()
+    try:
+        for i in range(50):
+            run.on_frameset(perfect_frameset(world, CAMERAS, i, RATE_HZ), {})
+            assert _until(lambda i=i: run.state().framesets_seen == i + 1)
+        assert run.state().cycles > 0
+        online, _ = run.result_extrinsics()
+        assert _in_thread(lambda: run.stop(timeout_s=1.0)) == [None]
+        state = run.state()
+        assert state.status == "stopped", state
+        assert "did not end within 1 s" in (state.error or "") and "online estimate" in (state.error or "")
+        assert _until(lambda: not run._child.is_alive())  # killed, not left solving
+        after, _ = run.result_extrinsics()  # the online estimate, still applicable
+        assert after.keys() == online.keys()
+        for sid in after:
+            np.testing.assert_allclose(after[sid].matrix(), online[sid].matrix(), atol=1e-12)
+        assert records[-1].ended and records[-1].state.status == "stopped"  # a restart can still apply it
+    finally:
+        run.close()
