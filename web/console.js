@@ -246,6 +246,21 @@ async function runAction(path, body) {
 }
 
 // api.rest.CalibrationRunCreate; empty fields are left to the backend's defaults.
+// The form shows those defaults as the backend's OpenAPI schema states them (the contract, not a copy
+// here); if the schema cannot be read the fields stay empty and the backend still applies them.
+async function showRunDefaults(form) {
+  let properties;
+  try {
+    const r = await fetch("/openapi.json");
+    if (!r.ok) return;
+    properties = (await r.json()).components?.schemas?.CalibrationRunCreate?.properties ?? {};
+  } catch { return; }
+  for (const input of form.querySelectorAll("input[type=number]")) {
+    const value = properties[input.name]?.default;
+    if (typeof value === "number" && input.value === "") input.value = String(value);
+  }
+}
+
 function runSettings(form) {
   const data = new FormData(form);
   const settings = { auto_stop: data.get("auto_stop") === "on" };
@@ -314,6 +329,7 @@ document.addEventListener("DOMContentLoaded", () => {
     try { await checkSession(); } catch (e) { if (!(e instanceof HttpError && e.status < 500)) logout(e.message); }
   });
   $("logout").addEventListener("click", () => logout(""));
+  showRunDefaults($("run-form"));
   $("run-form").addEventListener("submit", async (event) => {
     event.preventDefault();
     const run = await runAction(`${API}/calibration/runs`, runSettings(event.target));

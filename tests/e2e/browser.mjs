@@ -50,13 +50,17 @@ async function consoleCalibration(page, { url, token, shot }) {
   await login(page, url, token);
   await page.click('a[href="#calibration"]');
   await page.waitForSelector("#run-form", { state: "visible" });
+  // The form shows the backend's defaults (read from its OpenAPI schema) before anything is typed.
+  await page.waitForFunction(() => document.querySelector("#run-form [name=height_min_m]").value !== "", null, { timeout: 10000 });
+  const formDefaults = await page.$$eval("#run-form input[type=number]", (inputs) =>
+    Object.fromEntries(inputs.map((i) => [i.name, i.value])));
   // The demo's cameras hold a calibration version already (their poses, stored at start).
   await page.waitForSelector("#versions-table tr.active", { timeout: 10000 });
   const versionsBefore = await page.$$eval("#versions-table tbody tr", (trs) => trs.map((tr) => Number(tr.dataset.version)));
   const activeBefore = await page.getAttribute("#versions-table tr.active", "data-version");
   await page.click("#run-start");
   await page.waitForSelector("#run-current", { state: "visible", timeout: 15000 });
-  const first = { runId: await page.textContent("#run-id"), cycles: await page.textContent("#run-cycles"),
+  const first = { formDefaults, runId: await page.textContent("#run-id"), cycles: await page.textContent("#run-cycles"),
     state: await page.textContent("#run-state") };
   // Progress: the page polls once a second and plots one point per cycle it saw, so two cycles can
   // land in one poll; wait until it has seen two (at least two cycles, two points in both plots).

@@ -9,6 +9,8 @@ import httpx
 import pytest
 from conftest import SENSORS, Demo, run_browser
 
+from api.rest import CalibrationRunCreate
+
 pytestmark = pytest.mark.e2e
 
 PLY_VERTEX_BYTES = 16
@@ -51,6 +53,11 @@ def test_calibration_run_from_the_page_applies_and_rolls_back(demo: Demo, artifa
                                                  "shot": str(shot)}, timeout_s=240.0)
     assert result["ok"], result.get("error")
     assert result["pageErrors"] == []
+    # The form pre-fills the contract's defaults (duration has none: until stopped).
+    defaults = CalibrationRunCreate.model_fields
+    assert {k: float(v) for k, v in result["first"]["formDefaults"].items() if v} == {
+        "height_min_m": defaults["height_min_m"].default, "height_max_m": defaults["height_max_m"].default}
+    assert result["first"]["formDefaults"]["duration_s"] == ""
     later = result["later"]
     assert int(later["cycles"]) >= 2 > int(result["first"]["cycles"])
     assert later["plotPoints"] >= 2 and later["sigmaPoints"] >= 2, "one plot point per cycle"
