@@ -293,18 +293,13 @@ class CalibrationRun:
         """(extrinsics of the constrained cameras, {unconstrained camera: reason}).
         Raises RunNotReadyError before the first optimisation cycle."""
         snapshot = self._latest()
-        if snapshot.state.cycles == 0:
-            raise RunNotReadyError("no optimisation cycle has run yet (too few person hypotheses)")
-        bad = snapshot.unconstrained
-        return {sid: Extrinsics.from_matrix(T) for sid, T in snapshot.poses_world_camera.items()
-                if sid not in bad}, dict(bad)
+        return result_of(snapshot.state, snapshot.poses_world_camera, snapshot.unconstrained)
 
     def applied_record(self, version: int) -> RunRecord:
         """The run's record once applied as `version`: apply stores it in the transaction that stores the
         version, so a restart never finds a run applied without its version, or applicable twice."""
         snapshot = self._latest()
-        state = self.state().model_copy(update={"status": "applied", "applied_version": version})
-        return RunRecord(state, snapshot.poses_world_camera, dict(snapshot.unconstrained), ended=True)
+        return applied_record(self.state(), snapshot.poses_world_camera, snapshot.unconstrained, version)
 
     def mark_applied(self, version: int) -> None:
         with self._lock:
@@ -392,6 +387,27 @@ def run_cameras(
     return cameras, initial
 
 
+def result_of(
+    state: CalibrationRunState, poses_world_camera: Mapping[str, NDArray[np.float64]],
+    unconstrained: Mapping[str, str],
+) -> tuple[dict[str, Extrinsics], dict[str, str]]:
+    """A run's result: (extrinsics of its constrained cameras, {unconstrained camera: reason}).
+    Raises RunNotReadyError before the first optimisation cycle."""
+    if state.cycles == 0:
+        raise RunNotReadyError("no optimisation cycle has run yet (too few person hypotheses)")
+    return {sid: Extrinsics.from_matrix(T) for sid, T in poses_world_camera.items()
+            if sid not in unconstrained}, dict(unconstrained)
+
+
+def applied_record(
+    state: CalibrationRunState, poses_world_camera: Mapping[str, NDArray[np.float64]],
+    unconstrained: Mapping[str, str], version: int,
+) -> RunRecord:
+    """The record of a run applied as calibration `version`."""
+    applied = state.model_copy(update={"status": "applied", "applied_version": version})
+    return RunRecord(applied, dict(poses_world_camera), dict(unconstrained), ended=True)
+
+
 class StoredRun:
     """A run of an earlier server process, read back from the store: its last state and result. One the
     server stopped in the middle (no final bundle adjustment) is failed; a finished one can still be
@@ -433,16 +449,13 @@ class StoredRun:
         return self._record.state
 
     def result_extrinsics(self) -> tuple[dict[str, Extrinsics], dict[str, str]]:
-        if self._record.state.cycles == 0:
-            raise RunNotReadyError("no optimisation cycle has run yet (too few person hypotheses)")
-        bad = self._record.unconstrained
-        return {sid: Extrinsics.from_matrix(T) for sid, T in self._record.poses_world_camera.items()
-                if sid not in bad}, dict(bad)
+        r = self._record
+        return result_of(r.state, r.poses_world_camera, r.unconstrained)
 
     def applied_record(self, version: int) -> RunRecord:
         """See CalibrationRun.applied_record."""
-        state = self._record.state.model_copy(update={"status": "applied", "applied_version": version})
-        return RunRecord(state, self._record.poses_world_camera, self._record.unconstrained, ended=True)
+        r = self._record
+        return applied_record(r.state, r.poses_world_camera, r.unconstrained, version)
 
     def mark_applied(self, version: int) -> None:
         self._record = self.applied_record(version)
