@@ -80,6 +80,7 @@ class CalibrationRun:
         self._accepting = True
         self._closing = False  # close(): the child's end is a shutdown, not a failure
         self._abandoned: str | None = None  # stop() timed out: why the online estimate stands
+        self._abandon_done = False  # the run ended so (_end_abandoned)
         self._stop = threading.Event()
         self._ended = threading.Event()  # the forwarder is done (final snapshot, or the child died)
         self._final_received = False  # the child sent its final snapshot (the run ended as it should)
@@ -90,7 +91,9 @@ class CalibrationRun:
         self._persist = persist
         self._persist_lock = threading.Lock()  # records are written in the order they are taken
         self._persisted_at = -float("inf")
-        self._ended_properly = False  # the final bundle adjustment ran (or the run was applied)
+        # The final bundle adjustment ran, raised or was given up on (the online estimate stands), or the
+        # run was applied: a restarted server can still apply the run.
+        self._ended_properly = False
 
     # feeding -----------------------------------------------------------------------------------
     def on_frameset(self, frameset: Frameset, cameras: Mapping[str, CameraModel]) -> None:
@@ -172,7 +175,8 @@ class CalibrationRun:
                 if conn.poll(POLL_S if waiting else 0):
                     kind, snapshot = conn.recv()
                     if kind == "final":
-                        self._ended_properly = self._final_received = True
+                        with self._lock:
+                            self._ended_properly = self._final_received = True
                     self._take(snapshot)
                     if kind == "final":
                         break
@@ -181,10 +185,10 @@ class CalibrationRun:
                     raise EOFError
         except (EOFError, OSError) as exc:
             self._child.join(JOIN_S)
-            if self._closing:
-                self._end("stopped", "the server shut down before the run ended")
-            elif self._abandoned is not None:  # stop() gave up waiting for the final bundle adjustment
+            if self._abandoned is not None:  # stop() gave up waiting for the final bundle adjustment
                 self._end_abandoned()
+            elif self._closing:
+                self._end("stopped", "the server shut down before the run ended")
             else:
                 self._fail(f"calibration process ended unexpectedly (exit code {self._child.exitcode}): "
                            f"{type(exc).__name__}")
@@ -205,7 +209,10 @@ class CalibrationRun:
         with self._lock:
             self._snapshot = snapshot
             self.child_pid = snapshot.pid
-            if self.status != "applied":
+            # A snapshot still in the pipe when an abandoned run ended does not make it running again;
+            # the final one (the bundle adjustment did end after all) does replace that end.
+            late = self._abandon_done and not self._final_received
+            if self.status != "applied" and not late:
                 self.status, self.error = snapshot.state.status, snapshot.state.error
             self._revision += 1
         self._save()
@@ -262,11 +269,15 @@ class CalibrationRun:
                 self._end_abandoned()
 
     def _end_abandoned(self) -> None:
-        log.warning(kv("calibration_bundle_abandoned", run=self.run_id, reason=self._abandoned))
-        self._ended_properly = True  # like a final bundle adjustment that raised: the online estimate stands
+        """The run stopped with its online estimate (stop() gave up on the final bundle adjustment), once;
+        a final snapshot that came after all, or an earlier end, stands."""
         with self._lock:
-            status = self.status if self.status in TERMINAL else "stopped"  # a converged run stays converged
-        self._end(status, self._abandoned or "")
+            if self._final_received or self._abandon_done or self.status != "running":
+                return
+            self._abandon_done = True
+            self._ended_properly = True  # like a final bundle adjustment that raised: the online estimate stands
+        log.warning(kv("calibration_bundle_abandoned", run=self.run_id, reason=self._abandoned))
+        self._end("stopped", self._abandoned or "")
 
     def close(self) -> None:
         """Server shutdown: end the child now (no bundle adjustment)."""
@@ -410,8 +421,8 @@ def applied_record(
 
 class StoredRun:
     """A run of an earlier server process, read back from the store: its last state and result. One the
-    server stopped in the middle (no final bundle adjustment) is failed; a finished one can still be
-    applied."""
+    server stopped in the middle (no final bundle adjustment) is failed; one that ended (its final bundle
+    adjustment done, raised or given up on: see CalibrationRun.stop) can still be applied."""
 
     revision: Final = 0  # it does not change, except by apply (whose answer carries the new state)
 

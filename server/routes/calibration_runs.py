@@ -8,6 +8,7 @@ ordinary calibration version (GET /calibrations, POST /calibrations/{v}/activate
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Mapping
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, WebSocket, WebSocketDisconnect, status
@@ -23,6 +24,7 @@ from server.store.runs import save_run
 
 router = APIRouter(prefix="/calibration/runs", tags=["calibration"])
 PROGRESS_POLL_S = 0.25
+NOTE_ERROR_CHARS = 200  # of a run's error in its applied version's note (a GTSAM message runs to lines)
 
 
 def _registry(conn: HTTPConnection) -> RunRegistry:
@@ -107,11 +109,7 @@ async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: Reg
         raise HTTPException(status.HTTP_409_CONFLICT, f"no camera is constrained: {unconstrained}")
     state = run.state()
     _, current = active_extrinsics(session)
-    note = f"run {run_id}: {state.cycles} cycles, {state.hypotheses_used} hypotheses"
-    if unconstrained:
-        note += "; unchanged (unconstrained): " + ", ".join(sorted(unconstrained))
-    if state.error:  # e.g. the final bundle adjustment failed or timed out: the online estimate
-        note += f"; {state.error}"
+    note = version_note(state, unconstrained)
     row = create_calibration_version(session, {**current, **ours}, source="calibration_run",
                                      residual_px=state.reprojection_px, note=note)
     save_run(session, run.applied_record(row.version))  # one transaction: the version and the run applied
@@ -119,6 +117,19 @@ async def apply_run(run_id: int, hub: HubDep, session: SessionDep, registry: Reg
     run.mark_applied(row.version)
     hub.calibration_changed()
     return calibration_info(row)
+
+
+def version_note(state: CalibrationRunState, unconstrained: Mapping[str, str]) -> str:
+    """The note of the calibration version a run is applied as: its size, the cameras it left as they were,
+    and its error if it has one (e.g. the final bundle adjustment failed or timed out: the online
+    estimate), the error's first line cut to NOTE_ERROR_CHARS."""
+    note = f"run {state.run_id}: {state.cycles} cycles, {state.hypotheses_used} hypotheses"
+    if unconstrained:
+        note += "; unchanged (unconstrained): " + ", ".join(sorted(unconstrained))
+    if state.error:
+        first_line = state.error.splitlines()[0]
+        note += "; " + (first_line if len(first_line) <= NOTE_ERROR_CHARS else first_line[:NOTE_ERROR_CHARS] + "…")
+    return note
 
 
 @router.websocket("/{run_id}/progress")

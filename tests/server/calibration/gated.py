@@ -34,4 +34,4 @@ class HangingBundleEngine(CalibrationEngine):
     """An engine whose final bundle adjustment never ends (a solve far slower than the stop timeout)."""
 
     def finish(self) -> None:
-        threading.Event().wait(3600.0)
+        threading.Event().wait(120.0)  # past the test's limits; an orphaned child does not linger

@@ -21,7 +21,7 @@ from api.rest import CalibrationRunState
 from edge_client.sim import World
 from server.calibration.config import CalibrationSettings
 from server.calibration.process import CONTEXT
-from server.calibration.run import CalibrationRun, RunNotReadyError
+from server.calibration.run import CalibrationRun, RunNotReadyError, StoredRun
 from server.store.runs import RunRecord
 from smartedge.bench.calib import perturb
 
@@ -174,6 +174,10 @@ def test_a_final_bundle_adjustment_past_the_timeout_leaves_the_online_estimate(w
         assert after.keys() == online.keys()
         for sid in after:
             np.testing.assert_allclose(after[sid].matrix(), online[sid].matrix(), atol=1e-12)
-        assert records[-1].ended and records[-1].state.status == "stopped"  # a restart can still apply it
+        stored = StoredRun(records[-1])  # what a restarted server reads back: still applicable
+        assert stored.status == "stopped" and stored.error == state.error
+        again, _ = stored.result_extrinsics()
+        for sid in after:
+            np.testing.assert_allclose(again[sid].matrix(), online[sid].matrix(), atol=1e-12)
     finally:
         run.close()
