@@ -88,7 +88,7 @@ def _bench(sub: argparse._SubParsersAction, wanted_bench: str | None) -> None:
 
     for name, help_text in (
         ("edge", "edge perception on real images: per-stage latency and frames/s"),
-        ("calib", "online extrinsic calibration on the simulated lab: pose errors"),
+        ("calib", "online extrinsic calibration on the simulated lab and Shelf: pose and reprojection errors"),
         ("map", "semantic voxel map: points/s, rays/s, IoU vs truth, carving, occlusion-aware 2D error"),
     ):
         bench_p = bsub.add_parser(name, help=help_text)

@@ -69,12 +69,21 @@ def _at_least_one(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", default=None, help="folder holding bonn_lab/ (default ../shared/data)")
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds of walking per run (issue: 180)")
-    parser.add_argument("--seeds", type=_at_least_one, default=1, help="seeds per scenario (issue: 10)")
-    parser.add_argument("--persons", type=int, nargs="+", default=[2], help="person counts (issue: 1 2)")
-    parser.add_argument("--init-m", type=float, default=0.25)
-    parser.add_argument("--init-deg", type=float, default=10.0)
+    parser.description = ("Calibrate the simulated 20-camera lab (and with --shelf the real Shelf recording) "
+                          "from perturbed camera poses; prints one row per run, a table, then a JSON line.")
+    parser.epilog = ("The full protocol: smartedge bench calib --duration 180 --seeds 10 --persons 1 2 "
+                     "--large-init --shelf --jobs 2 (about 2.5 hours on 2 free cores).")
+    parser.add_argument("--data", default=None, help="folder holding bonn_lab/ and shelf/ (default ../shared/data)")
+    parser.add_argument("--duration", type=float, default=60.0,
+                        help="seconds of walking per run (default 60; the full protocol: 180)")
+    parser.add_argument("--seeds", type=_at_least_one, default=1,
+                        help="seeds per scenario (default 1; the full protocol: 10)")
+    parser.add_argument("--persons", type=int, nargs="+", default=[2],
+                        help="person counts (default 2; the full protocol: 1 2)")
+    parser.add_argument("--init-m", type=float, default=0.25, metavar="M",
+                        help="the guess's position error per camera, m (default 0.25)")
+    parser.add_argument("--init-deg", type=float, default=10.0, metavar="DEG",
+                        help="the guess's rotation error per camera, degrees (default 10)")
     parser.add_argument("--large-init", action="store_true", help="also run 0.50 m / 20° (2 persons)")
     parser.add_argument("--sweep", action="store_true",
                         help="also the paper's init-error sweep 0.10/5, 0.35/15, 0.75/20 (2 persons)")
