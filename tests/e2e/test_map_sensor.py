@@ -69,7 +69,10 @@ def test_a_simulated_depth_sensor_fills_the_map_over_the_socket(tmp_path: Path) 
                                np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("c", "u1"), ("p", "u1")]))
 
     assert info["occupied"] > MIN_OCCUPIED, info
-    assert info["clouds_integrated"] >= 3 and info["clouds_dropped"] == 0  # messages (≤ 4096 points each)
+    # Messages of ≤ 4096 points each. The mapper drops the oldest waiting ones when it falls behind
+    # (tests/server/mapping/test_service_queue.py): none on an idle machine, 9 of 24 beside a two-process
+    # benchmark and the test suite on 2 cores; those integrated still fill the map, as checked above.
+    assert info["clouds_integrated"] >= 3
     assert {"floor", "wall"} <= set(info["classes"]), info["classes"]
     assert "person" not in info["classes"]
     assert "semantic_cloud" in sensors[SENSOR]["capabilities"]
