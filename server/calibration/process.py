@@ -1,7 +1,7 @@
 """The child process that owns a live calibration run's engine.
 
 GTSAM's Python bindings hold the GIL for a whole solve (a cycle: 0.4-0.7 s every 0.5 s; the
-end-of-run bundle adjustment: 10-200 s), so on a thread of the server they would starve its event
+end-of-run bundle adjustment: 10-230 s), so on a thread of the server they would starve its event
 loop and the fusion thread. The child is started with the "spawn" context (the server has threads:
 never fork) and talks over one duplex pipe:
 

@@ -44,10 +44,18 @@ log = logging.getLogger(__name__)
 INBOX_LEN: Final = 64
 TERMINAL: Final = frozenset({"converged", "finished", "stopped", "failed", "applied"})
 POLL_S: Final = 0.1
-# stop() waits this long for the child's final bundle adjustment (10-200 s measured) before it
+# stop() waits this long for the child's final bundle adjustment (10-230 s in the benchmark's runs) before it
 # kills the child; the run is then stopped with the online estimate of its last snapshot, says so in
 # its error, and can still be applied, as when the final bundle adjustment raises.
 STOP_TIMEOUT_S: Final = 900.0
+# The child answers every frameset: a cycle in under 1 s, a periodic solve over the archive in 26-87 s
+# (measured), and the last frameset of a run that ends by itself (duration, convergence) after that
+# periodic solve, resections and the end solve (10-230 s). The clock starts again when the child is
+# ready, so its start (imports) does not count. One that has not answered after this long is taken
+# for hung: it is killed and the run stops with the online estimate of its last snapshot, as when
+# stop() gives up. Twice stop()'s limit: nobody waits on this one, a user can stop the run sooner, and
+# killing a slow but sound end solve loses its result.
+ANSWER_TIMEOUT_S: Final = 2 * STOP_TIMEOUT_S
 JOIN_S: Final = 10.0
 # A running run's progress is written to the store at most this often (its ends always): a server that
 # dies keeps the run's last state, and one restarted keeps its runs and their ids.
@@ -63,9 +71,10 @@ class CalibrationRun:
         self, run_id: int, cameras: Mapping[str, CameraModel], T_initial: Mapping[str, NDArray[np.float64]],
         settings: CalibrationSettings | None = None, reference_camera: str | None = None,
         engine_factory: Callable[..., Any] = CalibrationEngine,
-        persist: Callable[[RunRecord], None] | None = None,
+        persist: Callable[[RunRecord], None] | None = None, answer_timeout_s: float = ANSWER_TIMEOUT_S,
     ) -> None:
         self.run_id = run_id
+        self._answer_timeout_s = answer_timeout_s
         # Here for process() and the state before the child's first snapshot; a started run's
         # engine is the child's (built from the same arguments, so it starts identical).
         self.engine = engine_factory(cameras, T_initial, settings, reference_camera)
@@ -79,7 +88,8 @@ class CalibrationRun:
         self._inbox: queue.Queue[Frameset] = queue.Queue(INBOX_LEN)
         self._accepting = True
         self._closing = False  # close(): the child's end is a shutdown, not a failure
-        self._abandoned: str | None = None  # stop() timed out: why the online estimate stands
+        self._abandoned: str | None = None  # stop() or the answer timeout gave up: why the online estimate stands
+        self._terminated_at: float | None = None  # when the child was given up on (SIGKILL follows JOIN_S later)
         self._abandon_done = False  # the run ended so (_end_abandoned)
         self._stop = threading.Event()
         self._ended = threading.Event()  # the forwarder is done (final snapshot, or the child died)
@@ -159,9 +169,20 @@ class CalibrationRun:
 
     def _forward(self, conn: Any) -> None:
         outstanding = False  # a frameset is with the child (one at a time: the inbox drops meanwhile)
+        sent_at = 0.0  # when the outstanding frameset was sent, or the child became ready
+        killed = False
         stop_sent = False
         try:
             while True:
+                now = time.monotonic()
+                if (outstanding and self._abandoned is None and now - sent_at > self._answer_timeout_s
+                        and not conn.poll(0)):
+                    self._give_up(f"the calibration process did not answer within {self._answer_timeout_s:g} s "
+                                  "(a solve or the final bundle adjustment hung), the online estimate stands")
+                if (self._terminated_at is not None and not killed and now - self._terminated_at > JOIN_S
+                        and self._child.is_alive()):
+                    self._child.kill()  # SIGTERM did not end it (e.g. ignored): the EOF below still comes
+                    killed = True
                 if self._stop.is_set() and not stop_sent and not outstanding:
                     conn.send(("stop",))
                     stop_sent = True
@@ -170,10 +191,13 @@ class CalibrationRun:
                     try:
                         conn.send(("frameset", self._inbox.get(timeout=POLL_S)))
                         outstanding = waiting = True
+                        sent_at = time.monotonic()
                     except queue.Empty:
                         pass
                 if conn.poll(POLL_S if waiting else 0):
                     kind, snapshot = conn.recv()
+                    if kind == "ready":  # the child's start is not an answer's wait
+                        sent_at = time.monotonic()
                     if kind == "final":
                         with self._lock:
                             self._ended_properly = self._final_received = True
@@ -185,7 +209,7 @@ class CalibrationRun:
                     raise EOFError
         except (EOFError, OSError) as exc:
             self._child.join(JOIN_S)
-            if self._abandoned is not None:  # stop() gave up waiting for the final bundle adjustment
+            if self._abandoned is not None:  # stop() or the answer timeout gave up on the child
                 self._end_abandoned()
             elif self._closing:
                 self._end("stopped", "the server shut down before the run ended")
@@ -250,7 +274,8 @@ class CalibrationRun:
     def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
         """Stop taking framesets and run the final bundle adjustment; returns when it is done, the
         child failed, or timeout_s passed (the child is then killed and the online estimate stands,
-        see STOP_TIMEOUT_S). Blocks: call it off the event loop."""
+        see STOP_TIMEOUT_S; the forwarder also gives up by itself on a child that answers no frameset
+        within the answer timeout). Blocks: call it off the event loop."""
         self._accepting = False
         if self._child is None:  # never started: in this process
             with self._lock:
@@ -262,15 +287,24 @@ class CalibrationRun:
             return
         self._stop.set()
         if not self._ended.wait(timeout_s):
-            self._abandoned = (f"the final bundle adjustment did not end within {timeout_s:.0f} s, "
-                               "the online estimate stands")
-            self._child.terminate()  # the forwarder sees the pipe close and ends the run stopped
+            self._give_up(f"the final bundle adjustment did not end within {timeout_s:g} s, "
+                          "the online estimate stands")
             if not self._ended.wait(JOIN_S) and not self._final_received:
                 self._end_abandoned()
 
+    def _give_up(self, reason: str) -> None:
+        """Abandon the child (stop() or the answer timeout): terminate it; the forwarder sees its pipe close
+        and ends the run stopped with the online estimate (_end_abandoned), and kills it if it is still
+        alive JOIN_S later."""
+        if self._abandoned is None:
+            self._abandoned = reason
+            self._terminated_at = time.monotonic()
+        self._child.terminate()
+
     def _end_abandoned(self) -> None:
-        """The run stopped with its online estimate (stop() gave up on the final bundle adjustment), once;
-        a final snapshot that came after all, or an earlier end, stands."""
+        """The run stopped with its online estimate (stop() gave up on the final bundle adjustment, or the
+        child did not answer a frameset within the answer timeout), once; a final snapshot that came after
+        all, or an earlier end, stands."""
         with self._lock:
             if self._final_received or self._abandon_done or self.status != "running":
                 return
@@ -422,7 +456,8 @@ def applied_record(
 class StoredRun:
     """A run of an earlier server process, read back from the store: its last state and result. One the
     server stopped in the middle (no final bundle adjustment) is failed; one that ended (its final bundle
-    adjustment done, raised or given up on: see CalibrationRun.stop) can still be applied."""
+    adjustment done, raised or given up on: see CalibrationRun.stop and ANSWER_TIMEOUT_S) can still be
+    applied."""
 
     revision: Final = 0  # it does not change, except by apply (whose answer carries the new state)
 

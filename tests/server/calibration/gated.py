@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import threading
 from typing import Any
 
@@ -35,3 +36,11 @@ class HangingBundleEngine(CalibrationEngine):
 
     def finish(self) -> None:
         threading.Event().wait(120.0)  # past the test's limits; an orphaned child does not linger
+
+
+class StubbornHangingBundleEngine(HangingBundleEngine):
+    """A hanging final bundle adjustment in a child that ignores SIGTERM (only SIGKILL ends it)."""
+
+    def finish(self) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        super().finish()

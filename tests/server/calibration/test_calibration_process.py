@@ -13,7 +13,7 @@ from functools import partial
 
 import numpy as np
 import pytest
-from gated import FailingBundleEngine, GatedEngine, HangingBundleEngine
+from gated import FailingBundleEngine, GatedEngine, HangingBundleEngine, StubbornHangingBundleEngine
 from shared_data import lab_world
 from synthetic import perfect_frameset
 
@@ -153,6 +153,44 @@ def test_a_failing_final_bundle_adjustment_keeps_the_run_and_its_estimate(world:
     state = run.state()
     assert state.status == "finished"  # not "failed": the online estimate stands
     assert state.error is not None and "bundle adjustment failed" in state.error
+
+
+@pytest.mark.parametrize("engine", [HangingBundleEngine, StubbornHangingBundleEngine])
+def test_a_run_that_ends_itself_and_hangs_in_its_end_solve_stops_with_the_online_estimate(
+    world: World, engine: type,
+) -> None:
+    """A run that reaches its duration runs its end solve on that frameset in the child; if the child never
+    answers, the run does not stay "running" for good: after the answer timeout it is stopped, its child
+    killed (SIGKILL when it ignores SIGTERM), and its last online estimate can still be applied."""
+    cameras, T0, settings, ref = _args(world)
+    settings = dataclasses.replace(settings, duration_s=10.0)  # reached by frame 50 at 5 Hz
+    records: list[RunRecord] = []
+    # 10 s: far above a cycle's answer on a loaded machine (these runs are too short for a periodic solve;
+    # the child's start, its imports, does not count)
+    run = CalibrationRun(1, cameras, T0, settings, ref, engine_factory=engine,
+                         persist=records.append, answer_timeout_s=10.0)
+    run.start()
+    try:
+        assert _until(lambda: run.child_pid is not None)
+        for i in range(50):
+            run.on_frameset(perfect_frameset(world, CAMERAS, i, RATE_HZ), {})
+            assert _until(lambda i=i: run.state().framesets_seen == i + 1)
+        assert run.state().cycles > 0 and run.status == "running"
+        online, _ = run.result_extrinsics()
+        run.on_frameset(perfect_frameset(world, CAMERAS, 50, RATE_HZ), {})  # the duration: the end solve hangs
+        assert run._ended.wait(WAIT_S)  # the forwarder ended the run (and stored its last record)
+        state = run.state()
+        assert state.status == "stopped", state
+        assert "did not answer within 10 s" in (state.error or "") and "online estimate" in (state.error or "")
+        assert _until(lambda: not run._child.is_alive())  # killed, not left solving
+        after, _ = run.result_extrinsics()
+        assert after.keys() == online.keys()
+        for sid in after:
+            np.testing.assert_allclose(after[sid].matrix(), online[sid].matrix(), atol=1e-12)
+        stored = StoredRun(records[-1])  # a restarted server can still apply it
+        assert stored.status == "stopped" and stored.error == state.error
+    finally:
+        run.close()
 
 
 def test_a_final_bundle_adjustment_past_the_timeout_leaves_the_online_estimate(world: World) -> None:
