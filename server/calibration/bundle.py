@@ -104,13 +104,41 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 #   2.407 / 3.451; from the torso's image length instead of the depth, p = 1: 2.408 / 3.446. The weights
 #   barely move the result.
 # - BUNDLE_MIN_CONFIDENCE 0.7, seeds 0–4: 2.386 / 3.560 (mean 2.973).
+# - A level floor: every ankle landmark tied to one floor height (free, shared by the solve) in world z,
+#   σ 0.01 / 0.02 / 0.05 m, Geman–McClure at 2 σ (lifted feet), seed 0: CV 2.328 / 3.410, 2.328 / 3.416,
+#   2.348 / 3.414 (mean 2.869–2.881 against 2.910), held-out 3.959 / 3.955 / 3.941. Both folds a little
+#   better, the held-out gap to the official calibration (3.888) barely narrower, and the gain rests on
+#   the reference camera's orientation being exact (the protocol's, not a tape-measured one's): a
+#   reference tilted in its guess would bend every other camera to level a floor it sees tilted. Out.
+#   Without it ours already puts the window's ankles on a plane as flat as the official poses do (0.009 m
+#   RMS about it), tilted 2.4° against their 1.6°.
 # - Not a cause: the cameras' time offsets. Each camera's leave-one-out residual (official calibration,
 #   frames 300–600) regressed on its keypoints' image velocity gives offsets of 0.04–0.06 frames (≈ 0.1 px
 #   at the median 2 px/frame), and the residuals of fast keypoints are no larger than those of slow ones.
+# - Not worth a motion model tying a person's joints across frames: OpenPose's errors are not independent
+#   from frame to frame. A joint's reprojection residual (official calibration, frames 300–600, persons
+#   matched between frames by their torso centre) correlates 0.80 / 0.86 (x / y) with its own 1 frame
+#   later, 0.54 / 0.63 at 5 frames and still 0.31 / 0.43 at 25 frames (1 s): the window's 151 frames hold
+#   the information of a few dozen independent ones, and averaging them over time removes no bias.
+# - Not one camera's error: against the official calibration (after a similarity alignment) ours turns
+#   cameras 1–4 about their optical axes by +0.89, +0.66, +0.25, −0.66° (seeds 0, 1, 4 within 0.05°),
+#   other axes ≤ 0.57°, centres ≤ 2.7 cm apart. Giving any one camera the official rotation about its axis,
+#   the rest ours, is no better held-out (seed 0, ours aligned 3.957 — 3.960 as solved, the DLT is not
+#   similarity-invariant —: 3.952 for camera 4, 3.97–4.18 for the others):
+#   the poses are one coherent fit of the window's detections.
 # Where the gap is (seed 0, held out 451–600, median px official / ours): cameras 0–4 3.31 / 3.40, 3.50 /
 # 3.49, 3.90 / 3.89, 4.28 / 4.48, 4.89 / 5.48; on 300–450 ours fits every camera better (2.71 against 2.91
 # in all). Consistent over seeds (rotation 0.65 ± 0.005° from the official): the end solve fits what the
 # calibration window's detections have in common, which the held-out frames do not share.
+# What they do not share is where the people are. The window's 283 person hypotheses (associated under
+# the official calibration) stand at two places: 246 of them in two 0.5 m floor cells, around (0, 0) and
+# (1, −0.5) m; the held-out frames' 429 spread over ten or more cells. In the images the window covers
+# x/w 0.49–0.71 of camera 1 and 0.51–0.71 of camera 4 (5–95 %), the held-out frames 0.19–0.86 and
+# 0.28–0.95, and the reference camera sees 251 usable keypoints in the window against 2251 held out.
+# Split by each camera's window x-range (seed 0), the held-out gap is 3.804 / 3.844 px inside it and
+# 4.033 / 4.165 outside: the poses fit two standing places well and extrapolate to the rest of the room
+# worse than a checkerboard calibration that covered it; no weighting of the window's detections adds
+# the places it lacks.
 
 
 def gated_observations(

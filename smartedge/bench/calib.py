@@ -292,7 +292,9 @@ def keypoint_reprojection_px(
     T_assoc (C, 4, 4) — the same observations for every calibration compared — then each joint
     triangulated (DLT) and reprojected with T_eval (C, 4, 4). The median: the bottom-up detections'
     limb mix-ups and the remaining mixed hypotheses put a tail of 100+ px errors into the mean
-    (60.7 px with the official calibration)."""
+    (60.7 px with the official calibration). Associated under ours instead, both calibrations do worse
+    and the official one still wins (Shelf seed 0: 4.170 px official, 4.205 ours, against 3.888 / 3.960):
+    associating under the official calibration does not decide the comparison."""
     from server.calibration.associate import associate
     from server.calibration.config import CalibrationSettings
     from server.calibration.filter import filter_frameset
