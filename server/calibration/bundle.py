@@ -138,7 +138,11 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # Split by each camera's window x-range (seed 0), the held-out gap is 3.804 / 3.844 px inside it and
 # 4.033 / 4.165 outside: the poses fit two standing places well and extrapolate to the rest of the room
 # worse than a checkerboard calibration that covered it; no weighting of the window's detections adds
-# the places it lacks.
+# the places it lacks. The ground truth of 300–450 says the same: it holds two actors, and each stays
+# within 0.4 m (actor 1's mid-hip at x −0.10–0.04, y −0.27–0.11 m; actor 3's at 0.97–1.19, −0.57–0.12 m,
+# 79 frames). Nor does the filter hide a third place: the window's persons it drops (hips or shoulders
+# under 0.5) stand at the same two in the images, and the few single-camera ones it keeps at the image
+# edges (camera 1 x/w 0.13, camera 0 0.12–0.17) have no partner in another camera to associate with.
 
 
 def gated_observations(
