@@ -89,7 +89,7 @@ class CalibrationRun:
         self._accepting = True
         self._closing = False  # close(): the child's end is a shutdown, not a failure
         self._abandoned: str | None = None  # stop() or the answer timeout gave up: why the online estimate stands
-        self._terminated_at: float | None = None  # when the child was given up on (SIGKILL follows JOIN_S later)
+        self._terminated_at: float | None = None  # the child's first SIGTERM (SIGKILL follows JOIN_S later)
         self._abandon_done = False  # the run ended so (_end_abandoned)
         self._stop = threading.Event()
         self._ended = threading.Event()  # the forwarder is done (final snapshot, or the child died)
@@ -294,10 +294,14 @@ class CalibrationRun:
 
     def _give_up(self, reason: str) -> None:
         """Abandon the child (stop() or the answer timeout): terminate it; the forwarder sees its pipe close
-        and ends the run stopped with the online estimate (_end_abandoned), and kills it if it is still
-        alive JOIN_S later."""
+        and ends the run stopped with the online estimate (_end_abandoned)."""
         if self._abandoned is None:
             self._abandoned = reason
+        self._terminate()
+
+    def _terminate(self) -> None:
+        """SIGTERM the child; the forwarder SIGKILLs it if it is still alive JOIN_S after the first one."""
+        if self._terminated_at is None:
             self._terminated_at = time.monotonic()
         self._child.terminate()
 
@@ -321,7 +325,7 @@ class CalibrationRun:
         self._closing = True
         self._stop.set()
         if self._child.is_alive():
-            self._child.terminate()
+            self._terminate()
         # The forwarder thread reaps the child; joined from two threads at once, the one whose
         # waitpid comes second gets ECHILD and multiprocessing then takes the child for alive.
         if self._forwarder is not None:

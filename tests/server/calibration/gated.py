@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import signal
 import threading
 from typing import Any
@@ -39,8 +40,10 @@ class HangingBundleEngine(CalibrationEngine):
 
 
 class StubbornHangingBundleEngine(HangingBundleEngine):
-    """A hanging final bundle adjustment in a child that ignores SIGTERM (only SIGKILL ends it)."""
+    """A hanging final bundle adjustment in a child that ignores SIGTERM from its start (only SIGKILL ends
+    it); the copy the run builds in the test's own process leaves its signals alone."""
 
-    def finish(self) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        super().finish()
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        if multiprocessing.parent_process() is not None:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -193,6 +193,20 @@ def test_a_run_that_ends_itself_and_hangs_in_its_end_solve_stops_with_the_online
         run.close()
 
 
+def test_close_kills_a_child_that_ignores_sigterm(world: World) -> None:
+    """Server shutdown ends the run's child even when SIGTERM does not: SIGKILL follows."""
+    run = CalibrationRun(1, *_args(world), engine_factory=StubbornHangingBundleEngine)
+    run.start()
+    try:
+        assert _until(lambda: run.child_pid is not None)  # the child built its engine: SIGTERM is ignored
+        run.on_frameset(perfect_frameset(world, CAMERAS, 0, RATE_HZ), {})
+        assert _until(lambda: run.state().framesets_seen == 1)
+    finally:
+        run.close()
+    assert not run._child.is_alive()
+    assert run.status == "stopped" and "shut down" in (run.state().error or "")
+
+
 def test_a_final_bundle_adjustment_past_the_timeout_leaves_the_online_estimate(world: World) -> None:
     records: list[RunRecord] = []
     run = CalibrationRun(1, *_args(world), engine_factory=HangingBundleEngine, persist=records.append)
