@@ -104,6 +104,18 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 #   2.407 / 3.451; from the torso's image length instead of the depth, p = 1: 2.408 / 3.446. The weights
 #   barely move the result.
 # - BUNDLE_MIN_CONFIDENCE 0.7, seeds 0–4: 2.386 / 3.560 (mean 2.973).
+# - Without the face's five keypoints, seeds 0–4: 2.587 / 3.668, held-out 4.24.
+# - Weighing a paired joint by the side of the body it is on. From the first round's landmarks, take the
+#   torso's left–right axis and each camera's direction from the torso. A left or right joint is on the
+#   far side when its side points away from that camera (cosine > t). Under the official calibration
+#   (frames 300–600) such far-side joints reproject at a 5.1 px median at t = 0.5. Joints with a cosine
+#   under 0.5 either way reproject at 3.2–3.4 px, and near-side ones over 0.5 at 4.4 px. Seeds 0–4:
+#   - dropped at t = 0.5: CV 2.397 / 3.340 (mean 2.869), held-out 4.08;
+#   - covariances × 2.5 at t = 0.5: 2.407 / 3.408, held-out 3.99;
+#   - covariances × 4 at t = 0.3: 2.376 / 3.401, held-out 4.00.
+#   Both folds get better and the held-out frames worse: the window's own frames share its two places
+#   and the way its people face the cameras there, so the CV rewards fitting them. It is left out because
+#   it makes the measure the issue names worse.
 # - A level floor: every ankle landmark tied to one floor height (free, shared by the solve) in world z,
 #   σ 0.01 / 0.02 / 0.05 m, Geman–McClure at 2 σ (lifted feet), seed 0: CV 2.328 / 3.410, 2.328 / 3.416,
 #   2.348 / 3.414 (mean 2.869–2.881 against 2.910), held-out 3.959 / 3.955 / 3.941. Both folds a little
