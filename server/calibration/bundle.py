@@ -135,9 +135,9 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # - Not one camera's error: against the official calibration (after a similarity alignment) ours turns
 #   cameras 1–4 about their optical axes by +0.89, +0.66, +0.25, −0.66° (seeds 0, 1, 4 within 0.05°),
 #   other axes ≤ 0.57°, centres ≤ 2.7 cm apart. Giving any one camera the official rotation about its axis,
-#   the rest ours, is no better held-out (seed 0, ours aligned 3.957 — 3.960 as solved, the DLT is not
-#   similarity-invariant —: 3.952 for camera 4, 3.97–4.18 for the others):
-#   the poses are one coherent fit of the window's detections.
+#   the rest ours, is no better held-out (seed 0: 3.952 for camera 4, 3.97–4.18 for the others, against
+#   3.957 for ours aligned and 3.960 as solved; the DLT is not similarity-invariant): the poses are one
+#   coherent fit of the window's detections.
 # Where the gap is (seed 0, held out 451–600, median px official / ours): cameras 0–4 3.31 / 3.40, 3.50 /
 # 3.49, 3.90 / 3.89, 4.28 / 4.48, 4.89 / 5.48; on 300–450 ours fits every camera better (2.71 against 2.91
 # in all). Consistent over seeds (rotation 0.65 ± 0.005° from the official): the end solve fits what the
