@@ -294,7 +294,11 @@ def keypoint_reprojection_px(
     limb mix-ups and the remaining mixed hypotheses put a tail of 100+ px errors into the mean
     (60.7 px with the official calibration). Associated under ours instead, both calibrations do worse
     and the official one still wins (Shelf seed 0: 4.170 px official, 4.205 ours, against 3.888 / 3.960):
-    associating under the official calibration does not decide the comparison."""
+    associating under the official calibration does not decide the comparison. Nor does the DLT: with
+    each joint refined to its least reprojection error (Gauss–Newton from the DLT, seeds 0–1) the
+    official calibration scores 3.810 px and ours 3.886 / 3.876 (confidence-weighted), 3.826 against
+    3.896 / 3.892 (unweighted), 3.691 against 3.777 / 3.775 (Huber at 10 px), against 3.888 / 3.960 /
+    3.958 with the DLT: the same gap."""
     from server.calibration.associate import associate
     from server.calibration.config import CalibrationSettings
     from server.calibration.filter import filter_frameset
