@@ -220,6 +220,12 @@ class CalibrationRunState(_Body):
     cycles: int
     cycle_s: float | None = Field(default=None, description="mean wall time of a cycle, s")
     reprojection_px: float | None = Field(default=None, description="mean keypoint reprojection error, last cycle")
+    solving_s: float | None = Field(
+        default=None, description="seconds the run's calibration process has spent so far on its current step, once "
+                                  "that is over 2 s: a bundle adjustment over the run's archive (a periodic one "
+                                  "with auto_stop, a camera's resection, or the final one after a stop or at the "
+                                  "end of duration_s), during which elapsed_s and cycles stand still; null while "
+                                  "it takes framesets cycle by cycle")
     converged: bool
     converged_after_s: float | None = None
     cameras: list[CameraCalibrationState]

@@ -151,7 +151,8 @@ function recordCycle(run) {
 function showRun(run) {
   $("run-current").hidden = false;
   $("run-id").textContent = run.run_id;
-  $("run-state").textContent = run.status + (run.error ? ` (${run.error})` : "");
+  const solving = run.solving_s == null ? "" : ` · bundle adjustment ${fixed(run.solving_s, 0)} s`;
+  $("run-state").textContent = run.status + solving + (run.error ? ` (${run.error})` : "");
   $("run-cycles").textContent = run.cycles;
   $("run-framesets").textContent = `${run.framesets_used} / ${run.framesets_seen}`;
   $("run-hypotheses").textContent = run.hypotheses_used;

@@ -57,6 +57,11 @@ STOP_TIMEOUT_S: Final = 900.0
 # killing a slow but sound end solve loses its result.
 ANSWER_TIMEOUT_S: Final = 2 * STOP_TIMEOUT_S
 JOIN_S: Final = 10.0
+# A step of the child (a frameset's cycle, or the stop's end solve) that has taken longer than this is
+# reported as solving (CalibrationRunState.solving_s: a cycle takes under 1 s, a bundle adjustment tens
+# of seconds), and while it lasts the run's revision moves on every SOLVING_TICK_S for the progress stream.
+SOLVING_AFTER_S: Final = 2.0
+SOLVING_TICK_S: Final = 1.0
 # A running run's progress is written to the store at most this often (its ends always): a server that
 # dies keeps the run's last state, and one restarted keeps its runs and their ids.
 PERSIST_EVERY_S: Final = 2.0
@@ -97,6 +102,7 @@ class CalibrationRun:
         self._forwarder: threading.Thread | None = None
         self._child: Any = None  # multiprocessing (spawn) Process
         self._snapshot: RunSnapshot | None = None
+        self._busy_since: float | None = None  # the child has had a frameset or the stop since (monotonic)
         self._revision = 0
         self._persist = persist
         self._persist_lock = threading.Lock()  # records are written in the order they are taken
@@ -172,9 +178,16 @@ class CalibrationRun:
         sent_at = 0.0  # when the outstanding frameset was sent, or the child became ready
         killed = False
         stop_sent = False
+        ticked_at = 0.0  # the last revision move for a long step
         try:
             while True:
                 now = time.monotonic()
+                busy_since = self._busy_since
+                if (busy_since is not None and now - busy_since > SOLVING_AFTER_S
+                        and now - ticked_at > SOLVING_TICK_S):
+                    with self._lock:
+                        self._revision += 1  # solving_s has moved: the progress stream sends it
+                    ticked_at = now
                 if (outstanding and self._abandoned is None and now - sent_at > self._answer_timeout_s
                         and not conn.poll(0)):
                     self._give_up(f"the calibration process did not answer within {self._answer_timeout_s:g} s "
@@ -186,18 +199,23 @@ class CalibrationRun:
                 if self._stop.is_set() and not stop_sent and not outstanding:
                     conn.send(("stop",))
                     stop_sent = True
+                    self._busy_since = time.monotonic()
                 waiting = outstanding or stop_sent
                 if not waiting:
                     try:
                         conn.send(("frameset", self._inbox.get(timeout=POLL_S)))
                         outstanding = waiting = True
-                        sent_at = time.monotonic()
+                        sent_at = self._busy_since = time.monotonic()
                     except queue.Empty:
                         pass
                 if conn.poll(POLL_S if waiting else 0):
                     kind, snapshot = conn.recv()
-                    if kind == "ready":  # the child's start is not an answer's wait
+                    if kind == "ready":  # the child's start is not an answer's wait, nor a solve
                         sent_at = time.monotonic()
+                        if outstanding:
+                            self._busy_since = sent_at
+                    elif kind == "snapshot":
+                        self._busy_since = None
                     if kind == "final":
                         with self._lock:
                             self._ended_properly = self._final_received = True
@@ -220,6 +238,7 @@ class CalibrationRun:
             log.exception(kv("calibration_forwarder_failed", run=self.run_id))
             self._fail(f"forwarding to the calibration process failed: {type(exc).__name__}: {exc}")
         finally:
+            self._busy_since = None
             conn.close()
             self._ended.set()
         self._child.join(JOIN_S)
@@ -265,7 +284,8 @@ class CalibrationRun:
                 return
             snapshot = self._latest()
             try:
-                self._persist(RunRecord(self.state(), snapshot.poses_world_camera, dict(snapshot.unconstrained),
+                state = self.state().model_copy(update={"solving_s": None})  # a live figure, not a record's
+                self._persist(RunRecord(state, snapshot.poses_world_camera, dict(snapshot.unconstrained),
                                         ended=ended))
                 self._persisted_at = now
             except Exception:
@@ -359,8 +379,12 @@ class CalibrationRun:
 
     def state(self) -> CalibrationRunState:
         snapshot = self._latest()
+        busy_since = self._busy_since
         with self._lock:
             update = {"status": self.status, "error": self.error, "applied_version": self.applied_version}
+        if busy_since is not None and update["status"] == "running":
+            solving_s = time.monotonic() - busy_since
+            update["solving_s"] = solving_s if solving_s > SOLVING_AFTER_S else None
         return snapshot.state.model_copy(update=update)
 
     def _latest(self) -> RunSnapshot:

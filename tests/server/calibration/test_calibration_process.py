@@ -21,7 +21,7 @@ from api.rest import CalibrationRunState
 from edge_client.sim import World
 from server.calibration.config import CalibrationSettings
 from server.calibration.process import CONTEXT
-from server.calibration.run import CalibrationRun, RunNotReadyError, StoredRun
+from server.calibration.run import SOLVING_AFTER_S, CalibrationRun, RunNotReadyError, StoredRun
 from server.store.runs import RunRecord
 from smartedge.bench.calib import perturb
 
@@ -78,6 +78,29 @@ def test_state_answers_while_the_child_is_inside_a_solve(world: World) -> None:
         release.set()
         assert _until(lambda: run.state().framesets_seen == 1)
         assert run.revision > revision
+    finally:
+        release.set()
+        run.close()
+
+
+def test_a_long_step_of_the_child_shows_as_solving_and_moves_the_revision(world: World) -> None:
+    busy, release = CONTEXT.Event(), CONTEXT.Event()
+    run = CalibrationRun(1, *_args(world), engine_factory=partial(GatedEngine, busy=busy, release=release))
+    run.start()
+    try:
+        assert run.state().solving_s is None
+        run.on_frameset(perfect_frameset(world, CAMERAS, 0, RATE_HZ), {})
+        assert busy.wait(WAIT_S), "the child never took the frameset"
+        assert _until(lambda: run.state().solving_s is not None), "a held step never showed as solving"
+        first = run.state().solving_s
+        assert first is not None and first > SOLVING_AFTER_S
+        revision = run.revision
+        assert _until(lambda: run.revision > revision), "the progress stream would not hear of the solve"
+        later = run.state().solving_s
+        assert later is not None and later > first
+        release.set()
+        assert _until(lambda: run.state().framesets_seen == 1)
+        assert run.state().solving_s is None
     finally:
         release.set()
         run.close()
