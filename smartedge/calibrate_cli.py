@@ -17,9 +17,12 @@ import time
 from typing import Any
 
 import httpx
+import numpy as np
 
 API = "/api/v1"
 POLL_S = 0.5
+# Without a terminal (a log file, a pipe), a progress line at most this often (and on every change of activity).
+PLAIN_EVERY_S = 10.0
 # stop and apply wait for the run's final bundle adjustment (the server gives it up to 900 s)
 FINISH_TIMEOUT_S = 960.0
 TERMINAL = {"converged", "finished", "stopped", "failed", "applied"}
@@ -60,7 +63,7 @@ class CliError(Exception):
 
 
 def _call(client: httpx.Client, method: str, path: str, expect: int, what: str, code: int = 1,
-          **kw: Any) -> dict[str, Any]:
+          **kw: Any) -> Any:
     """The JSON body of a request that must answer `expect`; CliError otherwise: exit code 2 when the server
     cannot be reached or refuses the token, else `code`, with the server's detail."""
     try:
@@ -76,7 +79,7 @@ def _call(client: httpx.Client, method: str, path: str, expect: int, what: str, 
             body = None
         detail = body["detail"] if isinstance(body, dict) and "detail" in body else r.text
         raise CliError(f"{what} ({r.status_code}): {detail}", 2 if r.status_code in (401, 403) else code)
-    return dict(r.json())
+    return r.json()
 
 
 def _load_initial(path: str) -> dict[str, Any]:
@@ -92,13 +95,50 @@ def _load_initial(path: str) -> dict[str, Any]:
     return {sid: {"T_world_camera": T} for sid, T in doc.items()}
 
 
+def _activity(state: dict[str, Any]) -> str:
+    """What the run is doing: its status, or the bundle adjustment it has been in for a while (elapsed_s and
+    cycles stand still meanwhile)."""
+    solving = state.get("solving_s")
+    return state["status"] if solving is None else f"bundle adjustment {solving:.0f} s"
+
+
 def _bar(state: dict[str, Any], duration_s: float, width: int = 30) -> str:
     frac = min(state["elapsed_s"] / duration_s, 1.0) if duration_s > 0 else 0.0
     filled = int(round(frac * width))
     rp = state.get("reprojection_px")
-    return (f"\r[{'#' * filled}{'.' * (width - filled)}] {state['elapsed_s']:6.1f}/{duration_s:.0f} s  "
-            f"cycles {state['cycles']:4d}  hyps {state['hypotheses_used']:6d}  "
-            f"reproj {rp if rp is None else f'{rp:.2f}'} px  {state['status']:<9}")
+    return (f"[{'#' * filled}{'.' * (width - filled)}] {state['elapsed_s']:6.1f}/{duration_s:.0f} s  "
+            f"hyps {state['hypotheses_total']:5d}  cycles {state['cycles']:4d}  "
+            f"reproj {'—' if rp is None else f'{rp:.2f}'} px  {_activity(state):<22}")
+
+
+class _Progress:
+    """The run's progress on stdout: on a terminal one bar redrawn in place; elsewhere (a log file, a pipe)
+    a line every PLAIN_EVERY_S and whenever what the run is doing changes."""
+
+    def __init__(self, duration_s: float) -> None:
+        self.duration_s = duration_s
+        self.tty = sys.stdout.isatty()
+        self._drawn = False
+        self._printed_at = -float("inf")
+        self._doing: tuple[str, bool] | None = None
+
+    def show(self, state: dict[str, Any]) -> None:
+        line = _bar(state, self.duration_s)
+        if self.tty:
+            print("\r" + line, end="", flush=True)
+            self._drawn = True
+            return
+        doing = (state["status"], state.get("solving_s") is not None)
+        now = time.monotonic()
+        if doing != self._doing or now - self._printed_at >= PLAIN_EVERY_S:
+            print(line.rstrip(), flush=True)
+            self._doing, self._printed_at = doing, now
+
+    def end(self) -> None:
+        """End the bar's line (on a terminal), before anything else is printed."""
+        if self._drawn:
+            print()
+            self._drawn = False
 
 
 EPILOG = ("exit codes: 0 applied (or finished, with --no-apply); 1 the run failed, left cameras unconstrained "
@@ -129,14 +169,20 @@ def _calibrate(args: argparse.Namespace) -> int:
         body["initial_extrinsics"] = _load_initial(args.initial)
     headers = {"Authorization": f"Bearer {token}"}
     deadline = time.monotonic() + args.timeout if args.timeout is not None else None
+    progress = _Progress(args.duration)
     with httpx.Client(base_url=args.server.rstrip("/") + API, headers=headers, timeout=30.0) as client:
+        # the poses the run starts from, to show how far each camera moved
+        initial = {c["sensor_id"]: c["extrinsics"] for c in _call(client, "GET", "/cameras", 200, "listing the cameras",
+                                                                   code=2) if c.get("extrinsics")}
+        initial.update(body.get("initial_extrinsics") or {})
         state = _call(client, "POST", "/calibration/runs", 201, "server refused the run", code=2, json=body)
         run_id = state["run_id"]
         timed_out = False
         try:
             while state["status"] not in TERMINAL:
                 if deadline is not None and time.monotonic() > deadline:
-                    print("\n--timeout: stopping; the final bundle adjustment can take minutes …",
+                    progress.end()
+                    print("--timeout: stopping; the final bundle adjustment can take minutes …",
                           file=sys.stderr, flush=True)
                     state = _call(client, "POST", f"/calibration/runs/{run_id}/stop", 200, f"stopping run {run_id}",
                                   timeout=FINISH_TIMEOUT_S)
@@ -147,18 +193,20 @@ def _calibrate(args: argparse.Namespace) -> int:
                     state = _call(client, "GET", f"/calibration/runs/{run_id}", 200,
                                   f"run {run_id} is no longer on the server (restarted?)")
                 except CliError:
-                    print()  # end the progress bar's line
+                    progress.end()
                     raise
-                print(_bar(state, args.duration), end="", flush=True)
+                progress.show(state)
         except KeyboardInterrupt:
-            print(f"\ninterrupted: asking the server to stop run {run_id}; nothing applied", file=sys.stderr)
+            progress.end()
+            print(f"interrupted: asking the server to stop run {run_id}; nothing applied", file=sys.stderr)
             try:
                 client.post(f"/calibration/runs/{run_id}/stop", timeout=5.0)
             except httpx.HTTPError:
                 pass  # the stop request may outlast the wait: the server finishes it on its own
             return 130
-        print()
-        _print_cameras(state)
+        progress.show(state)  # the end state (the stop's answer, or a run that ended at once) if not yet shown
+        progress.end()
+        _print_cameras(state, initial)
         if state.get("error"):
             print(f"run {state['status']}: {state['error']}", file=sys.stderr)
         if state["status"] == "failed":
@@ -171,6 +219,8 @@ def _calibrate(args: argparse.Namespace) -> int:
             print("not applied: unconstrained cameras " + ", ".join(state["unconstrained"]), file=sys.stderr)
             return 1
         if args.no_apply:
+            print(f"not applied (--no-apply): the server keeps run {run_id} and its result "
+                  f"(POST {API}/calibration/runs/{run_id}/apply stores it)")
             return 0
         applied = _call(client, "POST", f"/calibration/runs/{run_id}/apply", 200, "apply refused",
                         timeout=FINISH_TIMEOUT_S)
@@ -178,10 +228,23 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_cameras(state: dict[str, Any]) -> None:
+def _moved(initial: dict[str, Any] | None, final: dict[str, Any]) -> str:
+    """How far a camera's estimate is from the pose the run started it at (position m / rotation °)."""
+    if initial is None:
+        return ""
+    T0, T1 = np.asarray(initial["T_world_camera"], float), np.asarray(final["T_world_camera"], float)
+    if T0.shape != (4, 4) or T1.shape != (4, 4):
+        return ""
+    cos = (np.trace(T1[:3, :3] @ T0[:3, :3].T) - 1.0) / 2.0
+    angle_deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return f"moved {np.linalg.norm(T1[:3, 3] - T0[:3, 3]):.3f} m / {angle_deg:5.2f}°  "
+
+
+def _print_cameras(state: dict[str, Any], initial: dict[str, Any]) -> None:
     for cam in state["cameras"]:
         solved = cam.get("solve_observations")
-        print(f"  {cam['sensor_id']:<12} σ {cam['sigma_position_m']:.3f} m / {cam['sigma_rotation_deg']:.2f}°  "
+        print(f"  {cam['sensor_id']:<12} {_moved(initial.get(cam['sensor_id']), cam['extrinsics'])}"
+              f"σ {cam['sigma_position_m']:.3f} m / {cam['sigma_rotation_deg']:.2f}°  "
               f"{cam['observations']:6d} obs"
               + (f" ({solved:6d} in the joint solve)" if solved is not None else "")
               + f"  {cam['reason'] or 'ok'}"

@@ -82,8 +82,12 @@ def test_a_bad_initial_guess_file(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert "--initial:" in capsys.readouterr().err
 
 
+# what the mocked server's GET /cameras lists: one camera at the origin
+CAMERAS = [{"sensor_id": "a", "extrinsics": {"T_world_camera": np.eye(4).tolist()}}]
+
+
 def _state(status: str) -> dict:
-    return {"run_id": 7, "status": status, "elapsed_s": 1.0, "cycles": 0, "hypotheses_used": 0,
+    return {"run_id": 7, "status": status, "elapsed_s": 1.0, "cycles": 0, "hypotheses_total": 0, "hypotheses_used": 0,
             "reprojection_px": None, "cameras": [], "unconstrained": {}, "error": None}
 
 
@@ -95,6 +99,8 @@ def _mock_server(monkeypatch: pytest.MonkeyPatch, handler) -> list[str]:
     def client(*args, **kwargs):
         def record(request: httpx.Request) -> httpx.Response:
             seen.append(f"{request.method} {request.url.path}")
+            if request.method == "GET" and request.url.path.endswith("/cameras"):
+                return httpx.Response(200, json=CAMERAS)
             return handler(request)
         return real(*args, transport=httpx.MockTransport(record), **kwargs)
 
@@ -114,7 +120,7 @@ def test_a_run_that_disappears_is_reported(monkeypatch: pytest.MonkeyPatch,
     seen = _mock_server(monkeypatch, handler)
     assert _run(["--server", "http://backend", "--token", ADMIN]) == 1
     assert "run 7 is no longer on the server (restarted?) (404): unknown calibration run 7" in capsys.readouterr().err
-    assert seen == ["POST /api/v1/calibration/runs", "GET /api/v1/calibration/runs/7"]
+    assert seen == ["GET /api/v1/cameras", "POST /api/v1/calibration/runs", "GET /api/v1/calibration/runs/7"]
 
 
 def test_an_error_beside_a_finished_run_is_shown(monkeypatch: pytest.MonkeyPatch,
@@ -147,4 +153,39 @@ def test_interrupted_asks_the_server_to_stop(monkeypatch: pytest.MonkeyPatch,
     monkeypatch.setattr("smartedge.calibrate_cli.time", SimpleNamespace(monotonic=time.monotonic, sleep=interrupt))
     assert _run(["--server", "http://backend", "--token", ADMIN]) == 130
     assert "nothing applied" in capsys.readouterr().err
-    assert seen == ["POST /api/v1/calibration/runs", "POST /api/v1/calibration/runs/7/stop"]
+    assert seen == ["GET /api/v1/cameras", "POST /api/v1/calibration/runs", "POST /api/v1/calibration/runs/7/stop"]
+
+
+def _camera_state(T_world_camera: np.ndarray) -> dict:
+    return {"sensor_id": "a", "extrinsics": {"T_world_camera": T_world_camera.tolist()}, "sigma_position_m": 0.01,
+            "sigma_rotation_deg": 0.1, "observations": 10, "solve_observations": None, "resections": 0,
+            "constrained": True, "reason": None}
+
+
+def test_progress_in_a_log_names_the_bundle_adjustment_and_the_result(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr("smartedge.calibrate_cli.POLL_S", 0.0)
+    T_end = np.eye(4)
+    T_end[:3, 3] = [0.3, 0.4, 0.0]  # 0.5 m from where the run started it
+    T_end[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # turned 90° about z
+    answers = iter([
+        _state("running"),  # the start's answer
+        {**_state("running"), "elapsed_s": 30.0},
+        {**_state("running"), "elapsed_s": 30.5},  # the same activity within PLAIN_EVERY_S: not printed
+        {**_state("running"), "elapsed_s": 30.5, "solving_s": 12.2},
+        {**_state("finished"), "elapsed_s": 30.5, "reprojection_px": 3.25, "cameras": [_camera_state(T_end)]},
+    ])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(201 if request.method == "POST" else 200, json=next(answers))
+
+    _mock_server(monkeypatch, handler)
+    assert _run(["--server", "http://backend", "--token", ADMIN, "--duration", "60", "--no-apply"]) == 0
+    out = capsys.readouterr().out
+    assert "\r" not in out  # not a terminal: whole lines
+    lines = out.splitlines()
+    assert [ln.split("  reproj ")[1] for ln in lines[:3]] == [
+        "— px  running", "— px  bundle adjustment 12 s", "3.25 px  finished"]
+    assert lines[0].startswith("[###############...............]   30.0/60 s")
+    assert "moved 0.500 m / 90.00°" in lines[3]
+    assert "not applied (--no-apply)" in lines[-1] and "/calibration/runs/7/apply" in lines[-1]
