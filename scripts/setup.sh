@@ -20,5 +20,5 @@ fi
 # The backend's numba kernels compile on first import and are cached beside their sources: build
 # them here (about 30 s once, 1 s when cached), not in the first server start, which would spend
 # that time before it answers its health check.
-echo "setup: compiling the backend's kernels (once, about 30 s) …" >&2
+echo "setup: loading the backend's kernels (compiled on the first run or after a change, about 30 s; 1 s cached) …" >&2
 .venv/bin/python -c "import server.fusion.pipeline, server.mapping.raytrace"
