@@ -104,6 +104,16 @@ def test_calibration_versions_activate_exclusively_and_roll_back(session: Sessio
         activate_calibration(session, 999)
 
 
+def test_times_read_back_from_the_store_keep_their_zone(session: Session) -> None:
+    made = calibration_info(create_calibration_version(session, {"a": pose(1.0)}, source="guess"))
+    save_map_snapshot(session, "empty", b"")
+    session.commit()
+    session.expire_all()  # read the rows again, not the objects just made
+    listed = calibration_info(list_calibrations(session)[0])
+    assert listed.created_at == made.created_at and listed.created_at.endswith("+00:00")
+    assert list_map_snapshots(session)[0].created_at.utcoffset() is not None
+
+
 def test_camera_update_with_extrinsics_makes_a_new_active_version(session: Session) -> None:
     for sid in ("a", "b"):
         register_sensor(session, sid, SensorKind.static, "t" * 20)
