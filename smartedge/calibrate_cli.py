@@ -45,8 +45,9 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", default=None, metavar="ID",
                         help="camera kept fixed (default: the one seeing most people)")
     parser.add_argument("--initial", default=None, metavar="FILE",
-                        help="JSON file {sensor_id: 4×4 T_world_camera} as the initial guess "
-                             "(default the active calibration; a camera without any pose yet needs one here)")
+                        help="JSON file {sensor_id: 4×4 T_world_camera} (or a saved GET /api/v1/cameras list) "
+                             "as the initial guess (default the active calibration; a camera without any pose "
+                             "yet needs one here)")
     parser.add_argument("--no-apply", action="store_true", help="only report the result")
     parser.add_argument("--allow-unconstrained", action="store_true",
                         help="apply even if some cameras could not be calibrated (they keep their pose)")
@@ -78,8 +79,22 @@ def _call(client: httpx.Client, method: str, path: str, expect: int, what: str, 
         except ValueError:
             body = None
         detail = body["detail"] if isinstance(body, dict) and "detail" in body else r.text
-        raise CliError(f"{what} ({r.status_code}): {detail}", 2 if r.status_code in (401, 403) else code)
+        raise CliError(f"{what} ({r.status_code}): {_readable(detail)}", 2 if r.status_code in (401, 403) else code)
     return r.json()
+
+
+def _readable(detail: Any) -> str:
+    """A server's error detail in one line: a request validation's list of errors as "field: message; …"."""
+    if not isinstance(detail, list):
+        return str(detail)
+    parts = []
+    for err in detail:
+        if not isinstance(err, dict):
+            parts.append(str(err))
+            continue
+        loc = [str(x) for x in err.get("loc", []) if x != "body"]
+        parts.append(f"{'.'.join(loc)}: {err.get('msg', err)}" if loc else str(err.get("msg", err)))
+    return "; ".join(parts)
 
 
 def _load_initial(path: str) -> dict[str, Any]:
@@ -90,9 +105,15 @@ def _load_initial(path: str) -> dict[str, Any]:
         raise CliError(f"--initial: cannot read {path}: {e.strerror}", 2) from None
     except ValueError as e:
         raise CliError(f"--initial: {path} is not JSON: {e}", 2) from None
+    if isinstance(doc, list):  # GET /cameras as saved: [{"sensor_id", "extrinsics": {"T_world_camera"}}, …]
+        try:
+            doc = {c["sensor_id"]: c["extrinsics"] for c in doc if c.get("extrinsics")}
+        except (TypeError, KeyError, AttributeError):
+            doc = None
     if not isinstance(doc, dict):
-        raise CliError(f"--initial: {path} must map sensor ids to 4×4 T_world_camera matrices", 2)
-    return {sid: {"T_world_camera": T} for sid, T in doc.items()}
+        raise CliError(f"--initial: {path} must map sensor ids to 4×4 T_world_camera matrices "
+                       "(or be a saved GET /cameras list)", 2)
+    return {sid: T if isinstance(T, dict) else {"T_world_camera": T} for sid, T in doc.items()}
 
 
 def _activity(state: dict[str, Any]) -> str:

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -189,3 +190,32 @@ def test_progress_in_a_log_names_the_bundle_adjustment_and_the_result(
     assert lines[0].startswith("[###############...............]   30.0/60 s")
     assert "moved 0.500 m / 90.00°" in lines[3]
     assert "not applied (--no-apply)" in lines[-1] and "/calibration/runs/7/apply" in lines[-1]
+
+
+def test_a_refused_setting_is_named_in_one_line(monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    detail = [{"type": "greater_than", "loc": ["body", "duration_s"], "msg": "Input should be greater than 0",
+               "input": -5.0, "ctx": {"gt": 0.0}}]
+    _mock_server(monkeypatch, lambda request: httpx.Response(422, json={"detail": detail}))
+    assert _run(["--server", "http://backend", "--token", ADMIN, "--duration", "-5"]) == 2
+    assert capsys.readouterr().err.strip() == "server refused the run (422): duration_s: Input should be greater than 0"
+
+
+@pytest.mark.parametrize("saved", ["matrices", "cameras list"])
+def test_the_initial_guess_from_matrices_or_a_saved_camera_list(
+        saved: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    doc = {"a": T.tolist()} if saved == "matrices" else [
+        {"sensor_id": "a", "extrinsics": {"T_world_camera": T.tolist()}}, {"sensor_id": "b", "extrinsics": None}]
+    path = tmp_path / "initial.json"
+    path.write_text(json.dumps(doc))
+    bodies: list[dict] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        bodies.append(json.loads(request.content))
+        return httpx.Response(201, json=_state("stopped"))
+
+    _mock_server(monkeypatch, handler)
+    assert _run(["--server", "http://backend", "--token", ADMIN, "--initial", str(path), "--no-apply"]) == 0
+    assert bodies[0]["initial_extrinsics"] == {"a": {"T_world_camera": T.tolist()}}
