@@ -19,6 +19,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from server.calibration.lie import angle_deg
+
 API = "/api/v1"
 POLL_S = 0.5
 # Without a terminal (a log file, a pipe), a progress line at most this often (and on every change of activity).
@@ -256,9 +258,8 @@ def _moved(initial: dict[str, Any] | None, final: dict[str, Any]) -> str:
     T0, T1 = np.asarray(initial["T_world_camera"], float), np.asarray(final["T_world_camera"], float)
     if T0.shape != (4, 4) or T1.shape != (4, 4):
         return ""
-    cos = (np.trace(T1[:3, :3] @ T0[:3, :3].T) - 1.0) / 2.0
-    angle_deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return f"moved {np.linalg.norm(T1[:3, 3] - T0[:3, 3]):.3f} m / {angle_deg:5.2f}°  "
+    turned_deg = float(angle_deg(T1[:3, :3] @ T0[:3, :3].T))
+    return f"moved {np.linalg.norm(T1[:3, 3] - T0[:3, 3]):.3f} m / {turned_deg:5.2f}°  "
 
 
 def _print_cameras(state: dict[str, Any], initial: dict[str, Any]) -> None:
