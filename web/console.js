@@ -31,6 +31,11 @@ function cell(row, text, className) {
   if (className) td.className = className;
   return td;
 }
+// A table with no rows yet says so in one row across its columns.
+function emptyRow(body, text) {
+  const td = cell(body.insertRow(), text, "empty");
+  td.colSpan = body.parentElement.tHead.rows[0].cells.length;
+}
 const fixed = (x, digits) => (x === null || x === undefined ? "–" : Number(x).toFixed(digits));
 
 // Whether `body` already shows `data`; otherwise remembers it. Tables are redrawn only on change, so
@@ -189,6 +194,7 @@ function renderRuns(runs) {
   const body = $("runs-table").tBodies[0];
   if (unchanged(body, runs.map((r) => [r.run_id, r.status, r.cycles, r.reprojection_px, r.applied_version]))) return;
   body.replaceChildren();
+  if (!runs.length) emptyRow(body, "no runs yet");
   for (const run of runs) {
     const row = body.insertRow();
     row.dataset.runId = run.run_id;
@@ -220,6 +226,7 @@ async function refreshVersions() {
   const body = $("versions-table").tBodies[0];
   if (unchanged(body, versions.map((v) => [v.version, v.active]))) return;
   body.replaceChildren();
+  if (!versions.length) emptyRow(body, "none stored yet: the cameras use their registered poses");
   for (const v of [...versions].reverse()) {
     const row = body.insertRow();
     row.dataset.version = v.version;
