@@ -102,7 +102,9 @@ class CalibrationRun:
         self._forwarder: threading.Thread | None = None
         self._child: Any = None  # multiprocessing (spawn) Process
         self._snapshot: RunSnapshot | None = None
-        self._busy_since: float | None = None  # the child has had a frameset or the stop since (monotonic)
+        # When the child was handed its outstanding frameset or the stop (or, if later, became ready: its
+        # start is neither an answer's wait nor a solve); None while it has nothing. Monotonic.
+        self._busy_since: float | None = None
         self._revision = 0
         self._persist = persist
         self._persist_lock = threading.Lock()  # records are written in the order they are taken
@@ -175,20 +177,18 @@ class CalibrationRun:
 
     def _forward(self, conn: Any) -> None:
         outstanding = False  # a frameset is with the child (one at a time: the inbox drops meanwhile)
-        sent_at = 0.0  # when the outstanding frameset was sent, or the child became ready
         killed = False
         stop_sent = False
         ticked_at = 0.0  # the last revision move for a long step
         try:
             while True:
                 now = time.monotonic()
-                busy_since = self._busy_since
-                if (busy_since is not None and now - busy_since > SOLVING_AFTER_S
-                        and now - ticked_at > SOLVING_TICK_S):
+                busy_s = now - self._busy_since if self._busy_since is not None else 0.0
+                if busy_s > SOLVING_AFTER_S and now - ticked_at > SOLVING_TICK_S:
                     with self._lock:
                         self._revision += 1  # solving_s has moved: the progress stream sends it
                     ticked_at = now
-                if (outstanding and self._abandoned is None and now - sent_at > self._answer_timeout_s
+                if (outstanding and self._abandoned is None and busy_s > self._answer_timeout_s
                         and not conn.poll(0)):
                     self._give_up(f"the calibration process did not answer within {self._answer_timeout_s:g} s "
                                   "(a solve or the final bundle adjustment hung), the online estimate stands")
@@ -205,15 +205,13 @@ class CalibrationRun:
                     try:
                         conn.send(("frameset", self._inbox.get(timeout=POLL_S)))
                         outstanding = waiting = True
-                        sent_at = self._busy_since = time.monotonic()
+                        self._busy_since = time.monotonic()
                     except queue.Empty:
                         pass
                 if conn.poll(POLL_S if waiting else 0):
                     kind, snapshot = conn.recv()
-                    if kind == "ready":  # the child's start is not an answer's wait, nor a solve
-                        sent_at = time.monotonic()
-                        if outstanding:
-                            self._busy_since = sent_at
+                    if kind == "ready" and outstanding:  # the child's start is not an answer's wait, nor a solve
+                        self._busy_since = time.monotonic()
                     elif kind == "snapshot":
                         self._busy_since = None
                     if kind == "final":
