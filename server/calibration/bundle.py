@@ -104,6 +104,8 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 #   2.407 / 3.451; from the torso's image length instead of the depth, p = 1: 2.408 / 3.446. The weights
 #   barely move the result.
 # - BUNDLE_MIN_CONFIDENCE 0.7, seeds 0–4: 2.386 / 3.560 (mean 2.973).
+# - No confidence weighting: every keypoint given the median claimed covariance, seeds 0–4: CV 2.390 / 3.441
+#   (mean 2.916), held-out 3.980. Both folds within 0.02 px, the held-out frames worse: out.
 # - Without the face's five keypoints, seeds 0–4: 2.587 / 3.668, held-out 4.24.
 # - Weighing a paired joint by the side of the body it is on. From the first round's landmarks, take the
 #   torso's left–right axis and each camera's direction from the torso. A left or right joint is on the
