@@ -99,6 +99,11 @@ def _readable(detail: Any) -> str:
     return "; ".join(parts)
 
 
+def _extrinsics_by_sensor(cameras: list[dict[str, Any]]) -> dict[str, Any]:
+    """A GET /cameras list as {sensor_id: extrinsics} for the cameras that have a pose."""
+    return {c["sensor_id"]: c["extrinsics"] for c in cameras if c.get("extrinsics")}
+
+
 def _load_initial(path: str) -> dict[str, Any]:
     try:
         with open(path, encoding="utf-8") as f:
@@ -109,7 +114,7 @@ def _load_initial(path: str) -> dict[str, Any]:
         raise CliError(f"--initial: {path} is not JSON: {e}", 2) from None
     if isinstance(doc, list):  # GET /cameras as saved: [{"sensor_id", "extrinsics": {"T_world_camera"}}, …]
         try:
-            doc = {c["sensor_id"]: c["extrinsics"] for c in doc if c.get("extrinsics")}
+            doc = _extrinsics_by_sensor(doc)
         except (TypeError, KeyError, AttributeError):
             doc = None
     if not isinstance(doc, dict):
@@ -195,8 +200,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     progress = _Progress(args.duration)
     with httpx.Client(base_url=args.server.rstrip("/") + API, headers=headers, timeout=30.0) as client:
         # the poses the run starts from, to show how far each camera moved
-        initial = {c["sensor_id"]: c["extrinsics"] for c in _call(client, "GET", "/cameras", 200, "listing the cameras",
-                                                                   code=2) if c.get("extrinsics")}
+        initial = _extrinsics_by_sensor(_call(client, "GET", "/cameras", 200, "listing the cameras", code=2))
         initial.update(body.get("initial_extrinsics") or {})
         state = _call(client, "POST", "/calibration/runs", 201, "server refused the run", code=2, json=body)
         run_id = state["run_id"]
