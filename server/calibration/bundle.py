@@ -106,7 +106,14 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # - BUNDLE_MIN_CONFIDENCE 0.7, seeds 0–4: 2.386 / 3.560 (mean 2.973).
 # - No confidence weighting: every keypoint given the median claimed covariance, seeds 0–4: CV 2.390 / 3.441
 #   (mean 2.916), held-out 3.980. Both folds within 0.02 px, the held-out frames worse: out.
-# - Without the face's five keypoints, seeds 0–4: 2.587 / 3.668, held-out 4.24.
+# - Without the face's five keypoints, seeds 0–4: 2.587 / 3.668, held-out 4.24. Without other joint types,
+#   seeds 0–4 (CV mean; held-out): hips 2.426 / 3.498 (2.962; 3.961), knees and ankles 2.606 / 3.451 (3.028;
+#   3.995), elbows and wrists 2.504 / 3.589 (3.047; 4.381), wrists 2.393 / 3.393 (2.893; 4.049). Only the wrists'
+#   CV improves, and their held-out frames get worse, as with the side weighting below: the window's two
+#   places reward it. Every joint type carries information the held-out frames need.
+# - The reference camera's keypoints from 0.5 (its detector's torso scores sit under 0.6, see bench calib
+#   SHELF_MIN_CONFIDENCE) in the solve, the other cameras' from 0.6, seeds 0–4: 2.395 / 3.507, held-out 4.003
+#   (from 0.55: 2.405 / 3.505, 3.991).
 # - Weighing a paired joint by the side of the body it is on. From the first round's landmarks, take the
 #   torso's left–right axis and each camera's direction from the torso. A left or right joint is on the
 #   far side when its side points away from that camera (cosine > t). Under the official calibration
