@@ -164,6 +164,10 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 # 79 frames). Nor does the filter hide a third place: the window's persons it drops (hips or shoulders
 # under 0.5) stand at the same two in the images, and the few single-camera ones it keeps at the image
 # edges (camera 1 x/w 0.13, camera 0 0.12–0.17) have no partner in another camera to associate with.
+# How close the method comes with windows that do spread (seeds 0–2, median px ours / official, as a check of
+# the method, not used to choose anything): calibrated on 451–525 and scored on 526–600 4.074 / 4.072, the
+# reverse 3.690 / 3.664; calibrated on 300–600, scored on 451–600 (in-sample) 3.753 / 3.888. Out of sample
+# the official calibration is matched within 0.03 px, not beaten: it is a good one.
 
 
 def gated_observations(
