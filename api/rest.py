@@ -201,8 +201,15 @@ class CameraCalibrationState(_Body):
                                   "is not constrained until a solve takes it there); none before the first")
     resections: int = Field(default=0, description="times the run placed this camera by resection: its guess was too "
                                                    "far off for its detections to join any person hypothesis")
+    image_coverage: float | None = Field(
+        default=None, ge=0, le=1, description="share of the camera's image where the keypoints of the run's person "
+                                              "hypotheses fell (cells of a grid, each counted once it holds 1 % of "
+                                              "them); null before any")
     constrained: bool
     reason: str | None = Field(default=None, description="why the camera is not constrained")
+    advice: str | None = Field(
+        default=None, description="what would make this camera's calibration hold better, e.g. when people were "
+                                  "seen over too little of its view (the poses fit where people stood)")
 
 
 class CalibrationRunState(_Body):

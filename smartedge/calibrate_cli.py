@@ -269,9 +269,12 @@ def _moved(initial: dict[str, Any] | None, final: dict[str, Any]) -> str:
 def _print_cameras(state: dict[str, Any], initial: dict[str, Any]) -> None:
     for cam in state["cameras"]:
         solved = cam.get("solve_observations")
+        covered = cam.get("image_coverage")
         print(f"  {cam['sensor_id']:<12} {_moved(initial.get(cam['sensor_id']), cam['extrinsics'])}"
               f"σ {cam['sigma_position_m']:.3f} m / {cam['sigma_rotation_deg']:.2f}°  "
               f"{cam['observations']:6d} obs"
               + (f" ({solved:6d} in the joint solve)" if solved is not None else "")
+              + (f"  image {covered:4.0%}" if covered is not None else "")
               + f"  {cam['reason'] or 'ok'}"
-              + (f"  (placed by resection {cam['resections']}×)" if cam.get("resections") else ""))
+              + (f"  (placed by resection {cam['resections']}×)" if cam.get("resections") else "")
+              + (f"\n{'':<15}{cam['advice']}" if cam.get("advice") else ""))

@@ -182,9 +182,10 @@ function showRun(run) {
     cell(row, fixed(c.sigma_rotation_deg, 2), "num");
     cell(row, String(c.observations), "num");
     cell(row, c.solve_observations == null ? "–" : String(c.solve_observations), "num");
+    cell(row, c.image_coverage == null ? "–" : `${Math.round(c.image_coverage * 100)} %`, "num");
     // A camera whose guess was too far off for association was placed by resection: say so.
     const placed = c.resections ? `placed by resection ${c.resections}×` : "";
-    cell(row, [c.reason, placed].filter(Boolean).join("; "));
+    cell(row, [c.reason, placed, c.advice].filter(Boolean).join("; "));
   }
 }
 

@@ -35,9 +35,10 @@ from numpy.typing import NDArray
 
 from api.camera import CameraModel
 from server.calibration.associate import associate
-from server.calibration.bundle import bundle_adjust
+from server.calibration.bundle import BUNDLE_MIN_CONFIDENCE, bundle_adjust
 from server.calibration.checks import SolveSupport, components, unconstrained_cameras
 from server.calibration.config import CalibrationSettings
+from server.calibration.coverage import GRID_COLS, GRID_ROWS, cell_counts, covered_share
 from server.calibration.filter import CalibrationDetections, filter_frameset
 from server.calibration.hypotheses import (
     Hypothesis,
@@ -192,6 +193,8 @@ class CalibrationEngine:
         self.index = {sid: i for i, sid in enumerate(self.camera_ids)}
         self.cameras = {sid: cameras[sid] for sid in self.camera_ids}
         self.focal_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in self.cameras.values()])
+        self._K = np.stack([c.K for c in self.cameras.values()])
+        self._size_px = np.array([[c.width_px, c.height_px] for c in self.cameras.values()], dtype=np.float64)
         self.T_initial = np.stack([np.asarray(T_initial[s], dtype=np.float64) for s in self.camera_ids])
         self.T_world_camera = self.T_initial.copy()
         C = len(self.camera_ids)
@@ -231,6 +234,8 @@ class CalibrationEngine:
         self.detections = np.zeros(C, dtype=np.int64)
         self.observations = np.zeros(C, dtype=np.int64)
         self.co_observed = np.zeros((C, C), dtype=bool)
+        # Keypoints of the run's person hypotheses (those the solves take) per camera and image cell.
+        self.image_cell_keypoints = np.zeros((C, GRID_ROWS * GRID_COLS), dtype=np.int64)
         self.start_time_s: float | None = None
         self.last_time_s: float | None = None
         self._last_cycle_s: float | None = None
@@ -257,6 +262,9 @@ class CalibrationEngine:
             self._arrived.extend(hyps)
             if hyps:
                 self._arrived_frames.append(det)
+                self.image_cell_keypoints += cell_counts(
+                    np.concatenate([h.camera for h in hyps]), np.concatenate([h.xn for h in hyps]),
+                    np.concatenate([h.conf for h in hyps]), self._K, self._size_px, BUNDLE_MIN_CONFIDENCE)
         due = self._last_cycle_s is None or t - self._last_cycle_s >= self.settings.cycle_period_s
         if due and len(self.queue) >= self.settings.min_queued:
             self._last_cycle_s = t
@@ -585,6 +593,11 @@ class CalibrationEngine:
     def solve_factors(self) -> NDArray[np.int64] | None:
         """Projection factors per camera (C,) in the latest joint solve; None before the first."""
         return None if self._last_support is None else self._last_support.factors.copy()
+
+    def image_coverage(self) -> NDArray[np.float64]:
+        """Per camera (C,): the share of its image where the run's person keypoints have fallen (coverage.py;
+        NaN before any)."""
+        return covered_share(self.image_cell_keypoints)
 
     def unconstrained(self) -> dict[str, str]:
         """{camera id: reason} for the cameras the run cannot calibrate; once a joint solve has run, those it

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from api.camera import CameraModel, Extrinsics
 from api.rest import CalibrationRunState, CameraCalibrationState, CameraInfo
 from server.calibration.config import CalibrationSettings
+from server.calibration.coverage import coverage_advice
 from server.calibration.engine import CalibrationEngine, CycleStats
 from server.calibration.process import CONTEXT, RunSnapshot, child_main
 from server.fusion.types import Frameset
@@ -398,6 +399,7 @@ class CalibrationRun:
             sig_m, sig_deg = e.sigma()
             factors = e.solve_factors()
             resected = Counter(r.camera_id for r in e.resections)
+            coverage = e.image_coverage()
             cams = [
                 CameraCalibrationState(
                     sensor_id=sid, extrinsics=Extrinsics.from_matrix(e.T_world_camera[i]),
@@ -406,6 +408,9 @@ class CalibrationRun:
                     solve_observations=None if factors is None else int(factors[i]),
                     resections=resected[sid], constrained=sid not in bad,
                     reason=bad.get(sid),
+                    image_coverage=float(coverage[i]) if np.isfinite(coverage[i]) else None,
+                    # the reference's pose is given, not fitted: no advice for it
+                    advice=coverage_advice(float(coverage[i])) if sid not in bad and i != e.ref_index else None,
                 )
                 for i, sid in enumerate(e.camera_ids)
             ]

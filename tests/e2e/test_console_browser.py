@@ -3,6 +3,7 @@ run from start to apply and rollback, and the map page (save a snapshot, downloa
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import httpx
@@ -63,6 +64,8 @@ def test_calibration_run_from_the_page_applies_and_rolls_back(demo: Demo, artifa
     assert later["plotPoints"] >= 2 and later["sigmaPoints"] >= 2, "one plot point per cycle"
     assert float(later["residual"]) > 0
     assert {cells[0] for cells in later["cameras"]} == set(SENSORS)
+    covered = [cells[6] for cells in later["cameras"]]  # the image-covered column: a share, or – before any
+    assert all(re.fullmatch(r"\d+ %|–", c) for c in covered) and any(c.endswith("%") for c in covered), covered
 
     # Applied: a new version, active while the page showed it; then rolled back to the one before.
     applied, before = result["applied"], result["activeBefore"]

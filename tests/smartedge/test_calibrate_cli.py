@@ -160,7 +160,8 @@ def test_interrupted_asks_the_server_to_stop(monkeypatch: pytest.MonkeyPatch,
 def _camera_state(T_world_camera: np.ndarray) -> dict:
     return {"sensor_id": "a", "extrinsics": {"T_world_camera": T_world_camera.tolist()}, "sigma_position_m": 0.01,
             "sigma_rotation_deg": 0.1, "observations": 10, "solve_observations": None, "resections": 0,
-            "constrained": True, "reason": None}
+            "image_coverage": 0.25, "constrained": True, "reason": None,
+            "advice": "people seen in only 25% of its image: have people walk through all of this camera's view"}
 
 
 def test_progress_in_a_log_names_the_bundle_adjustment_and_the_result(
@@ -188,7 +189,8 @@ def test_progress_in_a_log_names_the_bundle_adjustment_and_the_result(
     assert [ln.split("  reproj ")[1] for ln in lines[:3]] == [
         "— px  running", "— px  bundle adjustment 12 s", "3.25 px  finished"]
     assert lines[0].startswith("[###############...............]   30.0/60 s")
-    assert "moved 0.500 m / 90.00°" in lines[3]
+    assert "moved 0.500 m / 90.00°" in lines[3] and "image  25%" in lines[3]
+    assert lines[4].strip().startswith("people seen in only 25% of its image")  # the advice, on a line of its own
     assert "not applied (--no-apply)" in lines[-1] and "/calibration/runs/7/apply" in lines[-1]
 
 

@@ -9,6 +9,7 @@ from synthetic import perfect_frameset
 
 from edge_client.sim import World
 from server.calibration.config import CalibrationSettings
+from server.calibration.coverage import LOW_COVERAGE
 from server.calibration.engine import MAX_FRAMESET_GAP_S, CalibrationEngine, solves_agree, watched_step_s
 from server.calibration.filter import filter_frameset
 from server.calibration.refine import rigid_alignment_errors
@@ -202,3 +203,26 @@ def test_an_archive_of_no_frames_solves_over_the_sampled_hypotheses(world: World
     engine = _fed_engine(world, SEEN, SEEN, 6.0, archive_frames_len=0)
     assert len(engine.frame_archive) == 0 and not engine._archived_keys
     assert [b for b in engine.bundles if not b.final] and len(engine.archive.items()) > 0
+
+
+def test_the_run_state_tells_how_much_of_each_image_its_people_covered(world: World) -> None:
+    """Cameras that see people report the share of their image the keypoints fell in (and advice when it
+    is small); those that see nobody report none, and their reason says why."""
+    ids = sorted(world.cameras)
+    T = {c: world.cameras[c].T_world_camera for c in ids}
+    run = CalibrationRun(1, {c: world.cameras[c].model for c in ids}, perturb(T, "cam_11", 0.05, 2.0,
+                         np.random.default_rng(0)), CalibrationSettings(**QUICK), "cam_11")
+    for f in range(int(3 * RATE_HZ)):
+        run.process(perfect_frameset(world, ids, f, RATE_HZ))
+    cameras = {c.sensor_id: c for c in run.state().cameras}
+    share = dict(zip(run.engine.camera_ids, run.engine.image_coverage(), strict=True))
+    seen = [c for c in ids if np.isfinite(share[c])]
+    assert set(SEEN) <= set(seen) and len(seen) < len(ids)
+    for c in ids:
+        state = cameras[c]
+        if c in seen:
+            assert state.image_coverage == pytest.approx(share[c]) and 0 < state.image_coverage <= 1
+            fitted = state.constrained and c != run.engine.reference_camera  # the reference's pose is given
+            assert (state.advice is not None) == (fitted and state.image_coverage < LOW_COVERAGE)
+        else:
+            assert state.image_coverage is None and state.advice is None and state.reason
