@@ -23,10 +23,11 @@ GRID_ROWS: Final = 6
 # a few stray keypoints (a limb given to the wrong person) do not cover a cell, and so that a run's length
 # (or a replay of the same frames) does not change the share.
 CELL_MIN_SHARE: Final = 0.01
-# Under this share a camera's calibration rests on a small part of its view. Shelf (seed 0, keypoints from
-# 0.6 of the run's hypotheses): frames 300–450 cover 0.44 / 0.25 / 0.27 / 0.27 / 0.21 of cameras 0–4; the
-# 75-frame windows of 451–600, whose calibrations match the official one held out (see bundle.py), cover
-# 0.40–0.58 of every camera.
+# Under this share a camera's calibration rests on a small part of its view. Shelf (seed 0, one pass of the
+# frames): 300–450 cover 0.42 / 0.25 / 0.27 / 0.27 / 0.19 of cameras 0–4; the 75-frame windows of 451–600,
+# whose calibrations match the official one held out (see bundle.py), cover 0.40–0.58 of every camera. The
+# simulated lab, 180 s: with 2 people every camera ends over it (seed 0: 0.31–0.60); with one walker the
+# fitted cameras under it ended 0.019 / 0.065 m off the truth (seeds 0 / 1) against 0.016 / 0.036 m for the rest.
 LOW_COVERAGE: Final = 0.3
 
 
