@@ -111,6 +111,16 @@ BUNDLE_MIN_CONFIDENCE: Final = 0.6
 #   3.995), elbows and wrists 2.504 / 3.589 (3.047; 4.381), wrists 2.393 / 3.393 (2.893; 4.049). Only the wrists'
 #   CV improves, and their held-out frames get worse, as with the side weighting below: the window's two
 #   places reward it. Every joint type carries information the held-out frames need.
+# - Each image region weighed alike: every keypoint's covariance × (keypoints of its camera in its image cell /
+#   that camera's median over occupied cells)^p, counted over the solve's hypotheses, cells of c normalised
+#   units. Seeds 0–4 (CV mean; held-out): p = 1, c = 0.05 (≈ 53 px on Shelf) 2.289 / 3.353 (2.821; 3.937); c = 0.1
+#   2.874, 3.937; c = 0.2 2.836, 3.931; p = 0.5 2.884, 3.963; p = 1.5 2.846, 3.934; p = 2 2.849, 4.112 (every seed
+#   4.08–4.17); only dense cells weighed down (the factor at least 1), p = 1, c = 0.05: 2.875, 3.948. The best
+#   Shelf result of all the variants here (every fold of every seed better than without, the held-out gap to the
+#   official 3.888 from 0.073 to 0.049 px), but it costs the simulated lab, whose keypoints are unbiased and
+#   informative wherever they fall: 180 s, 2 persons, seeds 0–1, p = 1, c = 0.05: 0.0133 m / 0.106° against
+#   0.0110 m / 0.079°, and the convergence test fired in 1 of the 2 runs (2 of 2 without). Not taken: it does not
+#   reach the Shelf target, and adopting it means re-measuring the whole protocol (≈ 110 min here).
 # - The reference camera's keypoints from 0.5 (its detector's torso scores sit under 0.6, see bench calib
 #   SHELF_MIN_CONFIDENCE) in the solve, the other cameras' from 0.6, seeds 0–4: 2.395 / 3.507, held-out 4.003
 #   (from 0.55: 2.405 / 3.505, 3.991).
