@@ -2,7 +2,7 @@
 //   node browser.mjs console-sensors     '{"url": "...", "token": "...", "sensors": ["cam_0", ...], "shot": "..."}'
 //   node browser.mjs console-calibration '{"url": "...", "token": "...", "shot": "..."}'
 //   node browser.mjs console-map         '{"url": "...", "token": "...", "name": "...", "shot": "..."}'
-//   node browser.mjs viewer              '{"url": "...", "shot": "...", "settle_ms": 8000}'
+//   node browser.mjs viewer              '{"url": "...", "shot": "...", "settle_ms": 8000, "scene_url": "...", "token": "..."}'
 //   node browser.mjs hold                '{"url": "...", "hold_ms": 20000}'   (keeps a viewer tab open)
 // Exit code 0 with {"ok": true, ...} or 1 with {"ok": false, "error": "..."}; the Python tests assert.
 import { chromium } from "playwright-core";
@@ -111,12 +111,16 @@ async function consoleMap(page, { url, token, name, shot }) {
     download: { filename: download.suggestedFilename(), bytes: ply.length, header: ply.subarray(0, 400).toString("latin1") } };
 }
 
-async function viewer(page, { url, shot, settle_ms }) {
+async function viewer(page, { url, shot, settle_ms, scene_url, token }) {
   await page.goto(url);
   await page.waitForSelector("canvas", { timeout: 20000 });
   await page.waitForTimeout(settle_ms ?? 8000);  // software WebGL: let the scene load and fade in
   await page.screenshot({ path: shot });
-  return {};
+  // The fused scene the moment the screenshot is taken (not after the browser has closed: a person whose
+  // track began in between would be looked for in a picture drawn before it existed).
+  if (!scene_url) return {};
+  const answer = await fetch(scene_url, { headers: token ? { Authorization: `Bearer ${token}` } : {} });
+  return { scene: await answer.json() };
 }
 
 async function hold(page, { url, hold_ms }) {

@@ -32,10 +32,13 @@ MEASURE_S = 15.0
 def test_screenshot_shows_cameras_and_skeletons_where_the_scene_has_them(demo: Demo, artifacts: Path) -> None:
     shot = artifacts / "viewer.png"
     cameras = demo.get("/api/v1/cameras").json()
-    result = run_browser("viewer", {"url": demo.viewer_url, "shot": str(shot), "settle_ms": 8000})
-    # Read right after the screenshot (the browser waits seconds before it), so persons moved little.
-    after = demo.get("/api/v1/scene").json()
+    # The scene is read by the browser script the moment its screenshot is taken, so persons moved little
+    # and none has appeared since.
+    result = run_browser("viewer", {"url": demo.viewer_url, "shot": str(shot), "settle_ms": 8000,
+                                    "scene_url": demo.console_url.rstrip("/") + "/api/v1/scene",
+                                    "token": demo.admin_token})
     assert result["ok"], result.get("error")
+    scene = result["scene"]
     image = cv2.imread(str(shot))
     assert image is not None and image.shape[:2] == (HEIGHT_PX, WIDTH_PX)
     mask = drawn_mask(image)
@@ -50,7 +53,7 @@ def test_screenshot_shows_cameras_and_skeletons_where_the_scene_has_them(demo: D
         assert pixels_in_box(mask, uv[None], CAMERA_PAD_PX) >= MIN_CAMERA_PIXELS, f"no camera drawn at {uv}"
 
     checked = 0
-    for person in after["persons"]:
+    for person in scene["persons"]:
         track_id = person["track_id"]
         uv = project_px(joints_array(person["joints_xyz_m"]), eye, look_at, WIDTH_PX, HEIGHT_PX)
         finite = uv[np.all(np.isfinite(uv), axis=1)]
