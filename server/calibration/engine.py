@@ -193,8 +193,6 @@ class CalibrationEngine:
         self.index = {sid: i for i, sid in enumerate(self.camera_ids)}
         self.cameras = {sid: cameras[sid] for sid in self.camera_ids}
         self.focal_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in self.cameras.values()])
-        self._K = np.stack([c.K for c in self.cameras.values()])
-        self._size_px = np.array([[c.width_px, c.height_px] for c in self.cameras.values()], dtype=np.float64)
         self.T_initial = np.stack([np.asarray(T_initial[s], dtype=np.float64) for s in self.camera_ids])
         self.T_world_camera = self.T_initial.copy()
         C = len(self.camera_ids)
@@ -264,7 +262,7 @@ class CalibrationEngine:
                 self._arrived_frames.append(det)
                 self.image_cell_keypoints += cell_counts(
                     np.concatenate([h.camera for h in hyps]), np.concatenate([h.xn for h in hyps]),
-                    np.concatenate([h.conf for h in hyps]), self._K, self._size_px, BUNDLE_MIN_CONFIDENCE)
+                    np.concatenate([h.conf for h in hyps]), list(self.cameras.values()), BUNDLE_MIN_CONFIDENCE)
         due = self._last_cycle_s is None or t - self._last_cycle_s >= self.settings.cycle_period_s
         if due and len(self.queue) >= self.settings.min_queued:
             self._last_cycle_s = t
